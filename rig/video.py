@@ -1,0 +1,159 @@
+"""Reading and writing videos through OpenCV's FFmpeg backend, with clear errors.
+
+Frames are ``(H, W, 3) uint8`` BGR, OpenCV's order. Writers write to a ``.partial`` name and
+rename on a clean close, so an interrupted write never leaves a file that looks complete.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+
+import cv2
+import numpy as np
+
+from rig.errors import MediaError
+
+log = logging.getLogger(__name__)
+
+#: Codec name (session.yaml ``codec``) -> (FourCC, container extension, lossless).
+CODECS: dict[str, tuple[str, str, bool]] = {
+    "FFV1": ("FFV1", ".mkv", True),
+    "MJPG": ("MJPG", ".avi", False),
+    "mp4v": ("mp4v", ".mp4", False),
+}
+
+
+def codec_extension(codec: str) -> str:
+    """The container extension used for ``codec`` (e.g. ``.mkv`` for FFV1)."""
+    try:
+        return CODECS[codec][1]
+    except KeyError:
+        raise MediaError(f"unknown video codec {codec!r} (expected one of {', '.join(CODECS)})") from None
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    """What a video file says about itself."""
+
+    path: Path
+    frames: int
+    fps: float
+    width: int
+    height: int
+    fourcc: str
+
+
+def _open(path: Path) -> cv2.VideoCapture:
+    path = Path(path)
+    if not path.is_file():
+        raise MediaError(f"{path}: video file does not exist")
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+    if not cap.isOpened():
+        raise MediaError(f"{path}: cannot be opened as a video (unknown container or codec, or a damaged file)")
+    return cap
+
+
+def probe_video(path: Path, *, count_frames: bool = False) -> VideoInfo:
+    """Open a video and read its header; with ``count_frames`` decode it all to count frames exactly.
+
+    Raises MediaError for a missing, unreadable or empty file.
+    """
+    cap = _open(path)
+    try:
+        code = int(cap.get(cv2.CAP_PROP_FOURCC))
+        fourcc = "".join(chr((code >> (8 * i)) & 0xFF) for i in range(4)).strip("\x00")
+        fps = float(cap.get(cv2.CAP_PROP_FPS))
+        width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        if count_frames:
+            frames = 0
+            while cap.grab():
+                frames += 1
+    finally:
+        cap.release()
+    if frames <= 0 or width <= 0:
+        raise MediaError(f"{path}: video holds no frames")
+    return VideoInfo(Path(path), frames, fps, width, height, fourcc)
+
+
+def iter_frames(path: Path, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """Yield ``(index, (H, W, 3) uint8 BGR frame)`` for frames ``start <= index < stop``, decoding once."""
+    cap = _open(path)
+    try:
+        index = 0
+        while stop is None or index < stop:
+            if index < start:
+                if not cap.grab():
+                    return
+            else:
+                ok, frame = cap.read()
+                if not ok:
+                    return
+                yield index, frame
+            index += 1
+    finally:
+        cap.release()
+
+
+def read_all_frames(path: Path) -> np.ndarray:
+    """-> (N, H, W, 3) uint8 BGR: every frame of a (short) video."""
+    frames = [f for _, f in iter_frames(path)]
+    if not frames:
+        raise MediaError(f"{path}: video holds no frames")
+    return np.stack(frames)
+
+
+class VideoWriter:
+    """Write ``(H, W, 3) uint8`` BGR frames with a named codec; the file appears only on :meth:`close`.
+
+    Use as a context manager: on an exception the partial file is deleted.
+    """
+
+    def __init__(self, path: Path, codec: str, fps: float, size: tuple[int, int]) -> None:
+        if codec not in CODECS:
+            raise MediaError(f"{path}: unknown video codec {codec!r} (expected one of {', '.join(CODECS)})")
+        fourcc, ext, _ = CODECS[codec]
+        self.path = Path(path)
+        if self.path.suffix != ext:
+            raise MediaError(f"{path}: codec {codec} is written in a {ext} container, not {self.path.suffix or 'none'}")
+        self.size = (int(size[0]), int(size[1]))
+        self.frames = 0
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._partial = self.path.with_name(f"{self.path.stem}.partial{ext}")
+        self._writer = cv2.VideoWriter(str(self._partial), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*fourcc),
+                                       float(fps), self.size)
+        if not self._writer.isOpened():
+            raise MediaError(f"{path}: OpenCV cannot write {codec} video at {self.size[0]}x{self.size[1]}")
+
+    def write(self, frame_bgr: np.ndarray) -> None:
+        """Append one ``(H, W, 3) uint8`` frame."""
+        if frame_bgr.shape != (self.size[1], self.size[0], 3) or frame_bgr.dtype != np.uint8:
+            raise ValueError(f"frame must be ({self.size[1]}, {self.size[0]}, 3) uint8, "
+                             f"got {frame_bgr.shape} {frame_bgr.dtype}")
+        self._writer.write(frame_bgr)
+        self.frames += 1
+
+    def close(self) -> None:
+        """Finish the file and move it to its final name."""
+        self._writer.release()
+        self._partial.replace(self.path)
+        log.debug("wrote %s (%d frames)", self.path, self.frames)
+
+    def abort(self) -> None:
+        self._writer.release()
+        self._partial.unlink(missing_ok=True)
+
+    def __enter__(self) -> VideoWriter:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
