@@ -149,9 +149,12 @@ def _convert_dataclass(cls: type, value: Any, source: str | Path, key: str) -> A
 
 
 def to_plain(obj: Any) -> Any:
-    """A dataclass (nested) as plain YAML/JSON-ready values: tuples become lists, paths strings."""
+    """A dataclass (nested) as plain YAML/JSON-ready values: tuples become lists, paths strings.
+
+    Only fields set at construction are kept, so the result loads back with :func:`load_dataclass`.
+    """
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
     if isinstance(obj, (list, tuple)):
         return [to_plain(v) for v in obj]
     if isinstance(obj, dict):

@@ -125,7 +125,7 @@ class VideoWriter:
         self.frames = 0
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._partial = self.path.with_name(f"{self.path.stem}.partial{ext}")
-        self._writer = cv2.VideoWriter(str(self._partial), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*fourcc),
+        self._writer = cv2.VideoWriter(str(self._partial), cv2.CAP_FFMPEG, cv2.VideoWriter.fourcc(*fourcc),
                                        float(fps), self.size)
         if not self._writer.isOpened():
             raise MediaError(f"{path}: OpenCV cannot write {codec} video at {self.size[0]}x{self.size[1]}")

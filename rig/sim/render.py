@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.interpolate import RectBivariateSpline
 
 from calibration.boards import CharucoSpec, MarkerBoard, aruco_dictionary
 from calibration.camera import CameraIntrinsics
@@ -63,20 +64,39 @@ def charuco_texture(spec: CharucoSpec, px_per_m: float = 3000.0, paper: float = 
 class RayCaster:
     """Viewing rays of every (super-sampled) pixel of a camera, computed once.
 
-    ``rays`` is (H*s, W*s, 3) float32 ``(x, y, 1)`` in the camera frame.
+    ``norm_xy`` is (H*s, W*s, 2) float32 undistorted normalized coordinates ``(x, y)``: the ray of
+    a pixel is ``(x, y, 1)`` in the camera frame. They are computed exactly on a grid every
+    ``grid_step`` sub-pixels and interpolated bicubically in between (the map is smooth).
     """
 
-    def __init__(self, cam: CameraIntrinsics, supersample: int = 2) -> None:
+    def __init__(self, cam: CameraIntrinsics, supersample: int = 2, grid_step: int = 4) -> None:
         if supersample < 1:
             raise ValueError(f"supersample must be >= 1, got {supersample}")
         self.cam = cam
         self.s = supersample
         w, h = cam.width_px * supersample, cam.height_px * supersample
+        gw, gh = -(-w // grid_step) + 1, -(-h // grid_step) + 1
         # Sub-pixel centres: sub-pixel j of pixel i is at i - 0.5 + (j + 0.5) / s.
-        xs = (np.arange(w) + 0.5) / supersample - 0.5
-        ys = (np.arange(h) + 0.5) / supersample - 0.5
-        grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
-        self.rays = cam.pixel_rays(grid).reshape(h, w, 3).astype(np.float32)
+        gx = (np.arange(gw) * grid_step + 0.5) / supersample - 0.5
+        gy = (np.arange(gh) * grid_step + 0.5) / supersample - 0.5
+        grid = np.stack(np.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
+        coarse = cam.pixel_rays(grid)[:, :2].reshape(gh, gw, 2)
+        # Tensor-product splines in sub-pixel index units (cv2.remap would quantize to 1/32 cell).
+        fine_x, fine_y = np.arange(w, dtype=float), np.arange(h, dtype=float)
+        knots_x, knots_y = np.arange(gw) * float(grid_step), np.arange(gh) * float(grid_step)
+        self.norm_xy = np.stack(
+            [RectBivariateSpline(knots_y, knots_x, coarse[..., c], kx=3, ky=3)(fine_y, fine_x) for c in range(2)],
+            axis=-1).astype(np.float32)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, cols) of the super-sampled image."""
+        return (self.norm_xy.shape[0], self.norm_xy.shape[1])
+
+    @property
+    def rays(self) -> np.ndarray:
+        """(H*s, W*s, 3) float32 rays ``(x, y, 1)`` in the camera frame."""
+        return np.concatenate([self.norm_xy, np.ones((*self.shape, 1), np.float32)], axis=2)
 
     def plane_uv(self, T_cam_from_plane: RigidTransform, rows: slice = slice(None), cols: slice = slice(None)
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -84,17 +104,15 @@ class RayCaster:
 
         -> (uv (h, w, 2) float32 m in plane coordinates, hit (h, w) bool: plane in front of the camera).
         """
-        rays = self.rays[rows, cols]
-        R = T_cam_from_plane.rotation.astype(np.float32)
-        t = T_cam_from_plane.translation_m.astype(np.float32)
-        n = R[:, 2]
-        denom = rays @ n
-        with np.errstate(divide="ignore", invalid="ignore"):
-            depth = np.float32(n @ t) / denom
-        hit = np.isfinite(depth) & (depth > 1e-3)
-        points = rays * depth[..., None] - t
-        uv = points @ R[:, :2]
-        return uv.astype(np.float32), hit
+        R, t = T_cam_from_plane.rotation, T_cam_from_plane.translation_m
+        # Plane point (u, v) maps to the normalized image point by the homography [r1 r2 t].
+        H = np.column_stack([R[:, 0], R[:, 1], t])
+        xy = self.norm_xy[rows, cols]
+        uv = cv2.perspectiveTransform(xy.reshape(-1, 1, 2), np.linalg.inv(H)).reshape(xy.shape)
+        n = R[:, 2].astype(np.float32)
+        facing = xy[..., 0] * n[0] + xy[..., 1] * n[1] + n[2]
+        hit = (facing * np.float32(n @ t)) > 0  # positive depth along the ray
+        return uv, hit
 
     def window(self, T_cam_from_plane: RigidTransform, extent_m: tuple[float, float, float, float],
                pad_px: int = 4) -> tuple[slice, slice] | None:
@@ -107,7 +125,7 @@ class RayCaster:
             return None
         px = self.cam.project(cam_pts)
         s = self.s
-        h, w = self.rays.shape[:2]
+        h, w = self.shape
         c0 = int(np.floor((px[:, 0].min() + 0.5) * s)) - pad_px * s
         c1 = int(np.ceil((px[:, 0].max() + 0.5) * s)) + pad_px * s
         r0 = int(np.floor((px[:, 1].min() + 0.5) * s)) - pad_px * s
@@ -161,7 +179,7 @@ def composite_plane(canvas_ss: np.ndarray, caster: RayCaster, tex: Texture, T_ca
 def render_plane_image(caster: RayCaster, tex: Texture, T_cam_from_plane: RigidTransform,
                        background: float | np.ndarray = 0.0) -> np.ndarray:
     """A whole camera image (H, W, 3) float32 of one textured plane over ``background``."""
-    h, w = caster.rays.shape[:2]
+    h, w = caster.shape
     canvas = np.empty((h, w, 3), np.float32)
     canvas[...] = background
     composite_plane(canvas, caster, tex, T_cam_from_plane)

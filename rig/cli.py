@@ -1,0 +1,117 @@
+"""The ``rig`` command: argument parsing, logging set-up and error-to-exit-code mapping.
+
+Each subcommand is a thin wrapper over one library call that a notebook can make too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+from rig.errors import USER_ERRORS
+
+log = logging.getLogger("rig")
+
+
+def _version() -> str:
+    try:
+        return version("nlos-rig")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def cmd_init(args: argparse.Namespace) -> int:
+    from rig.session_tools import init_session
+
+    path = init_session(Path(args.session), name=args.name)
+    print(f"wrote {path}: fill in the cameras, then run `rig check {args.session}`")
+    return 0
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from rig.session_tools import check_session
+
+    report = check_session(Path(args.session))
+    print(report.format())
+    return 0 if report.ok else 1
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from rig.sim.config import build_config, parse_set
+    from rig.sim.session import simulate_session
+
+    overrides = parse_set(args.set or [])
+    for key, value in (("seed", args.seed), ("takes", args.takes)):
+        if value is not None:
+            overrides[key] = value
+    if args.walk_s is not None:
+        overrides.setdefault("timing", {})["walk_s"] = args.walk_s
+    if args.lossy:
+        for cam in ("wall", "ceiling"):
+            overrides.setdefault(cam, {})["codec"] = "MJPG"
+    cfg = build_config(args.preset, Path(args.config) if args.config else None, overrides)
+    result = simulate_session(Path(args.out_dir), cfg, overwrite=args.overwrite, progress=not args.quiet)
+    for name, nw, nc in zip(result.takes, result.wall_frames, result.ceiling_frames, strict=True):
+        print(f"{name}: {nw} wall frames, {nc} ceiling frames")
+    print(f"session written to {result.folder} (ground truth in {result.folder / 'truth'})")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rig", description="Capture, calibrate, sync and package passive NLOS tracking sessions.")
+    parser.add_argument("--version", action="version", version=f"rig {_version()}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("init", help="write a commented session template to fill in")
+    p.add_argument("session", help="new session folder, e.g. capture_sessions/2026-12-12-lab")
+    p.add_argument("--name", help="session name (default: the folder name)")
+    p.set_defaults(func=cmd_init)
+
+    p = sub.add_parser("check", help="validate a session: manifest, referenced files, videos")
+    p.add_argument("session", help="session folder or its session.yaml")
+    p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("simulate", help="record a simulated session (with ground truth in OUT_DIR/truth)")
+    p.add_argument("out_dir", help="folder to write the session into")
+    p.add_argument("--preset", default="default", help="default, tiny (for tests) or example (default: default)")
+    p.add_argument("--config", help="YAML file of simulator settings (see truth/sim_config.yaml of any output)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override one setting, e.g. --set wall.fps=30 --set ceiling.drop_prob=0.01")
+    p.add_argument("--seed", type=int, help="random seed (default 0)")
+    p.add_argument("--takes", type=int, help="number of takes (default 1)")
+    p.add_argument("--walk-s", type=float, help="seconds between the start and stop pulses")
+    p.add_argument("--lossy", action="store_true", help="record both cameras as MJPG, like a camera's own card")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT_DIR if it exists")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_simulate)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``rig`` console script; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    func: Callable[[argparse.Namespace], int] | None = getattr(args, "func", None)
+    if func is None:
+        parser.print_help()
+        return 2
+    try:
+        return func(args)
+    except USER_ERRORS as exc:
+        print(f"rig {args.command}: error: {exc}", file=sys.stderr)
+        return int(getattr(exc, "exit_code", 2))
+    except KeyboardInterrupt:
+        print(f"rig {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,306 @@
+"""The ceiling camera: a distorted wide-angle camera looking down at the floor and the head board.
+
+Each frame composites, over a pre-rendered floor: the walker's shoulders, the head board (four
+ArUco markers) averaged over sub-exposure instants for motion blur, an occasional hand over one
+marker, the pulse LED and its glow; then lens shading, sensor noise and 8-bit quantization.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from calibration.boards import MarkerBoard
+from calibration.camera import CameraIntrinsics
+from calibration.room import RigidTransform, rotation_from_rpy
+from rig.configio import check, non_negative, positive
+from rig.sim.render import RayCaster, Texture, board_texture, sample_texture
+from rig.sim.walker import HeadMotion
+
+
+@dataclass(frozen=True)
+class CeilingConfig:
+    """The ceiling camera and what it sees."""
+
+    width_px: int = field(default=960, metadata=positive())
+    height_px: int = field(default=720, metadata=positive())
+    fps: float = field(default=30.0, metadata=positive())
+    codec: Literal["FFV1", "MJPG", "mp4v"] = "FFV1"
+    mount_height_m: float = field(default=2.9, metadata=positive())
+    distortion: tuple[float, float, float, float, float] = (-0.12, 0.015, 0.0008, -0.0006, 0.0)
+    mount_tilt_rad: float = field(default=0.03, metadata=check(lambda v: abs(v) < 0.3, "an angle below 0.3 rad"))
+    noise_sigma: float = field(default=1.5, metadata=non_negative())
+    # Open for this fraction of the frame period, centred on mid-frame (k + 0.5 stays mid-exposure).
+    shutter: float = field(default=0.5, metadata=check(lambda v: 0 < v <= 1, "a fraction of the period in (0, 1]"))
+    motion_blur_samples: int = field(default=3, metadata=positive())
+    drop_prob: float = field(default=0.004, metadata=check(lambda v: 0 <= v < 0.5, "a probability in [0, 0.5)"))
+    drop_frames: tuple[int, ...] = ()
+    occlusions_per_min: float = field(default=4.0, metadata=non_negative())
+    timestamps: bool = True
+    supersample: int = field(default=2, metadata=positive())
+    rolling_shutter_readout: float = field(default=0.0, metadata=check(lambda v: 0 <= v < 1, "a fraction in [0, 1)"))
+
+
+@dataclass(frozen=True)
+class Occlusion:
+    """A hand over marker ``marker_id`` from ``t0_s`` to ``t1_s``."""
+
+    marker_id: int
+    t0_s: float
+    t1_s: float
+
+
+def fit_ceiling_camera(cfg: CeilingConfig, room_size_m: tuple[float, float], head_height_m: float,
+                       margin_m: float, board_radius_m: float) -> tuple[CameraIntrinsics, RigidTransform]:
+    """A camera at the room's ceiling centre whose image just holds the walkable area at head height.
+
+    -> (intrinsics, T_room_from_cam). The focal length is the largest that keeps the corners of
+    the walkable area (grown by the board's radius) inside 92% of the distorted image.
+    """
+    W, D = room_size_m
+    cam_pos = np.array([W / 2, D / 2, cfg.mount_height_m])
+    # Optical axis down (-z room); image x along room -x, image y along room +y: the image shows the
+    # relay wall (y = 0) at the top.
+    R = np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
+    R = R @ rotation_from_rpy(cfg.mount_tilt_rad, -0.6 * cfg.mount_tilt_rad, 0.02)
+    T_room_from_cam = RigidTransform(R, cam_pos)
+    lo = margin_m - board_radius_m
+    xs, ys = [lo, W - lo], [lo, D - lo]
+    pts = np.array([[x, y, head_height_m + 0.05] for x in np.linspace(*xs, 5) for y in np.linspace(*ys, 5)])
+    cam_pts = T_room_from_cam.inverse().apply(pts)
+    cx, cy = cfg.width_px / 2 - 0.5, cfg.height_px / 2 - 0.5
+    dist = np.asarray(cfg.distortion, float)
+
+    def fits(f: float) -> bool:
+        K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+        px = CameraIntrinsics(cfg.width_px, cfg.height_px, K, dist).project(cam_pts)
+        return bool(np.all(np.abs(px[:, 0] - cx) < 0.46 * cfg.width_px)
+                    and np.all(np.abs(px[:, 1] - cy) < 0.46 * cfg.height_px))
+
+    f_lo, f_hi = 10.0, 10.0 * cfg.width_px
+    if not fits(f_lo):
+        raise ValueError("the walkable area does not fit any focal length: lower the distortion or raise the camera")
+    for _ in range(50):
+        mid = 0.5 * (f_lo + f_hi)
+        f_lo, f_hi = (mid, f_hi) if fits(mid) else (f_lo, mid)
+    f = round(f_lo, 2)
+    corner = np.hypot(cfg.width_px / 2, cfg.height_px / 2) / f
+    if corner >= _monotonic_radius(dist):
+        raise ValueError(f"distortion {cfg.distortion} folds over inside the image (corner radius {corner:.2f}): "
+                         "a real lens calibration is never like that; lower |k1|")
+    K = np.array([[f, 0, cx], [0, f * 1.002, cy], [0, 0, 1.0]])
+    cam = CameraIntrinsics(cfg.width_px, cfg.height_px, K, dist, "ceiling",
+                           {"notes": "simulator ground truth"})
+    return cam, T_room_from_cam
+
+
+def _monotonic_radius(dist: np.ndarray) -> float:
+    """The distorted radius up to which the radial distortion is one-to-one (normalized units)."""
+    k1, k2, k3 = dist[0], dist[1], dist[4]
+    r = np.linspace(0.0, 5.0, 5001)
+    rd = r * (1 + k1 * r**2 + k2 * r**4 + k3 * r**6)
+    falling = np.flatnonzero(np.diff(rd) <= 0)
+    return float(rd[: falling[0]].max()) if len(falling) else float(rd[-1])
+
+
+def floor_texture(rng: np.random.Generator, room_size_m: tuple[float, float], px_per_m: float = 200.0) -> Texture:
+    """Tiled floor (0.5 m tiles, grout, per-tile tone, fine grain), BGR 0..255, covering the room."""
+    W, D = room_size_m
+    w, h = round(W * px_per_m), round(D * px_per_m)
+    tile = 0.5
+    xs = (np.arange(w) + 0.5) / px_per_m
+    ys = D - (np.arange(h) + 0.5) / px_per_m
+    ix, iy = np.floor(xs / tile).astype(int), np.floor(ys / tile).astype(int)
+    tones = rng.uniform(0.85, 1.1, size=(iy.max() + 1, ix.max() + 1))
+    img = 140.0 * tones[iy[:, None], ix[None, :]]
+    grout = (np.abs(xs / tile - np.round(xs / tile))[None, :] < 0.012) | \
+            (np.abs(ys / tile - np.round(ys / tile))[:, None] < 0.012)
+    img = np.where(grout, 95.0, img)
+    grain = cv2.GaussianBlur(rng.normal(0, 6, size=(h, w)).astype(np.float32), (0, 0), 1.5)
+    img = (img + grain).astype(np.float32)
+    bgr = np.stack([img * 0.92, img * 0.97, img], axis=-1).astype(np.float32)
+    return Texture(bgr, (0.0, W, 0.0, D))
+
+
+@dataclass
+class CeilingRenderer:
+    """Renders ceiling frames for one session's geometry (the floor is rendered once)."""
+
+    cfg: CeilingConfig
+    cam: CameraIntrinsics
+    T_room_from_cam: RigidTransform
+    board: MarkerBoard
+    led_room_m: np.ndarray
+    rng: np.random.Generator
+    caster: RayCaster = field(init=False)
+    background_ss: np.ndarray = field(init=False)
+    background: np.ndarray = field(init=False)
+    shading: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.caster = RayCaster(self.cam, self.cfg.supersample)
+        self._tex = board_texture(self.board)
+        self.T_cam_from_room = self.T_room_from_cam.inverse()
+
+    def set_floor(self, tex: Texture) -> None:
+        """Render the static floor (outside the room: the room's walls, a flat grey)."""
+        T_cam_from_floor = self.T_cam_from_room  # floor plane z = 0 is the room's xy plane
+        uv, hit = self.caster.plane_uv(T_cam_from_floor)
+        colour, inside = sample_texture(tex, uv, hit)
+        bg = colour * inside[..., None] + 105.0 * (1 - inside[..., None])
+        r = np.linalg.norm(self.caster.rays[..., :2], axis=-1)
+        # Lens shading of a wide-angle lens: milder than the cos^4 law, which such lenses correct for.
+        self.shading_ss = (1.0 / (1.0 + 0.25 * r**2) ** 2).astype(np.float32)[..., None]
+        self.background_ss = (bg * self.shading_ss).astype(np.float32)
+        self.background = self.caster.downsample(self.background_ss)
+        self.shading = self.caster.downsample(self.shading_ss)
+        self.led_px = self.cam.project(self.T_cam_from_room.apply(self.led_room_m[None, :]))[0]
+
+    def render(self, motion: HeadMotion, t_open_s: float, t_close_s: float, occluded: tuple[Occlusion, ...],
+               led_fraction: np.ndarray) -> np.ndarray:
+        """One frame whose shutter is open over ``[t_open_s, t_close_s)`` -> (H, W, 3) uint8 BGR.
+
+        ``led_fraction`` (H,) is each row's fraction of exposure with the pulse light on.
+        """
+        frame = self.background.copy()
+        n = self.cfg.motion_blur_samples
+        times = t_open_s + (np.arange(n) + 0.5) / n * (t_close_s - t_open_s)
+        poses = [self.T_cam_from_room.compose(motion.T_room_from_board(float(t))) for t in times]
+        self._composite_person(frame, poses, occluded)
+        self._add_led(frame, led_fraction)
+        return self._sensor(frame)
+
+    def _composite_person(self, frame: np.ndarray, poses: list[RigidTransform],
+                          occluded: tuple[Occlusion, ...]) -> None:
+        """Shoulders, board and hands, each averaged over the blur instants, into ``frame``."""
+        layers: list[tuple[RigidTransform, tuple[float, float, float, float], str, int]] = []
+        for T in poses:
+            layers.append((T.compose(_lift(-0.28)), _SHOULDERS_EXTENT, "shoulders", -1))
+            layers.append((T, self._tex.extent_m, "board", -1))
+            for occ in occluded:
+                u, v = self.board.centers_m[list(self.board.ids).index(occ.marker_id)]
+                layers.append((T.compose(_lift(_HAND_LIFT_M)), _hand_extent(u, v), "hand", occ.marker_id))
+        windows = [self.caster.window(T, ext) for T, ext, _, _ in layers]
+        if any(w is None for w in windows):
+            return  # part of the person is outside the camera's view
+        wins = [w for w in windows if w is not None]
+        rows = slice(min(w[0].start for w in wins), max(w[0].stop for w in wins))
+        cols = slice(min(w[1].start for w in wins), max(w[1].stop for w in wins))
+        shade = self.shading_ss[rows, cols]
+        acc = np.zeros((rows.stop - rows.start, cols.stop - cols.start, 3), np.float32)
+        n = len(poses)
+        per_pose = len(layers) // n
+        for i in range(n):
+            layer = self.background_ss[rows, cols].copy()
+            for (T, ext, kind, _), (wr, wc) in zip(layers[i * per_pose:(i + 1) * per_pose],
+                                                   wins[i * per_pose:(i + 1) * per_pose], strict=True):
+                sub = (slice(wr.start - rows.start, wr.stop - rows.start),
+                       slice(wc.start - cols.start, wc.stop - cols.start))
+                uv, hit = self.caster.plane_uv(T, wr, wc)
+                if kind == "board":
+                    colour, alpha = sample_texture(self._tex, uv, hit)
+                else:
+                    colour, alpha = _ellipse(uv, hit, ext, _SHOULDER_BGR if kind == "shoulders" else _HAND_BGR)
+                a = alpha[..., None]
+                layer[sub] = layer[sub] * (1 - a) + colour * a * shade[sub]
+            acc += layer
+        acc /= n
+        s = self.caster.s
+        frame[rows.start // s:rows.stop // s, cols.start // s:cols.stop // s] = self.caster.downsample(acc)
+
+    def _add_led(self, frame: np.ndarray, led_fraction: np.ndarray) -> None:
+        x, y = self.led_px
+        h, w = frame.shape[:2]
+        if not (0 <= x < w and 0 <= y < h):
+            return
+        r0, r1 = max(0, int(y) - 30), min(h, int(y) + 31)
+        c0, c1 = max(0, int(x) - 30), min(w, int(x) + 31)
+        yy, xx = np.mgrid[r0:r1, c0:c1]
+        d2 = (xx - x) ** 2 + (yy - y) ** 2
+        spot = 400.0 * np.exp(-d2 / (2 * 2.2**2)) + 25.0 * np.exp(-d2 / (2 * 12.0**2))
+        lit = spot * led_fraction[r0:r1, None]
+        frame[r0:r1, c0:c1] += lit[..., None] * np.array([0.9, 0.95, 1.0], np.float32)
+        # The dark housing of the LED is visible while it is off.
+        frame[r0:r1, c0:c1] -= (18.0 * np.exp(-d2 / (2 * 3.0**2)) * (1 - led_fraction[r0:r1, None]))[..., None]
+
+    def _sensor(self, frame: np.ndarray) -> np.ndarray:
+        return sensor_readout(frame, self.cfg.noise_sigma, self.rng)
+
+
+_SHOULDERS_EXTENT = (-0.24, 0.24, -0.15, 0.11)
+_HAND_LIFT_M = 0.02
+_SHOULDER_BGR = (38.0, 34.0, 42.0)
+_HAND_BGR = (110.0, 135.0, 175.0)
+
+
+def _lift(w_m: float) -> RigidTransform:
+    """A plane parallel to the board, ``w_m`` above it (towards the ceiling camera)."""
+    return RigidTransform(np.eye(3), np.array([0.0, 0.0, w_m]))
+
+
+def _hand_extent(u: float, v: float) -> tuple[float, float, float, float]:
+    return (u - 0.085, u + 0.085, v - 0.075, v + 0.075)
+
+
+def hidden_markers(cam: CameraIntrinsics, board: MarkerBoard, T_cam_from_board: RigidTransform,
+                   occluded: tuple[Occlusion, ...]) -> set[int]:
+    """Ids of markers with at least one corner under a hand, as the camera sees it (ray-cast truth)."""
+    hidden: set[int] = set()
+    if not occluded:
+        return hidden
+    corners_cam = T_cam_from_board.apply(board.corners_board_m().reshape(-1, 3))
+    rays = corners_cam / corners_cam[:, 2:3]
+    for occ in occluded:
+        T_hand = T_cam_from_board.compose(_lift(_HAND_LIFT_M))
+        R, t = T_hand.rotation, T_hand.translation_m
+        depth = (R[:, 2] @ t) / (rays @ R[:, 2])
+        uv = ((rays * depth[:, None] - t) @ R)[:, :2]
+        u, v = board.centers_m[list(board.ids).index(occ.marker_id)]
+        u0, u1, v0, v1 = _hand_extent(u, v)
+        d = ((uv[:, 0] - (u0 + u1) / 2) / ((u1 - u0) / 2)) ** 2 + ((uv[:, 1] - (v0 + v1) / 2) / ((v1 - v0) / 2)) ** 2
+        under = (d < 1.0).reshape(len(board.ids), 4).any(axis=1)
+        hidden.update(int(i) for i in board.ids[under])
+    return hidden
+
+
+def _ellipse(uv: np.ndarray, hit: np.ndarray, extent_m: tuple[float, float, float, float],
+             bgr: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """A flat-coloured ellipse filling ``extent_m`` -> (colour (h, w, 3), alpha (h, w)), soft-edged."""
+    u0, u1, v0, v1 = extent_m
+    d = ((uv[..., 0] - (u0 + u1) / 2) / ((u1 - u0) / 2)) ** 2 + ((uv[..., 1] - (v0 + v1) / 2) / ((v1 - v0) / 2)) ** 2
+    alpha = np.clip((1.0 - d) * 8.0, 0.0, 1.0) * hit
+    colour = np.empty((*uv.shape[:2], 3), np.float32)
+    colour[...] = bgr
+    return colour, alpha.astype(np.float32)
+
+
+def sensor_readout(irradiance: np.ndarray, read_sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """(H, W, 3) float32 signal in DN -> (H, W, 3) uint8 with read and shot noise, rounded and clipped.
+
+    Noise comes from OpenCV's generator seeded from ``rng``, so frames stay reproducible.
+    """
+    noise = np.empty(irradiance.shape, np.float32)
+    cv2.setRNGSeed(int(rng.integers(2**31 - 1)))
+    cv2.randn(noise, 0.0, 1.0)
+    # Shot noise: variance grows with the signal (about 100 electrons per DN at this gain).
+    sigma = np.sqrt(np.float32(read_sigma**2) + np.float32(0.01) * np.clip(irradiance, 0, None))
+    return np.clip(irradiance + sigma * noise + 0.5, 0, 255).astype(np.uint8)
+
+
+def plan_occlusions(rng: np.random.Generator, board: MarkerBoard, t0_s: float, t1_s: float,
+                    per_min: float) -> tuple[Occlusion, ...]:
+    """Random hand-over-marker events: Poisson in time, 0.2-0.8 s each, one random marker."""
+    out: list[Occlusion] = []
+    t = t0_s
+    if per_min <= 0:
+        return ()
+    while True:
+        t += rng.exponential(60.0 / per_min)
+        if t >= t1_s:
+            return tuple(out)
+        length = rng.uniform(0.2, 0.8)
+        out.append(Occlusion(int(rng.choice(board.ids)), t, min(t + length, t1_s)))
+        t += length

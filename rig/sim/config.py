@@ -1,0 +1,125 @@
+"""Configuration of the simulator: one frozen dataclass per concern, presets, strict loading."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from rig.configio import check, load_dataclass, non_negative, positive, read_yaml_mapping
+from rig.errors import ConfigError
+from rig.sim.ceiling import CeilingConfig
+from rig.sim.walker import WalkerConfig
+from rig.sim.wall import WallConfig
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    """When things happen in a take, and how the two recordings' clocks disagree."""
+
+    lead_in_s: float = field(default=1.0, metadata=positive())
+    walk_s: float = field(default=12.0, metadata=positive())
+    tail_s: float = field(default=0.8, metadata=positive())
+    pulse_s: float = field(default=0.2, metadata=positive())
+    start_spread_s: float = field(default=1.5, metadata=non_negative())
+    max_drift_ppm: float = field(default=200.0, metadata=non_negative())
+    host_latency_s: float = field(default=0.012, metadata=non_negative())
+
+
+@dataclass(frozen=True)
+class BoardConfig:
+    """The head board: four markers at the corners of a square."""
+
+    dictionary: str = "DICT_4X4_50"
+    marker_length_m: float = field(default=0.10, metadata=positive())
+    spacing_m: float = field(default=0.20, metadata=positive())
+
+    def __post_init__(self) -> None:
+        if self.spacing_m <= self.marker_length_m:
+            raise ValueError(f"spacing_m ({self.spacing_m}) must exceed marker_length_m ({self.marker_length_m})")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything ``rig simulate`` needs; saved beside its output as truth/sim_config.yaml."""
+
+    seed: int = 0
+    name: str = "simulated"
+    room_size_m: tuple[float, float] = field(default=(4.0, 3.0),
+                                             metadata=check(lambda v: min(v) > 1.0, "[W, D] both > 1 m"))
+    takes: int = field(default=1, metadata=check(lambda v: 1 <= v <= 100, "1..100 takes"))
+    subject: str = "sim-subject"
+    outfits: tuple[str, ...] = ("dark-jacket", "white-shirt", "red-sweater", "blue-coat")
+    head_board: BoardConfig = field(default_factory=BoardConfig)
+    walker: WalkerConfig = field(default_factory=WalkerConfig)
+    ceiling: CeilingConfig = field(default_factory=CeilingConfig)
+    wall: WallConfig = field(default_factory=WallConfig)
+    timing: TimingConfig = field(default_factory=TimingConfig)
+    charuco_frames: int = field(default=40, metadata=non_negative())
+
+
+#: Named starting points; each is a partial SimConfig mapping applied over the defaults.
+PRESETS: dict[str, dict[str, Any]] = {
+    # Realistic defaults: 960x720 ceiling at 30 fps, 320x240 wall at 25 fps, lossless.
+    "default": {},
+    # Seconds to write: for tests. Small room so 640x480 still resolves the markers.
+    "tiny": {
+        "room_size_m": [3.0, 2.5],
+        "ceiling": {"width_px": 640, "height_px": 480},
+        "wall": {"width_px": 128, "height_px": 96},
+        "timing": {"walk_s": 3.0, "lead_in_s": 0.6, "tail_s": 0.5, "start_spread_s": 0.6},
+        "charuco_frames": 0,
+    },
+    # The bundled example session: one take long enough for a 250-frame clip, small on disk.
+    "example": {
+        "name": "example",
+        "room_size_m": [3.0, 2.5],
+        "ceiling": {"width_px": 640, "height_px": 480, "fps": 25.0, "codec": "MJPG"},
+        "wall": {"width_px": 160, "height_px": 120},
+        "timing": {"walk_s": 10.6, "lead_in_s": 0.8, "tail_s": 0.6, "start_spread_s": 0.8},
+        "charuco_frames": 30,
+    },
+}
+
+
+def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """Nested dict update: mappings merge key by key, everything else replaces."""
+    out = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def build_config(preset: str = "default", file: Path | None = None, overrides: dict[str, Any] | None = None
+                 ) -> SimConfig:
+    """Preset, then a YAML file, then explicit overrides (e.g. from the command line), validated once."""
+    if preset not in PRESETS:
+        raise ConfigError("--preset", "", f"unknown preset {preset!r} (expected one of {', '.join(PRESETS)})")
+    data = merge({}, PRESETS[preset])
+    source: str | Path = f"preset {preset}"
+    if file is not None:
+        data = merge(data, read_yaml_mapping(file))
+        source = file
+    if overrides:
+        data = merge(data, overrides)
+    return load_dataclass(SimConfig, data, source)
+
+
+def parse_set(assignments: list[str]) -> dict[str, Any]:
+    """``["wall.codec=MJPG", "timing.walk_s=5"]`` -> nested overrides, values parsed as YAML scalars."""
+    out: dict[str, Any] = {}
+    for item in assignments:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ConfigError("--set", item, "expected KEY=VALUE, e.g. wall.codec=MJPG")
+        node = out
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = yaml.safe_load(raw)
+    return out

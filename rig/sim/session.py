@@ -1,0 +1,324 @@
+"""``rig simulate``: write a complete session folder, plus its ground truth in ``truth/``.
+
+Layout written (the same as a real session's)::
+
+    OUT/session.yaml
+    OUT/calibration/{head_board,floor_board,charuco_board}.yaml, ceiling_camera_info.yaml, room.yaml,
+                    floor_board.png, floor_board_pose.yaml, charuco.<ext>
+    OUT/raw/<take>/wall.<ext>, ceiling.<ext>, *_timestamps.csv
+    OUT/truth/sim_config.yaml, room.yaml, ceiling_camera_info.yaml, charuco_poses.json, <take>/...
+
+Everything is written into ``OUT.partial/`` and renamed at the end, so an interrupted run never
+leaves a folder that looks complete.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from calibration.boards import CharucoSpec, MarkerBoard, save_board, save_charuco, square_board
+from calibration.camera import CameraIntrinsics, save_camera_info
+from calibration.room import RigidTransform, RoomCalibration, rotation_from_rpy, save_room, save_transform
+from rig.configio import to_plain, write_yaml
+from rig.errors import RigError
+from rig.session import MANIFEST_NAME
+from rig.sim import timing
+from rig.sim.calib_scenes import charuco_poses, render_floor_board_image, write_charuco_video
+from rig.sim.ceiling import (
+    CeilingRenderer,
+    Occlusion,
+    fit_ceiling_camera,
+    floor_texture,
+    hidden_markers,
+    plan_occlusions,
+)
+from rig.sim.config import SimConfig
+from rig.sim.truth import save_take_truth
+from rig.sim.walker import HeadMotion, head_motion
+from rig.sim.wall import Person, WallRenderer, ceiling_lights
+from rig.timestamps import FrameTimestamps, save_timestamps
+from rig.video import VideoWriter, codec_extension
+
+log = logging.getLogger(__name__)
+
+FLOOR_BOARD = {"dictionary": "DICT_4X4_50", "marker_length_m": 0.15, "spacing_m": 0.4, "first_id": 10}
+CHARUCO = CharucoSpec(7, 5, 0.04, 0.03, "DICT_5X5_100")
+_OUTFIT_ALBEDO = {"dark-jacket": (0.08, 0.07, 0.07), "white-shirt": (0.75, 0.75, 0.72),
+                  "red-sweater": (0.10, 0.12, 0.55), "blue-coat": (0.45, 0.20, 0.10)}
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """What :func:`simulate_session` wrote."""
+
+    folder: Path
+    takes: tuple[str, ...]
+    wall_frames: tuple[int, ...]
+    ceiling_frames: tuple[int, ...]
+
+
+@dataclass
+class _Scene:
+    """The fixed geometry of a simulated session."""
+
+    cfg: SimConfig
+    head_board: MarkerBoard
+    ceiling_cam: CameraIntrinsics
+    T_room_from_ceiling: RigidTransform
+    ceiling: CeilingRenderer
+    wall: WallRenderer
+
+
+def simulate_session(out_dir: Path, cfg: SimConfig, *, overwrite: bool = False, progress: bool = False) -> SimResult:
+    """Write a simulated session to ``out_dir`` (refuses to replace one unless ``overwrite``)."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
+        raise RigError(f"{out_dir} already exists and is not empty (pass --overwrite to replace it)")
+    tmp = out_dir.with_name(out_dir.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    seeds = np.random.SeedSequence(cfg.seed).spawn(2 + cfg.takes)
+    scene = _build_scene(cfg, np.random.default_rng(seeds[0]))
+    calib = _write_calibration(tmp, scene, np.random.default_rng(seeds[1]), progress)
+    takes, wall_n, ceil_n = [], [], []
+    for i in range(cfg.takes):
+        name = f"take{i + 1:02d}"
+        entry, nw, nc = _write_take(tmp, name, scene, np.random.default_rng(seeds[2 + i]), progress)
+        takes.append(entry)
+        wall_n.append(nw)
+        ceil_n.append(nc)
+    _write_manifest(tmp, scene, calib, takes)
+    write_yaml(tmp / "truth" / "sim_config.yaml", cfg, header="Simulator configuration that wrote this session.")
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    tmp.rename(out_dir)
+    log.info("simulated session written to %s", out_dir)
+    return SimResult(out_dir, tuple(t["name"] for t in takes), tuple(wall_n), tuple(ceil_n))
+
+
+def _build_scene(cfg: SimConfig, rng: np.random.Generator) -> _Scene:
+    hb = cfg.head_board
+    board = square_board(hb.dictionary, hb.marker_length_m, hb.spacing_m)
+    radius = float(np.abs(board.corners_board_m()[..., :2]).max() * np.sqrt(2))
+    cam, T_room_from_cam = fit_ceiling_camera(cfg.ceiling, cfg.room_size_m, cfg.walker.head_height_m,
+                                              cfg.walker.margin_m, radius)
+    lights = ceiling_lights(rng, cfg.room_size_m, cfg.ceiling.mount_height_m + 0.05, cfg.wall.lights)
+    wall = WallRenderer(cfg.wall, cfg.room_size_m, cfg.ceiling.mount_height_m + 0.05, lights, rng)
+    ceiling = CeilingRenderer(cfg.ceiling, cam, T_room_from_cam, board, wall.led_room_m, rng)
+    ceiling.set_floor(floor_texture(rng, cfg.room_size_m))
+    for name, px, size in (("ceiling", ceiling.led_px, cam.size), ("wall", wall.led_px, wall.cam.size)):
+        if not (4 <= px[0] < size[0] - 4 and 4 <= px[1] < size[1] - 4):
+            raise RigError(f"the pulse light at {wall.led_room_m.round(2).tolist()} m is outside the {name} "
+                           f"camera's view (pixel {px.round(1).tolist()}): change the room size or camera")
+    return _Scene(cfg, board, cam, T_room_from_cam, ceiling, wall)
+
+
+def _roi(px: np.ndarray, size: tuple[int, int], half: int) -> list[int]:
+    x0, y0 = max(0, int(px[0]) - half), max(0, int(px[1]) - half)
+    return [x0, y0, min(size[0] - x0, 2 * half + 1), min(size[1] - y0, 2 * half + 1)]
+
+
+def _write_calibration(root: Path, scene: _Scene, rng: np.random.Generator, progress: bool) -> dict[str, str]:
+    """Boards, intrinsics, room.yaml, the floor-board image and the ChArUco video -> manifest entries."""
+    cal, truth = root / "calibration", root / "truth"
+    cfg = scene.cfg
+    save_board(cal / "head_board.yaml", scene.head_board)
+    fb = FLOOR_BOARD
+    floor_board = square_board(str(fb["dictionary"]), float(fb["marker_length_m"]), float(fb["spacing_m"]),
+                               int(fb["first_id"]))
+    save_board(cal / "floor_board.yaml", floor_board)
+    save_charuco(cal / "charuco_board.yaml", CHARUCO)
+    room = RoomCalibration(cfg.room_size_m, scene.T_room_from_ceiling, {"notes": "simulator ground truth"})
+    for folder in (cal, truth):
+        save_camera_info(folder / "ceiling_camera_info.yaml", scene.ceiling_cam)
+        save_room(folder / "room.yaml", room)
+    entries = {"ceiling_intrinsics": "calibration/ceiling_camera_info.yaml", "room": "calibration/room.yaml"}
+
+    # The floor board laid near the middle of the room, its pose measured with a tape.
+    W, D = cfg.room_size_m
+    T_room_from_floor_board = RigidTransform(rotation_from_rpy(0.0, 0.0, float(rng.uniform(-0.4, 0.4))),
+                                             np.array([W / 2 + rng.uniform(-0.3, 0.3), D / 2 + rng.uniform(-0.3, 0.3),
+                                                       0.0]))
+    save_transform(cal / "floor_board_pose.yaml", "board_to_room", T_room_from_floor_board,
+                   {"notes": "p_room = rotation @ p_board + translation_m; board u, v on the floor, w up"})
+    T_cam_from_board = scene.ceiling.T_cam_from_room.compose(T_room_from_floor_board)
+    image = render_floor_board_image(scene.ceiling.caster, scene.ceiling.background, floor_board, T_cam_from_board,
+                                     rng, noise_sigma=cfg.ceiling.noise_sigma)
+    if not cv2.imwrite(str(cal / "floor_board.png"), image):
+        raise RigError(f"{cal / 'floor_board.png'}: cannot write the floor-board image")
+    entries.update(floor_image="calibration/floor_board.png", floor_board_pose="calibration/floor_board_pose.yaml")
+
+    if cfg.charuco_frames > 0:
+        poses = charuco_poses(rng, scene.ceiling_cam, CHARUCO, cfg.charuco_frames)
+        name = "charuco" + codec_extension(cfg.ceiling.codec)
+        write_charuco_video(cal / name, scene.ceiling.caster, CHARUCO, poses, rng, codec=cfg.ceiling.codec,
+                            noise_sigma=cfg.ceiling.noise_sigma)
+        (truth / "charuco_poses.json").write_text(json.dumps(
+            {"T_cam_from_board": [p.matrix().tolist() for p in poses]}, indent=1) + "\n", encoding="utf-8")
+        entries["charuco_video"] = f"calibration/{name}"
+    return entries
+
+
+def _clock(rng: np.random.Generator, fps: float, start_s: float, end_s: float, max_ppm: float,
+           readout: float) -> timing.StreamClock:
+    drift = float(rng.uniform(-max_ppm, max_ppm))
+    probe = timing.StreamClock(fps, start_s, drift, 0, readout)
+    n = int(np.floor((end_s - start_s) / probe.period_s))
+    return timing.StreamClock(fps, start_s, drift, n, readout)
+
+
+def _write_take(root: Path, name: str, scene: _Scene, rng: np.random.Generator, progress: bool
+                ) -> tuple[dict[str, Any], int, int]:
+    cfg = scene.cfg
+    tc = cfg.timing
+    starts = rng.uniform(0.0, tc.start_spread_s, 2)
+    starts -= starts.min()
+    # Jitter so that onsets fall at arbitrary sub-frame phases, as a hand on the button would.
+    on1 = float(starts.max() + tc.lead_in_s + rng.uniform(0.0, 0.2))
+    on2 = on1 + tc.walk_s + float(rng.uniform(0.0, 0.04))
+    pulses = np.array([[on1, on1 + tc.pulse_s], [on2, on2 + tc.pulse_s]])
+    end = on2 + tc.pulse_s + tc.tail_s
+    wall_clock = _clock(rng, cfg.wall.fps, float(starts[0]), end + rng.uniform(0, 0.3), tc.max_drift_ppm,
+                        cfg.wall.rolling_shutter_readout)
+    ceil_clock = _clock(rng, cfg.ceiling.fps, float(starts[1]), end + rng.uniform(0, 0.3), tc.max_drift_ppm,
+                        cfg.ceiling.rolling_shutter_readout)
+    motion = head_motion(rng, cfg.room_size_m, 0.0, end + 0.5, cfg.walker)
+    occlusions = plan_occlusions(rng, scene.head_board, 0.0, end, cfg.ceiling.occlusions_per_min)
+    outfit = str(rng.choice(list(cfg.outfits)))
+    albedo = _OUTFIT_ALBEDO.get(outfit, tuple(float(v) for v in rng.uniform(0.1, 0.7, 3)))
+    person_height = cfg.walker.head_height_m + 0.05
+    raw = root / "raw" / name
+    wall_drops = timing.choose_drops(rng, wall_clock.n_frames, cfg.wall.drop_prob)
+    ceil_drops = timing.choose_drops(rng, ceil_clock.n_frames, cfg.ceiling.drop_prob, cfg.ceiling.drop_frames)
+
+    wall_path = raw / f"wall{codec_extension(cfg.wall.codec)}"
+    wall_rows: list[tuple[Any, ...]] = []
+    wall_sensor = np.flatnonzero(~wall_drops)
+    rows_w = np.arange(cfg.wall.height_px)
+    with VideoWriter(wall_path, cfg.wall.codec, cfg.wall.fps, scene.wall.cam.size) as writer:
+        for j, k in enumerate(tqdm(wall_sensor, desc=f"{name} wall", unit="frame", disable=not progress)):
+            t_mid = float(wall_clock.mid_exposure_s(np.array([k]))[0])
+            p = motion.position_m(np.array([t_mid]))[0]
+            person = Person(p[:2], person_height, albedo_bgr=albedo)
+            frac = timing.exposure_fraction(wall_clock, int(k), pulses, rows_w, cfg.wall.height_px)
+            writer.write(scene.wall.render(person, t_mid, frac))
+            wall_rows.append((j, float(t_mid), float(p[0]), float(p[1]), float(p[2])))
+
+    ceil_path = raw / f"ceiling{codec_extension(cfg.ceiling.codec)}"
+    ceil_rows: list[tuple[Any, ...]] = []
+    ceil_sensor = np.flatnonzero(~ceil_drops)
+    rows_c = np.arange(cfg.ceiling.height_px)
+    cam = scene.ceiling_cam
+    with VideoWriter(ceil_path, cfg.ceiling.codec, cfg.ceiling.fps, cam.size) as writer:
+        for j, k in enumerate(tqdm(ceil_sensor, desc=f"{name} ceiling", unit="frame", disable=not progress)):
+            t_open, t_close = timing.exposure_window_s(ceil_clock, int(k), cfg.ceiling.shutter)
+            t_mid = 0.5 * (t_open + t_close)
+            active = tuple(o for o in occlusions if o.t0_s < t_close and o.t1_s > t_open)
+            frac = timing.exposure_fraction(ceil_clock, int(k), pulses, rows_c, cfg.ceiling.height_px,
+                                            cfg.ceiling.shutter)
+            writer.write(scene.ceiling.render(motion, t_open, t_close, active, frac))
+            ceil_rows.append(_ceiling_truth_row(j, int(k), t_mid, motion, scene, active))
+
+    entry: dict[str, Any] = {"name": name, "wall": str(wall_path.relative_to(root)),
+                             "ceiling": str(ceil_path.relative_to(root)), "outfit": outfit}
+    host_offset = float(rng.uniform(1e3, 1e5))
+    for stream, clock, sensor, enabled, dev in (("wall", wall_clock, wall_sensor, cfg.wall.timestamps, False),
+                                                 ("ceiling", ceil_clock, ceil_sensor, cfg.ceiling.timestamps, True)):
+        if not enabled:
+            continue
+        before, after = timing.host_timestamps_ns(rng, clock, sensor, host_offset, tc.host_latency_s)
+        device = timing.device_timestamps_ns(clock, sensor, float(rng.uniform(0, 1e4))) if dev else None
+        path = raw / f"{stream}_timestamps.csv"
+        save_timestamps(path, FrameTimestamps(np.arange(len(sensor)), sensor, before, after, device))
+        entry[f"{stream}_timestamps"] = str(path.relative_to(root))
+
+    scale, offset = timing.frame_map(wall_clock, ceil_clock)
+    info = {
+        "take": name,
+        "pulses_s": pulses.tolist(),
+        "wall": _stream_truth(wall_clock, pulses, wall_drops, 1.0, len(wall_sensor)),
+        "ceiling": _stream_truth(ceil_clock, pulses, ceil_drops, cfg.ceiling.shutter, len(ceil_sensor)),
+        "ceiling_frame_of_wall_frame": {"scale": scale, "offset": offset,
+                                        "notes": "ceiling sensor frames (= video frames before the first drop)"},
+        "host_clock_offset_s": host_offset,
+        "occlusions": [{"marker_id": o.marker_id, "t0_s": o.t0_s, "t1_s": o.t1_s} for o in occlusions],
+        "outfit": outfit, "outfit_albedo_bgr": list(albedo),
+        "person": {"height_m": person_height, "radius_m": 0.2},
+    }
+    save_take_truth(root / "truth" / name, info, ceil_rows, wall_rows)
+    return entry, len(wall_sensor), len(ceil_sensor)
+
+
+def _stream_truth(clock: timing.StreamClock, pulses: np.ndarray, drops: np.ndarray, shutter: float,
+                  video_frames: int) -> dict[str, Any]:
+    onsets = clock.frame_coord(pulses[:, 0])
+    ends = clock.frame_coord(pulses[:, 1])
+    dropped = np.flatnonzero(drops)
+
+    def to_video(f: np.ndarray) -> list[float]:
+        return [float(v - np.count_nonzero(dropped < np.floor(v))) for v in f]
+
+    return {"fps": clock.fps, "drift_ppm": clock.drift_ppm, "period_s": clock.period_s, "start_s": clock.start_s,
+            "sensor_frames": clock.n_frames, "frames": video_frames, "shutter": shutter,
+            "rolling_shutter_readout": clock.readout,
+            "pulse_onsets": onsets.tolist(), "pulse_ends": ends.tolist(),
+            "pulse_onsets_video": to_video(onsets), "pulse_ends_video": to_video(ends),
+            "dropped_sensor_frames": dropped.tolist()}
+
+
+def _ceiling_truth_row(j: int, k: int, t_mid: float, motion: HeadMotion, scene: _Scene,
+                       active: tuple[Occlusion, ...]) -> tuple[Any, ...]:
+    T_room_from_board = motion.T_room_from_board(t_mid)
+    roll, pitch = motion.tilt_rad(np.array([t_mid]))
+    yaw = float(motion.yaw_rad(np.array([t_mid]))[0])
+    T_cam_from_board = scene.ceiling.T_cam_from_room.compose(T_room_from_board)
+    corners = scene.ceiling_cam.project(T_cam_from_board.apply(scene.head_board.corners_board_m().reshape(-1, 3)))
+    w, h = scene.ceiling_cam.size
+    in_view = int(np.all((corners[:, 0] >= 0) & (corners[:, 0] <= w - 1) & (corners[:, 1] >= 0)
+                         & (corners[:, 1] <= h - 1)))
+    hidden = hidden_markers(scene.ceiling_cam, scene.head_board, T_cam_from_board, active)
+    p = T_room_from_board.translation_m
+    return (j, k, t_mid, float(p[0]), float(p[1]), float(p[2]), yaw, float(roll[0]), float(pitch[0]), in_view,
+            ";".join(str(i) for i in sorted(hidden)))
+
+
+def _write_manifest(root: Path, scene: _Scene, calib: dict[str, str], takes: list[dict[str, Any]]) -> None:
+    cfg = scene.cfg
+    wall_cam, ceil_cam = scene.wall.cam, scene.ceiling_cam
+
+    def camera(device: int, c: Any, shutter: float, size: tuple[int, int], roi: list[int]) -> dict[str, Any]:
+        settings = {"auto_exposure": False, "exposure_ms": round(1000 / c.fps * shutter, 3), "gain": 0.0,
+                    "white_balance_k": 4500.0, "autofocus": False}
+        return {"source": device, "fps": c.fps, "resolution": list(size), "codec": c.codec, "settings": settings,
+                "pulse_roi_px": roi, "rolling_shutter_readout": c.rolling_shutter_readout}
+
+    wall_entry = camera(0, cfg.wall, 1.0, wall_cam.size,
+                        _roi(scene.wall.led_px, wall_cam.size, max(6, cfg.wall.width_px // 16)))
+    side = min(wall_cam.size)
+    wall_entry["crop"] = {"square_px": [(wall_cam.size[0] - side) // 2, (wall_cam.size[1] - side) // 2, side]}
+    manifest = {
+        "format_version": 1,
+        "name": cfg.name,
+        "room_size_m": list(cfg.room_size_m),
+        "subject": cfg.subject,
+        "notes": f"simulated by rig simulate (seed {cfg.seed}); ground truth in truth/",
+        "cameras": {"wall": wall_entry,
+                    "ceiling": camera(1, cfg.ceiling, cfg.ceiling.shutter, ceil_cam.size,
+                                      _roi(scene.ceiling.led_px, ceil_cam.size, max(8, cfg.ceiling.width_px // 32)))},
+        "boards": {"head": "calibration/head_board.yaml", "floor": "calibration/floor_board.yaml",
+                   "charuco": "calibration/charuco_board.yaml"},
+        "calibration": calib,
+        "pulse_light": {"port": "/dev/ttyACM0", "baud": 115200, "pulse_s": cfg.timing.pulse_s},
+        "takes": takes,
+    }
+    write_yaml(root / MANIFEST_NAME, to_plain(manifest),
+               header="Session manifest written by `rig simulate`. Paths are relative to this folder.")

@@ -1,0 +1,125 @@
+"""The supplement's random walker and the head-board motion on top of it.
+
+A walker steps ``step_hz`` times a second: the direction changes by ``v <- v + tau * dv`` with
+a random ``dv`` (turning rate ``tau`` = 0.15), each step is U(0.03, 0.04) m long, and the walk
+is kept inside the room with a margin by turning away from the walls. The steps are joined by a
+cubic spline so that cameras at any rate can sample the same continuous motion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from calibration.room import RigidTransform, rotation_from_rpy
+from rig.configio import check, non_negative, positive
+
+
+@dataclass(frozen=True)
+class WalkerConfig:
+    """The supplement's walker (Sec. 1.2) plus the head's height, bob and tilt."""
+
+    turning_rate: float = field(default=0.15, metadata=non_negative())
+    step_min_m: float = field(default=0.03, metadata=positive())
+    step_max_m: float = field(default=0.04, metadata=positive())
+    step_hz: float = field(default=25.0, metadata=positive())
+    margin_m: float = field(default=0.4, metadata=non_negative())
+    head_height_m: float = field(default=1.75, metadata=positive())
+    bob_m: float = field(default=0.015, metadata=non_negative())
+    gait_hz: float = field(default=1.8, metadata=positive())
+    tilt_max_rad: float = field(default=0.08, metadata=check(lambda v: 0 <= v < 0.5, "an angle in [0, 0.5) rad"))
+    board_yaw_offset_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.step_max_m < self.step_min_m:
+            raise ValueError(f"step_max_m ({self.step_max_m}) must be >= step_min_m ({self.step_min_m})")
+
+
+def walk_2d(rng: np.random.Generator, room_size_m: tuple[float, float], n_steps: int,
+            cfg: WalkerConfig) -> np.ndarray:
+    """-> (n_steps, 2) float m: positions of the walker in the room's floor plane, one per step."""
+    W, D = room_size_m
+    m = cfg.margin_m
+    if 2 * m >= W or 2 * m >= D:
+        raise ValueError(f"room {W} x {D} m leaves no space inside a margin of {m} m")
+    lo, hi = np.array([m, m]), np.array([W - m, D - m])
+    p = lo + rng.random(2) * (hi - lo)
+    angle = rng.uniform(0, 2 * np.pi)
+    v = np.array([np.cos(angle), np.sin(angle)])
+    out = np.empty((n_steps, 2))
+    for i in range(n_steps):
+        out[i] = p
+        v = v + cfg.turning_rate * rng.normal(size=2)
+        v = _steer_inside(p, v, lo, hi, cfg.step_max_m)
+        v = v / np.linalg.norm(v)
+        p = p + v * rng.uniform(cfg.step_min_m, cfg.step_max_m)
+    return out
+
+
+def _steer_inside(p: np.ndarray, v: np.ndarray, lo: np.ndarray, hi: np.ndarray, step_m: float) -> np.ndarray:
+    """Turn the direction away from any wall of the margin box that the next steps would cross."""
+    look = 6 * step_m
+    v = v / np.linalg.norm(v)
+    for axis in range(2):
+        if p[axis] + v[axis] * look < lo[axis] and v[axis] < 0:
+            v[axis] = abs(v[axis]) * 0.5
+        elif p[axis] + v[axis] * look > hi[axis] and v[axis] > 0:
+            v[axis] = -abs(v[axis]) * 0.5
+    if np.linalg.norm(v) < 1e-6:
+        v = (lo + hi) / 2 - p
+    return v
+
+
+@dataclass(frozen=True)
+class HeadMotion:
+    """Continuous motion of the head board: position, yaw and tilt as functions of time (s)."""
+
+    spline_xy: CubicSpline
+    t0_s: float
+    t1_s: float
+    cfg: WalkerConfig
+    phase: float
+
+    def position_m(self, t_s: np.ndarray) -> np.ndarray:
+        """(N,) s -> (N, 3) m: board origin in the room frame."""
+        t = np.clip(np.asarray(t_s, float), self.t0_s, self.t1_s)
+        xy = self.spline_xy(t)
+        bob = self.cfg.bob_m * np.sin(2 * np.pi * 2 * self.cfg.gait_hz * t + self.phase)
+        return np.column_stack([xy, self.cfg.head_height_m + bob])
+
+    def velocity_m_s(self, t_s: np.ndarray) -> np.ndarray:
+        """(N,) s -> (N, 2) m/s: floor-plane velocity."""
+        t = np.clip(np.asarray(t_s, float), self.t0_s, self.t1_s)
+        return np.asarray(self.spline_xy(t, 1))
+
+    def yaw_rad(self, t_s: np.ndarray) -> np.ndarray:
+        """(N,) s -> (N,) rad: heading of the walker plus the board's mounting offset."""
+        v = self.velocity_m_s(t_s)
+        return np.arctan2(v[:, 1], v[:, 0]) + self.cfg.board_yaw_offset_rad
+
+    def tilt_rad(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N,) s -> (roll (N,), pitch (N,)) rad: the head's sway with the gait."""
+        t = np.asarray(t_s, float)
+        a = self.cfg.tilt_max_rad
+        w = 2 * np.pi * self.cfg.gait_hz
+        roll = 0.6 * a * np.sin(w * t + self.phase) + 0.4 * a * np.sin(0.31 * w * t + 2 * self.phase)
+        pitch = 0.5 * a * np.sin(2 * w * t + 0.5 + self.phase) + 0.3 * a * np.sin(0.17 * w * t)
+        return roll, pitch
+
+    def T_room_from_board(self, t_s: float) -> RigidTransform:
+        """The head board's pose at time ``t_s``: board u, v in the horizontal plane, w up."""
+        t = np.array([t_s])
+        roll, pitch = self.tilt_rad(t)
+        R = rotation_from_rpy(float(roll[0]), float(pitch[0]), float(self.yaw_rad(t)[0]))
+        return RigidTransform(R, self.position_m(t)[0])
+
+
+def head_motion(rng: np.random.Generator, room_size_m: tuple[float, float], t0_s: float, t1_s: float,
+                cfg: WalkerConfig) -> HeadMotion:
+    """A random walk covering ``[t0_s, t1_s]`` as continuous head-board motion."""
+    n = int(np.ceil((t1_s - t0_s) * cfg.step_hz)) + 2
+    xy = walk_2d(rng, room_size_m, n, cfg)
+    t = t0_s + np.arange(n) / cfg.step_hz
+    return HeadMotion(CubicSpline(t, xy), t0_s, float(t[-1]), cfg, float(rng.uniform(0, 2 * np.pi)))
