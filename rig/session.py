@@ -210,4 +210,4 @@ def referenced_files(sess: Session) -> list[tuple[str, Path]]:
 
 
 def _looks_like_file(source: str) -> bool:
-    return "://" not in source and not source.startswith("/dev/")
+    return "://" not in source and not source.startswith("/dev/") and not source.isdigit()

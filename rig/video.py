@@ -7,6 +7,8 @@ rename on a clean close, so an interrupted write never leaves a file that looks 
 from __future__ import annotations
 
 import logging
+import queue
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -111,10 +113,11 @@ def read_all_frames(path: Path) -> np.ndarray:
 class VideoWriter:
     """Write ``(H, W, 3) uint8`` BGR frames with a named codec; the file appears only on :meth:`close`.
 
-    Use as a context manager: on an exception the partial file is deleted.
+    Use as a context manager: on an exception the partial file is deleted. With ``threaded`` the
+    frames are encoded on a background thread through a bounded queue.
     """
 
-    def __init__(self, path: Path, codec: str, fps: float, size: tuple[int, int]) -> None:
+    def __init__(self, path: Path, codec: str, fps: float, size: tuple[int, int], *, threaded: bool = False) -> None:
         if codec not in CODECS:
             raise MediaError(f"{path}: unknown video codec {codec!r} (expected one of {', '.join(CODECS)})")
         fourcc, ext, _ = CODECS[codec]
@@ -129,22 +132,54 @@ class VideoWriter:
                                        float(fps), self.size)
         if not self._writer.isOpened():
             raise MediaError(f"{path}: OpenCV cannot write {codec} video at {self.size[0]}x{self.size[1]}")
+        # Encoding releases the GIL: on its own thread it overlaps with producing the next frame.
+        self._queue: queue.Queue[np.ndarray | None] | None = queue.Queue(maxsize=8) if threaded else None
+        self._error: cv2.error | None = None
+        self._thread: threading.Thread | None = None
+        if self._queue is not None:
+            self._thread = threading.Thread(target=self._encode_loop, name=f"encode {self.path.name}", daemon=True)
+            self._thread.start()
 
     def write(self, frame_bgr: np.ndarray) -> None:
-        """Append one ``(H, W, 3) uint8`` frame."""
+        """Append one ``(H, W, 3) uint8`` frame (encoded on the writer's thread when ``threaded``)."""
         if frame_bgr.shape != (self.size[1], self.size[0], 3) or frame_bgr.dtype != np.uint8:
             raise ValueError(f"frame must be ({self.size[1]}, {self.size[0]}, 3) uint8, "
                              f"got {frame_bgr.shape} {frame_bgr.dtype}")
-        self._writer.write(frame_bgr)
+        if self._queue is None:
+            self._writer.write(frame_bgr)
+        else:
+            self._raise_thread_error()
+            self._queue.put(frame_bgr)
         self.frames += 1
+
+    def _encode_loop(self) -> None:
+        assert self._queue is not None
+        while (frame := self._queue.get()) is not None:
+            try:
+                self._writer.write(frame)
+            except cv2.error as exc:  # keep draining so the producer never blocks forever
+                self._error = exc
+
+    def _raise_thread_error(self) -> None:
+        if self._error is not None:
+            raise MediaError(f"{self.path}: encoding failed ({self._error})") from self._error
+
+    def _stop_thread(self) -> None:
+        if self._thread is not None and self._queue is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
 
     def close(self) -> None:
         """Finish the file and move it to its final name."""
+        self._stop_thread()
         self._writer.release()
+        self._raise_thread_error()
         self._partial.replace(self.path)
         log.debug("wrote %s (%d frames)", self.path, self.frames)
 
     def abort(self) -> None:
+        self._stop_thread()
         self._writer.release()
         self._partial.unlink(missing_ok=True)
 

@@ -49,13 +49,15 @@ def charuco_poses(rng: np.random.Generator, cam: CameraIntrinsics, spec: Charuco
     Like a person calibrating: the board's centre is ``distance`` from the camera, where the
     distance is drawn from ``distance_range_m`` narrowed (or, if they do not meet, replaced) by
     the distances at which the board's longer side fills ``fill_range`` of the image width; the
-    board leans up to ``max_tilt_rad`` from parallel to the image plane (in any direction), is
-    rolled by any angle, and faces the camera (line of sight within ``max_view_angle_rad`` of
-    the board's normal). The centres sweep the image in passes of a 3 x 3 grid (corners first,
-    then edge midpoints, then the centre, jittered), each pulled towards the image centre just
-    enough that at least ``min_inside`` of the board's area lies in the image, so over a
-    sequence of 9 or more the board's projection reaches every corner of the image. The whole
-    board is always in front of the camera. Deterministic for a given ``rng`` state.
+    board leans up to ``max_tilt_rad`` from parallel to the image plane (normals spread evenly
+    over that cone, so most poses lean well), is rolled by any angle, and faces the camera (line
+    of sight within ``max_view_angle_rad`` of the board's normal). The centres sweep the image in
+    passes of a 3 x 3 grid (the 4 corners in random order first, then the edge midpoints, then
+    the centre, all jittered), each pulled towards the image centre just enough that at least
+    ``min_inside`` of the board's area lies in the image, so from 4 poses on the board's
+    projection reaches every corner of the image, where distortion is strongest. The whole board
+    is always in front of the camera (depth >= 5% of the distance). Deterministic for a given
+    ``rng`` state.
 
     Raises ValueError if the board cannot be placed (e.g. it is far too large for the camera).
     """
@@ -332,7 +334,7 @@ def _window(caster: RayCaster, extent_m: tuple[float, float, float, float],
         r = np.linalg.norm(pts[:, :2] / z[:, None], axis=1)
         if np.all(r < 0.95 * _fold_radius(caster.cam.dist)):
             return caster.window(T_cam_from_plane, extent_m)
-    h, w = caster.rays.shape[:2]
+    h, w = caster.shape
     return slice(0, h), slice(0, w)
 
 

@@ -34,8 +34,8 @@ class CeilingConfig:
     mount_tilt_rad: float = field(default=0.03, metadata=check(lambda v: abs(v) < 0.3, "an angle below 0.3 rad"))
     noise_sigma: float = field(default=1.5, metadata=non_negative())
     # Open for this fraction of the frame period, centred on mid-frame (k + 0.5 stays mid-exposure).
-    shutter: float = field(default=0.5, metadata=check(lambda v: 0 < v <= 1, "a fraction of the period in (0, 1]"))
-    motion_blur_samples: int = field(default=3, metadata=positive())
+    shutter: float = field(default=0.35, metadata=check(lambda v: 0 < v <= 1, "a fraction of the period in (0, 1]"))
+    motion_blur: bool = True
     drop_prob: float = field(default=0.004, metadata=check(lambda v: 0 <= v < 0.5, "a probability in [0, 0.5)"))
     drop_frames: tuple[int, ...] = ()
     occlusions_per_min: float = field(default=4.0, metadata=non_negative())
@@ -166,50 +166,50 @@ class CeilingRenderer:
         ``led_fraction`` (H,) is each row's fraction of exposure with the pulse light on.
         """
         frame = self.background.copy()
-        n = self.cfg.motion_blur_samples
-        times = t_open_s + (np.arange(n) + 0.5) / n * (t_close_s - t_open_s)
-        poses = [self.T_cam_from_room.compose(motion.T_room_from_board(float(t))) for t in times]
+        t_mid = 0.5 * (t_open_s + t_close_s)
+        poses = [self.T_cam_from_room.compose(motion.T_room_from_board(t)) for t in (t_open_s, t_mid, t_close_s)]
         self._composite_person(frame, poses, occluded)
         self._add_led(frame, led_fraction)
         return self._sensor(frame)
 
     def _composite_person(self, frame: np.ndarray, poses: list[RigidTransform],
                           occluded: tuple[Occlusion, ...]) -> None:
-        """Shoulders, board and hands, each averaged over the blur instants, into ``frame``."""
-        layers: list[tuple[RigidTransform, tuple[float, float, float, float], str, int]] = []
-        for T in poses:
-            layers.append((T.compose(_lift(-0.28)), _SHOULDERS_EXTENT, "shoulders", -1))
-            layers.append((T, self._tex.extent_m, "board", -1))
-            for occ in occluded:
-                u, v = self.board.centers_m[list(self.board.ids).index(occ.marker_id)]
-                layers.append((T.compose(_lift(_HAND_LIFT_M)), _hand_extent(u, v), "hand", occ.marker_id))
-        windows = [self.caster.window(T, ext) for T, ext, _, _ in layers]
+        """Shoulders, board and hands at the mid-exposure pose, smeared along the image motion.
+
+        Colour (premultiplied by coverage) and coverage are blurred with the same line kernel and
+        then laid over the static floor: the exact motion blur of a translating opaque object.
+        """
+        T_open, T_mid, T_close = poses
+        layers: list[tuple[RigidTransform, tuple[float, float, float, float], str]] = [
+            (_lift(-0.28), _SHOULDERS_EXTENT, "shoulders"), (_lift(0.0), self._tex.extent_m, "board")]
+        for occ in occluded:
+            u, v = self.board.centers_m[list(self.board.ids).index(occ.marker_id)]
+            layers.append((_lift(_HAND_LIFT_M), _hand_extent(u, v), "hand"))
+        windows = [self.caster.window(T.compose(lift), ext) for T in (T_open, T_close) for lift, ext, _ in layers]
         if any(w is None for w in windows):
             return  # part of the person is outside the camera's view
         wins = [w for w in windows if w is not None]
         rows = slice(min(w[0].start for w in wins), max(w[0].stop for w in wins))
         cols = slice(min(w[1].start for w in wins), max(w[1].stop for w in wins))
-        shade = self.shading_ss[rows, cols]
-        acc = np.zeros((rows.stop - rows.start, cols.stop - cols.start, 3), np.float32)
-        n = len(poses)
-        per_pose = len(layers) // n
-        for i in range(n):
-            layer = self.background_ss[rows, cols].copy()
-            for (T, ext, kind, _), (wr, wc) in zip(layers[i * per_pose:(i + 1) * per_pose],
-                                                   wins[i * per_pose:(i + 1) * per_pose], strict=True):
-                sub = (slice(wr.start - rows.start, wr.stop - rows.start),
-                       slice(wc.start - cols.start, wc.stop - cols.start))
-                uv, hit = self.caster.plane_uv(T, wr, wc)
-                if kind == "board":
-                    colour, alpha = sample_texture(self._tex, uv, hit)
-                else:
-                    colour, alpha = _ellipse(uv, hit, ext, _SHOULDER_BGR if kind == "shoulders" else _HAND_BGR)
-                a = alpha[..., None]
-                layer[sub] = layer[sub] * (1 - a) + colour * a * shade[sub]
-            acc += layer
-        acc /= n
         s = self.caster.s
-        frame[rows.start // s:rows.stop // s, cols.start // s:cols.stop // s] = self.caster.downsample(acc)
+        origin = np.zeros((1, 3))
+        motion_px = (self.cam.project(T_close.apply(origin)) - self.cam.project(T_open.apply(origin)))[0] * s
+        kernel = _line_kernel(motion_px) if self.cfg.motion_blur else None
+        shade = self.shading_ss[rows, cols]
+        out = self.background_ss[rows, cols].copy()
+        for lift, ext, kind in layers:
+            uv, hit = self.caster.plane_uv(T_mid.compose(lift), rows, cols)
+            if kind == "board":
+                colour, alpha = sample_texture(self._tex, uv, hit)
+            else:
+                colour, alpha = _ellipse(uv, hit, ext, _SHOULDER_BGR if kind == "shoulders" else _HAND_BGR)
+            premult = colour * (alpha[..., None] * shade)
+            if kernel is not None:
+                premult = cv2.filter2D(premult, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+                alpha = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+            out *= 1.0 - alpha[..., None]
+            out += premult
+        frame[rows.start // s:rows.stop // s, cols.start // s:cols.stop // s] = self.caster.downsample(out)
 
     def _add_led(self, frame: np.ndarray, led_fraction: np.ndarray) -> None:
         x, y = self.led_px
@@ -220,7 +220,8 @@ class CeilingRenderer:
         c0, c1 = max(0, int(x) - 30), min(w, int(x) + 31)
         yy, xx = np.mgrid[r0:r1, c0:c1]
         d2 = (xx - x) ** 2 + (yy - y) ** 2
-        spot = 400.0 * np.exp(-d2 / (2 * 2.2**2)) + 25.0 * np.exp(-d2 / (2 * 12.0**2))
+        # Below saturation over the floor, so that brightness stays proportional to the time lit.
+        spot = 120.0 * np.exp(-d2 / (2 * 2.2**2)) + 25.0 * np.exp(-d2 / (2 * 12.0**2))
         lit = spot * led_fraction[r0:r1, None]
         frame[r0:r1, c0:c1] += lit[..., None] * np.array([0.9, 0.95, 1.0], np.float32)
         # The dark housing of the LED is visible while it is off.
@@ -239,6 +240,24 @@ _HAND_BGR = (110.0, 135.0, 175.0)
 def _lift(w_m: float) -> RigidTransform:
     """A plane parallel to the board, ``w_m`` above it (towards the ceiling camera)."""
     return RigidTransform(np.eye(3), np.array([0.0, 0.0, w_m]))
+
+
+def _line_kernel(motion_px: np.ndarray) -> np.ndarray | None:
+    """A normalized (k, k) float32 kernel spreading light evenly along ``motion_px`` (centred), or None."""
+    length = float(np.hypot(*motion_px))
+    if length < 0.5:
+        return None
+    half = int(np.ceil(length / 2)) + 1
+    kernel = np.zeros((2 * half + 1, 2 * half + 1), np.float32)
+    for t in np.linspace(-0.5, 0.5, int(np.ceil(4 * length)) + 1):
+        x, y = half + t * motion_px[0], half + t * motion_px[1]
+        x0, y0 = int(np.floor(x)), int(np.floor(y))
+        fx, fy = x - x0, y - y0
+        kernel[y0, x0] += (1 - fx) * (1 - fy)
+        kernel[y0, x0 + 1] += fx * (1 - fy)
+        kernel[y0 + 1, x0] += (1 - fx) * fy
+        kernel[y0 + 1, x0 + 1] += fx * fy
+    return kernel / kernel.sum()
 
 
 def _hand_extent(u: float, v: float) -> tuple[float, float, float, float]:

@@ -76,7 +76,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "example": {
         "name": "example",
         "room_size_m": [3.0, 2.5],
-        "ceiling": {"width_px": 640, "height_px": 480, "fps": 25.0, "codec": "MJPG"},
+        "ceiling": {"width_px": 800, "height_px": 600, "fps": 25.0, "codec": "MJPG"},
         "wall": {"width_px": 160, "height_px": 120},
         "timing": {"walk_s": 10.6, "lead_in_s": 0.8, "tail_s": 0.6, "start_spread_s": 0.8},
         "charuco_frames": 30,

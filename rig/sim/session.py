@@ -204,7 +204,7 @@ def _write_take(root: Path, name: str, scene: _Scene, rng: np.random.Generator, 
     wall_rows: list[tuple[Any, ...]] = []
     wall_sensor = np.flatnonzero(~wall_drops)
     rows_w = np.arange(cfg.wall.height_px)
-    with VideoWriter(wall_path, cfg.wall.codec, cfg.wall.fps, scene.wall.cam.size) as writer:
+    with VideoWriter(wall_path, cfg.wall.codec, cfg.wall.fps, scene.wall.cam.size, threaded=True) as writer:
         for j, k in enumerate(tqdm(wall_sensor, desc=f"{name} wall", unit="frame", disable=not progress)):
             t_mid = float(wall_clock.mid_exposure_s(np.array([k]))[0])
             p = motion.position_m(np.array([t_mid]))[0]
@@ -218,7 +218,7 @@ def _write_take(root: Path, name: str, scene: _Scene, rng: np.random.Generator, 
     ceil_sensor = np.flatnonzero(~ceil_drops)
     rows_c = np.arange(cfg.ceiling.height_px)
     cam = scene.ceiling_cam
-    with VideoWriter(ceil_path, cfg.ceiling.codec, cfg.ceiling.fps, cam.size) as writer:
+    with VideoWriter(ceil_path, cfg.ceiling.codec, cfg.ceiling.fps, cam.size, threaded=True) as writer:
         for j, k in enumerate(tqdm(ceil_sensor, desc=f"{name} ceiling", unit="frame", disable=not progress)):
             t_open, t_close = timing.exposure_window_s(ceil_clock, int(k), cfg.ceiling.shutter)
             t_mid = 0.5 * (t_open + t_close)

@@ -210,7 +210,8 @@ class WallRenderer:
         glow = self.gain * self.albedo * self._upsample(led)
         yy, xx = np.mgrid[0:self.cfg.height_px, 0:self.cfg.width_px]
         d2 = (xx - self.led_px[0]) ** 2 + (yy - self.led_px[1]) ** 2
-        spot = 600.0 * np.exp(-d2 / (2 * (0.008 * self.cfg.width_px + 1.0) ** 2))
+        # Bright but below saturation, so that brightness stays proportional to the time lit.
+        spot = 110.0 * np.exp(-d2 / (2 * (0.008 * self.cfg.width_px + 1.0) ** 2))
         return (glow + spot[..., None]).astype(np.float32)
 
     def signal(self, person: Person | None) -> np.ndarray:

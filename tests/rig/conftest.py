@@ -30,12 +30,6 @@ ManifestEditor = Callable[[Path, Callable[[dict[str, Any]], None]], None]
 
 
 @pytest.fixture
-def rng() -> np.random.Generator:
-    """A seeded generator: every test sees the same pseudo-random data."""
-    return np.random.default_rng(20240501)
-
-
-@pytest.fixture
 def make_video(rng: np.random.Generator) -> VideoFactory:
     """-> factory ``(path, codec="FFV1", fps=25.0, size=(64, 48), frames=10) -> path`` writing a real video."""
 
