@@ -69,7 +69,8 @@ def fit_ceiling_camera(cfg: CeilingConfig, room_size_m: tuple[float, float], hea
     T_room_from_cam = RigidTransform(R, cam_pos)
     lo = margin_m - board_radius_m
     xs, ys = [lo, W - lo], [lo, D - lo]
-    pts = np.array([[x, y, head_height_m + 0.05] for x in np.linspace(*xs, 5) for y in np.linspace(*ys, 5)])
+    pts = np.array([[x, y, head_height_m + 0.05] for x in np.linspace(xs[0], xs[1], 5)
+                    for y in np.linspace(ys[0], ys[1], 5)])
     cam_pts = T_room_from_cam.inverse().apply(pts)
     cx, cy = cfg.width_px / 2 - 0.5, cfg.height_px / 2 - 0.5
     dist = np.asarray(cfg.distortion, float)
@@ -303,7 +304,7 @@ def sensor_readout(irradiance: np.ndarray, read_sigma: float, rng: np.random.Gen
     """
     noise = np.empty(irradiance.shape, np.float32)
     cv2.setRNGSeed(int(rng.integers(2**31 - 1)))
-    cv2.randn(noise, 0.0, 1.0)
+    cv2.randn(noise, 0.0, 1.0)  # type: ignore[call-overload]  # OpenCV stubs want arrays for scalars
     # Shot noise: variance grows with the signal (about 100 electrons per DN at this gain).
     sigma = np.sqrt(np.float32(read_sigma**2) + np.float32(0.01) * np.clip(irradiance, 0, None))
     return np.clip(irradiance + sigma * noise + 0.5, 0, 255).astype(np.uint8)

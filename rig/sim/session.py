@@ -25,12 +25,13 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from calibration.boards import CharucoSpec, MarkerBoard, save_board, save_charuco, square_board
+from calibration.boards import MarkerBoard, save_board, save_charuco, square_board
 from calibration.camera import CameraIntrinsics, save_camera_info
 from calibration.room import RigidTransform, RoomCalibration, rotation_from_rpy, save_room, save_transform
 from rig.configio import to_plain, write_yaml
 from rig.errors import RigError
 from rig.session import MANIFEST_NAME
+from rig.session_tools import default_charuco, default_floor_board
 from rig.sim import timing
 from rig.sim.calib_scenes import charuco_poses, render_floor_board_image, write_charuco_video
 from rig.sim.ceiling import (
@@ -50,8 +51,7 @@ from rig.video import VideoWriter, codec_extension
 
 log = logging.getLogger(__name__)
 
-FLOOR_BOARD = {"dictionary": "DICT_4X4_50", "marker_length_m": 0.15, "spacing_m": 0.4, "first_id": 10}
-CHARUCO = CharucoSpec(7, 5, 0.04, 0.03, "DICT_5X5_100")
+CHARUCO = default_charuco()
 _OUTFIT_ALBEDO = {"dark-jacket": (0.08, 0.07, 0.07), "white-shirt": (0.75, 0.75, 0.72),
                   "red-sweater": (0.10, 0.12, 0.55), "blue-coat": (0.45, 0.20, 0.10)}
 
@@ -132,9 +132,7 @@ def _write_calibration(root: Path, scene: _Scene, rng: np.random.Generator, prog
     cal, truth = root / "calibration", root / "truth"
     cfg = scene.cfg
     save_board(cal / "head_board.yaml", scene.head_board)
-    fb = FLOOR_BOARD
-    floor_board = square_board(str(fb["dictionary"]), float(fb["marker_length_m"]), float(fb["spacing_m"]),
-                               int(fb["first_id"]))
+    floor_board = default_floor_board()
     save_board(cal / "floor_board.yaml", floor_board)
     save_charuco(cal / "charuco_board.yaml", CHARUCO)
     room = RoomCalibration(cfg.room_size_m, scene.T_room_from_ceiling, {"notes": "simulator ground truth"})
@@ -194,7 +192,8 @@ def _write_take(root: Path, name: str, scene: _Scene, rng: np.random.Generator, 
     motion = head_motion(rng, cfg.room_size_m, 0.0, end + 0.5, cfg.walker)
     occlusions = plan_occlusions(rng, scene.head_board, 0.0, end, cfg.ceiling.occlusions_per_min)
     outfit = str(rng.choice(list(cfg.outfits)))
-    albedo = _OUTFIT_ALBEDO.get(outfit, tuple(float(v) for v in rng.uniform(0.1, 0.7, 3)))
+    r, g, b = (float(v) for v in rng.uniform(0.1, 0.7, 3))
+    albedo = _OUTFIT_ALBEDO.get(outfit, (r, g, b))
     person_height = cfg.walker.head_height_m + 0.05
     raw = root / "raw" / name
     wall_drops = timing.choose_drops(rng, wall_clock.n_frames, cfg.wall.drop_prob)

@@ -191,8 +191,8 @@ class WallRenderer:
     def _albedo(self) -> np.ndarray:
         """(H, W, 1) float32 paint albedo: slow blotches and fine grain, fixed for the session."""
         h, w = self.cfg.height_px, self.cfg.width_px
-        slow = cv2.GaussianBlur(self.rng.normal(0, 1, (h, w)).astype(np.float32), (0, 0), w / 12)
-        slow /= max(float(np.std(slow)), 1e-6)
+        blurred = np.asarray(cv2.GaussianBlur(self.rng.normal(0, 1, (h, w)).astype(np.float32), (0, 0), w / 12))
+        slow = blurred / max(float(np.std(blurred)), 1e-6)
         grain = self.rng.normal(0, 1, (h, w)).astype(np.float32)
         return (0.8 * (1 + 0.015 * slow + 0.004 * grain))[..., None]
 

@@ -73,7 +73,7 @@ def test_room_rejects_a_non_rotation(tmp_path: Path) -> None:
     path = tmp_path / "room.yaml"
     path.write_text("room_size_m: [4, 3]\ncamera_to_room:\n  rotation: [[2, 0, 0], [0, 1, 0], [0, 0, 1]]\n"
                     "  translation_m: [0, 0, 3]\n")
-    with pytest.raises(FormatError, match="camera_to_room.rotation"):
+    with pytest.raises(FormatError, match=r"camera_to_room\.rotation"):
         load_room(path)
 
 

@@ -145,7 +145,7 @@ def test_pulse_frames_are_brighter_exactly_where_truth_says(session: Path, strea
         assert step > 8 * noise, f"{stream}: lit frames only {step:.1f} DN above the baseline"
         assert np.all(np.abs(signal_dn[dark] - base) < step / 4)
         # Partly exposed frames are partly bright: brightness is proportional to the exposed fraction.
-        slope = float(np.median((signal_dn[lit] - base)))
+        slope = float(np.median(signal_dn[lit] - base))
         resid = signal_dn[near] - base - slope * frac[near]
         assert np.abs(resid).max() < 0.05 * slope + 4 * noise, f"{stream}: brightness departs from the fraction lit"
 
