@@ -70,6 +70,23 @@ class CameraIntrinsics:
         return np.column_stack([norm, np.ones(len(norm))])
 
 
+def radial_fold(dist: np.ndarray) -> tuple[float, float]:
+    """(5,) plumb_bob -> (undistorted, distorted) normalized radius where the radial map stops increasing.
+
+    Beyond it the polynomial folds back and a pixel has two rays; a real calibration never
+    covers that region. ``(inf, inf)`` when it never folds (up to radius 10).
+    """
+    k1, k2, k3 = float(dist[0]), float(dist[1]), float(dist[4])
+    r = np.linspace(0.0, 10.0, 20001)
+    r2 = r * r
+    slope = 1 + 3 * k1 * r2 + 5 * k2 * r2**2 + 7 * k3 * r2**3
+    bad = np.flatnonzero(slope <= 0.0)
+    if len(bad) == 0:
+        return float("inf"), float("inf")
+    r_fold = float(r[bad[0]])
+    return r_fold, r_fold * (1 + k1 * r_fold**2 + k2 * r_fold**4 + k3 * r_fold**6)
+
+
 def _check_points(points: np.ndarray, dim: int, name: str) -> np.ndarray:
     arr = np.asarray(points, dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != dim:
@@ -127,4 +144,4 @@ def save_camera_info(path: Path, cam: CameraIntrinsics) -> None:
     write_yaml(Path(path), data)
 
 
-__all__ = ["CameraIntrinsics", "load_camera_info", "save_camera_info"]
+__all__ = ["CameraIntrinsics", "load_camera_info", "radial_fold", "save_camera_info"]

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from calibration.boards import CharucoSpec, MarkerBoard
-from calibration.camera import CameraIntrinsics
+from calibration.camera import CameraIntrinsics, radial_fold
 from calibration.room import RigidTransform
 from rig.sim.render import RayCaster, Texture, board_texture, charuco_texture, sample_texture
 from rig.video import VideoWriter
@@ -76,7 +76,7 @@ def charuco_poses(rng: np.random.Generator, cam: CameraIntrinsics, spec: Charuco
         log.debug("board %.3f m: distances %.2f-%.2f m for %.0f-%.0f%% of the width (outside %s)",
                   long_m, d_lo, d_hi, 100 * fill_range[0], 100 * fill_range[1], distance_range_m)
         near_m, far_m = d_lo, d_hi
-    r_fold = _fold_radius(cam.dist)
+    r_fold = radial_fold(cam.dist)[0]
     # Board sample points (9 x 9 over its area) and its centre, ChArUco frame.
     gu, gv = np.meshgrid(np.linspace(0.0, W_m, 9), np.linspace(0.0, H_m, 9))
     grid_m = np.column_stack([gu.ravel(), gv.ravel(), np.zeros(gu.size)])
@@ -138,16 +138,6 @@ def _axis_angle(axis: np.ndarray, angle_rad: float) -> np.ndarray:
     """(3,) unit axis, angle rad -> (3, 3) rotation (Rodrigues)."""
     R, _ = cv2.Rodrigues((axis * angle_rad).reshape(3, 1))
     return np.asarray(R, dtype=np.float64)
-
-
-def _fold_radius(dist: np.ndarray) -> float:
-    """(5,) plumb_bob -> undistorted radius (normalized units) where the radial map stops increasing; inf if never."""
-    k1, k2, _, _, k3 = (float(v) for v in dist)
-    r = np.linspace(0.0, 10.0, 20001)
-    r2 = r * r
-    slope = 1 + 3 * k1 * r2 + 5 * k2 * r2**2 + 7 * k3 * r2**3
-    bad = np.nonzero(slope <= 0.0)[0]
-    return float(r[bad[0]]) if len(bad) else math.inf
 
 
 def _inside_fraction(cam: CameraIntrinsics, pts_cam_m: np.ndarray, r_fold: float) -> float:
@@ -332,7 +322,7 @@ def _window(caster: RayCaster, extent_m: tuple[float, float, float, float],
         return None
     if np.all(z > 1e-3):
         r = np.linalg.norm(pts[:, :2] / z[:, None], axis=1)
-        if np.all(r < 0.95 * _fold_radius(caster.cam.dist)):
+        if np.all(r < 0.95 * radial_fold(caster.cam.dist)[0]):
             return caster.window(T_cam_from_plane, extent_m)
     h, w = caster.shape
     return slice(0, h), slice(0, w)

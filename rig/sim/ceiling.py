@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from calibration.boards import MarkerBoard
-from calibration.camera import CameraIntrinsics
+from calibration.camera import CameraIntrinsics, radial_fold
 from calibration.room import RigidTransform, rotation_from_rpy
 from rig.configio import check, non_negative, positive
 from rig.sim.render import RayCaster, Texture, board_texture, sample_texture
@@ -89,22 +89,13 @@ def fit_ceiling_camera(cfg: CeilingConfig, room_size_m: tuple[float, float], hea
         f_lo, f_hi = (mid, f_hi) if fits(mid) else (f_lo, mid)
     f = round(f_lo, 2)
     corner = np.hypot(cfg.width_px / 2, cfg.height_px / 2) / f
-    if corner >= _monotonic_radius(dist):
+    if corner >= radial_fold(dist)[1]:
         raise ValueError(f"distortion {cfg.distortion} folds over inside the image (corner radius {corner:.2f}): "
                          "a real lens calibration is never like that; lower |k1|")
     K = np.array([[f, 0, cx], [0, f * 1.002, cy], [0, 0, 1.0]])
     cam = CameraIntrinsics(cfg.width_px, cfg.height_px, K, dist, "ceiling",
                            {"notes": "simulator ground truth"})
     return cam, T_room_from_cam
-
-
-def _monotonic_radius(dist: np.ndarray) -> float:
-    """The distorted radius up to which the radial distortion is one-to-one (normalized units)."""
-    k1, k2, k3 = dist[0], dist[1], dist[4]
-    r = np.linspace(0.0, 5.0, 5001)
-    rd = r * (1 + k1 * r**2 + k2 * r**4 + k3 * r**6)
-    falling = np.flatnonzero(np.diff(rd) <= 0)
-    return float(rd[: falling[0]].max()) if len(falling) else float(rd[-1])
 
 
 def floor_texture(rng: np.random.Generator, room_size_m: tuple[float, float], px_per_m: float = 200.0) -> Texture:

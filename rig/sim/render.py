@@ -161,31 +161,6 @@ def sample_texture(tex: Texture, uv: np.ndarray, hit: np.ndarray) -> tuple[np.nd
     return colour, inside.astype(np.float32)
 
 
-def composite_plane(canvas_ss: np.ndarray, caster: RayCaster, tex: Texture, T_cam_from_plane: RigidTransform,
-                    opacity: float = 1.0) -> tuple[slice, slice] | None:
-    """Paint a textured plane over a super-sampled canvas (H*s, W*s, 3) in place; returns the window."""
-    win = caster.window(T_cam_from_plane, tex.extent_m)
-    if win is None:
-        return None
-    uv, hit = caster.plane_uv(T_cam_from_plane, *win)
-    colour, alpha = sample_texture(tex, uv, hit)
-    a = (alpha * opacity)[..., None]
-    region = canvas_ss[win]
-    region *= 1.0 - a
-    region += a * colour
-    return win
-
-
-def render_plane_image(caster: RayCaster, tex: Texture, T_cam_from_plane: RigidTransform,
-                       background: float | np.ndarray = 0.0) -> np.ndarray:
-    """A whole camera image (H, W, 3) float32 of one textured plane over ``background``."""
-    h, w = caster.shape
-    canvas = np.empty((h, w, 3), np.float32)
-    canvas[...] = background
-    composite_plane(canvas, caster, tex, T_cam_from_plane)
-    return caster.downsample(canvas)
-
-
 def look_at(camera_pos_m: np.ndarray, target_m: np.ndarray, up_hint: np.ndarray) -> RigidTransform:
     """T_world_from_cam of an OpenCV camera at ``camera_pos_m`` whose optical axis points at ``target_m``.
 

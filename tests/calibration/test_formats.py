@@ -93,3 +93,12 @@ def test_board_contract_example_and_duplicate_ids(tmp_path: Path) -> None:
     (tmp_path / "dict.yaml").write_text(text.replace("DICT_4X4_50", "DICT_4X4_5O"))
     with pytest.raises(FormatError, match="dictionary"):
         load_board(tmp_path / "dict.yaml")
+
+
+def test_radial_fold() -> None:
+    from calibration.camera import radial_fold
+
+    assert radial_fold(np.array([-0.12, 0.015, 0, 0, 0])) == (float("inf"), float("inf"))
+    r, rd = radial_fold(np.array([-0.3, 0.0, 0, 0, 0]))
+    assert r == pytest.approx(np.sqrt(1 / 0.9), abs=1e-3)  # d/dr r(1 - 0.3 r^2) = 1 - 0.9 r^2
+    assert rd == pytest.approx(r * (1 - 0.3 * r**2), abs=1e-3)
