@@ -17,7 +17,7 @@ from calibration.boards import MarkerBoard
 from calibration.camera import CameraIntrinsics, radial_fold
 from calibration.room import RigidTransform, rotation_from_rpy
 from rig.configio import check, non_negative, positive
-from rig.sim.render import RayCaster, Texture, board_texture, sample_texture
+from rig.sim.render import RayCaster, Texture, board_texture, normalized_to_plane, sample_texture
 from rig.sim.walker import HeadMotion
 
 
@@ -143,7 +143,7 @@ class CeilingRenderer:
         uv, hit = self.caster.plane_uv(T_cam_from_floor)
         colour, inside = sample_texture(tex, uv, hit)
         bg = colour * inside[..., None] + 105.0 * (1 - inside[..., None])
-        r = np.linalg.norm(self.caster.rays[..., :2], axis=-1)
+        r = np.linalg.norm(self.caster.norm_xy, axis=-1)
         # Lens shading of a wide-angle lens: milder than the cos^4 law, which such lenses correct for.
         self.shading_ss = (1.0 / (1.0 + 0.25 * r**2) ** 2).astype(np.float32)[..., None]
         self.background_ss = (bg * self.shading_ss).astype(np.float32)
@@ -263,25 +263,24 @@ def hidden_markers(cam: CameraIntrinsics, board: MarkerBoard, T_cam_from_board: 
     if not occluded:
         return hidden
     corners_cam = T_cam_from_board.apply(board.corners_board_m().reshape(-1, 3))
-    rays = corners_cam / corners_cam[:, 2:3]
+    uv = normalized_to_plane(corners_cam[:, :2] / corners_cam[:, 2:3], T_cam_from_board.compose(_lift(_HAND_LIFT_M)))
     for occ in occluded:
-        T_hand = T_cam_from_board.compose(_lift(_HAND_LIFT_M))
-        R, t = T_hand.rotation, T_hand.translation_m
-        depth = (R[:, 2] @ t) / (rays @ R[:, 2])
-        uv = ((rays * depth[:, None] - t) @ R)[:, :2]
         u, v = board.centers_m[list(board.ids).index(occ.marker_id)]
-        u0, u1, v0, v1 = _hand_extent(u, v)
-        d = ((uv[:, 0] - (u0 + u1) / 2) / ((u1 - u0) / 2)) ** 2 + ((uv[:, 1] - (v0 + v1) / 2) / ((v1 - v0) / 2)) ** 2
-        under = (d < 1.0).reshape(len(board.ids), 4).any(axis=1)
+        under = (_ellipse_radius2(uv, _hand_extent(u, v)) < 1.0).reshape(len(board.ids), 4).any(axis=1)
         hidden.update(int(i) for i in board.ids[under])
     return hidden
+
+
+def _ellipse_radius2(uv: np.ndarray, extent_m: tuple[float, float, float, float]) -> np.ndarray:
+    """(..., 2) m -> (...,): squared radius in the ellipse filling ``extent_m`` (< 1 inside)."""
+    u0, u1, v0, v1 = extent_m
+    return ((uv[..., 0] - (u0 + u1) / 2) / ((u1 - u0) / 2)) ** 2 + ((uv[..., 1] - (v0 + v1) / 2) / ((v1 - v0) / 2)) ** 2
 
 
 def _ellipse(uv: np.ndarray, hit: np.ndarray, extent_m: tuple[float, float, float, float],
              bgr: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
     """A flat-coloured ellipse filling ``extent_m`` -> (colour (h, w, 3), alpha (h, w)), soft-edged."""
-    u0, u1, v0, v1 = extent_m
-    d = ((uv[..., 0] - (u0 + u1) / 2) / ((u1 - u0) / 2)) ** 2 + ((uv[..., 1] - (v0 + v1) / 2) / ((v1 - v0) / 2)) ** 2
+    d = _ellipse_radius2(uv, extent_m)
     alpha = np.clip((1.0 - d) * 8.0, 0.0, 1.0) * hit
     colour = np.empty((*uv.shape[:2], 3), np.float32)
     colour[...] = bgr

@@ -61,6 +61,16 @@ def charuco_texture(spec: CharucoSpec, px_per_m: float = 3000.0, paper: float = 
     return Texture(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), (0.0, W, -H, 0.0))
 
 
+def normalized_to_plane(xy: np.ndarray, T_cam_from_plane: RigidTransform) -> np.ndarray:
+    """(..., 2) normalized image points -> (..., 2) m: where their rays meet the plane w = 0.
+
+    A plane point (u, v) maps to the normalized image point by the homography [r1 r2 t].
+    """
+    R, t = T_cam_from_plane.rotation, T_cam_from_plane.translation_m
+    H = np.column_stack([R[:, 0], R[:, 1], t])
+    return cv2.perspectiveTransform(xy.reshape(-1, 1, 2), np.linalg.inv(H)).reshape(xy.shape)
+
+
 class RayCaster:
     """Viewing rays of every (super-sampled) pixel of a camera, computed once.
 
@@ -93,22 +103,15 @@ class RayCaster:
         """(rows, cols) of the super-sampled image."""
         return (self.norm_xy.shape[0], self.norm_xy.shape[1])
 
-    @property
-    def rays(self) -> np.ndarray:
-        """(H*s, W*s, 3) float32 rays ``(x, y, 1)`` in the camera frame."""
-        return np.concatenate([self.norm_xy, np.ones((*self.shape, 1), np.float32)], axis=2)
-
     def plane_uv(self, T_cam_from_plane: RigidTransform, rows: slice = slice(None), cols: slice = slice(None)
                  ) -> tuple[np.ndarray, np.ndarray]:
         """Where each ray in the window meets the plane w = 0 of ``T_cam_from_plane``.
 
         -> (uv (h, w, 2) float32 m in plane coordinates, hit (h, w) bool: plane in front of the camera).
         """
-        R, t = T_cam_from_plane.rotation, T_cam_from_plane.translation_m
-        # Plane point (u, v) maps to the normalized image point by the homography [r1 r2 t].
-        H = np.column_stack([R[:, 0], R[:, 1], t])
         xy = self.norm_xy[rows, cols]
-        uv = cv2.perspectiveTransform(xy.reshape(-1, 1, 2), np.linalg.inv(H)).reshape(xy.shape)
+        uv = normalized_to_plane(xy, T_cam_from_plane)
+        R, t = T_cam_from_plane.rotation, T_cam_from_plane.translation_m
         n = R[:, 2].astype(np.float32)
         facing = xy[..., 0] * n[0] + xy[..., 1] * n[1] + n[2]
         hit = (facing * np.float32(n @ t)) > 0  # positive depth along the ray
