@@ -12,9 +12,14 @@ from collections.abc import Callable, Sequence
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
+from rig.cli import calibrate, markers, track
 from rig.errors import USER_ERRORS
 
 log = logging.getLogger("rig")
+
+
+# Each module adds its subcommand(s) with ``register(subparsers)``; their work is imported lazily.
+_COMMAND_MODULES = (calibrate, markers, track)
 
 
 def _version() -> str:
@@ -90,6 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace OUT_DIR if it exists")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_simulate)
+
+    for module in _COMMAND_MODULES:
+        module.register(sub)
     return parser
 
 
@@ -112,6 +120,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"rig {args.command}: interrupted", file=sys.stderr)
         return 130
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,149 @@
+"""ArUco marker detection with OpenCV's current API (cv2.aruco.ArucoDetector), tuned for small markers.
+
+One detector set-up for every board the rig reads (head board, floor reference board), so the room
+calibration and the tracker see markers the same way. Detection can be limited to a region of
+interest; corners always come back in full-image pixel coordinates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from calibration.boards import MarkerBoard, aruco_dictionary
+
+_REFINEMENT = {
+    "none": cv2.aruco.CORNER_REFINE_NONE,
+    "subpix": cv2.aruco.CORNER_REFINE_SUBPIX,
+    "contour": cv2.aruco.CORNER_REFINE_CONTOUR,
+    "apriltag": cv2.aruco.CORNER_REFINE_APRILTAG,
+}
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """ArUco detector settings.
+
+    Attributes:
+        refinement: corner refinement, one of none, subpix, contour, apriltag. Sub-pixel refinement on the
+            marker's own black-white corners is the most precise on sharp and mildly blurred images.
+        refine_win_px: half-size of the sub-pixel refinement window.
+        adaptive_win_step: step between the adaptive-threshold window sizes tried (3..23 px); a finer step
+            finds more markers in soft or unevenly lit images at a small cost.
+        min_perimeter_rate: smallest marker perimeter accepted, as a fraction of the image's larger side.
+    """
+
+    refinement: str = field(default="subpix")
+    refine_win_px: int = 5
+    adaptive_win_step: int = 4
+    min_perimeter_rate: float = 0.02
+
+    def __post_init__(self) -> None:
+        if self.refinement not in _REFINEMENT:
+            raise ValueError(f"refinement must be one of {', '.join(_REFINEMENT)}, got {self.refinement!r}")
+        if self.refine_win_px < 1 or self.adaptive_win_step < 1:
+            raise ValueError(f"refine_win_px and adaptive_win_step must be >= 1, got "
+                             f"{self.refine_win_px} and {self.adaptive_win_step}")
+        if not 0.0 < self.min_perimeter_rate < 4.0:
+            raise ValueError(f"min_perimeter_rate must be in (0, 4), got {self.min_perimeter_rate}")
+
+    def parameters(self) -> cv2.aruco.DetectorParameters:
+        p = cv2.aruco.DetectorParameters()
+        p.cornerRefinementMethod = _REFINEMENT[self.refinement]
+        p.cornerRefinementWinSize = self.refine_win_px
+        p.cornerRefinementMaxIterations = 50
+        p.cornerRefinementMinAccuracy = 0.01
+        p.adaptiveThreshWinSizeStep = self.adaptive_win_step
+        p.minMarkerPerimeterRate = self.min_perimeter_rate
+        return p
+
+
+@dataclass(frozen=True)
+class MarkerDetections:
+    """Markers found in one image.
+
+    Attributes:
+        ids: (M,) int64 marker ids, unique, ascending.
+        corners_px: (M, 4, 2) float64 corners (TL, TR, BR, BL of the marker image), full-image pixels.
+    """
+
+    ids: np.ndarray
+    corners_px: np.ndarray
+
+    def __post_init__(self) -> None:
+        ids = np.asarray(self.ids, dtype=np.int64).reshape(-1)
+        corners = np.asarray(self.corners_px, dtype=np.float64).reshape(len(ids), 4, 2)
+        object.__setattr__(self, "ids", ids)
+        object.__setattr__(self, "corners_px", corners)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @staticmethod
+    def empty() -> MarkerDetections:
+        return MarkerDetections(np.zeros(0, np.int64), np.zeros((0, 4, 2)))
+
+    def select(self, keep: np.ndarray) -> MarkerDetections:
+        """(M,) bool mask or index array -> the detections it picks."""
+        return MarkerDetections(self.ids[keep], self.corners_px[keep])
+
+
+class MarkerDetector:
+    """Detects one board's markers; reusable across frames (keeps the OpenCV detector)."""
+
+    def __init__(self, board: MarkerBoard, config: DetectorConfig | None = None) -> None:
+        self.board = board
+        self.config = config or DetectorConfig()
+        self._detector = cv2.aruco.ArucoDetector(aruco_dictionary(board.dictionary), self.config.parameters())
+        self._board_ids = set(board.ids.tolist())
+
+    def detect(self, image: np.ndarray, roi_px: tuple[int, int, int, int] | None = None) -> MarkerDetections:
+        """(H, W) or (H, W, 3) uint8 image -> the board's markers, corners in full-image px.
+
+        ``roi_px = (x, y, w, h)`` limits the search to that rectangle (clipped to the image). Ids not on the
+        board are ignored; an id seen twice is dropped (it cannot be told which one is the board's).
+        """
+        gray = to_gray(image)
+        x0, y0 = 0, 0
+        if roi_px is not None:
+            x0, y0, x1, y1 = clip_roi(roi_px, gray.shape[1], gray.shape[0])
+            gray = gray[y0:y1, x0:x1]
+            if gray.size == 0:
+                return MarkerDetections.empty()
+        corners, ids, _ = self._detector.detectMarkers(gray)
+        if ids is None or len(ids) == 0:
+            return MarkerDetections.empty()
+        ids = ids.reshape(-1).astype(np.int64)
+        pts = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2) + np.array([x0, y0], dtype=np.float64)
+        unique, counts = np.unique(ids, return_counts=True)
+        good = {int(i) for i, c in zip(unique, counts, strict=True) if c == 1} & self._board_ids
+        keep = np.array([int(i) in good for i in ids], dtype=bool)
+        order = np.argsort(ids[keep], kind="stable")
+        return MarkerDetections(ids[keep][order], pts[keep][order])
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    """(H, W) or (H, W, 3) BGR uint8 -> (H, W) uint8."""
+    if image.ndim == 2:
+        return image
+    if image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    raise ValueError(f"expected an (H, W) or (H, W, 3) image, got shape {image.shape}")
+
+
+def clip_roi(roi_px: tuple[int, int, int, int], width_px: int, height_px: int) -> tuple[int, int, int, int]:
+    """``(x, y, w, h)`` -> ``(x0, y0, x1, y1)`` clipped to a ``width_px`` x ``height_px`` image."""
+    x, y, w, h = (int(round(v)) for v in roi_px)
+    return max(x, 0), max(y, 0), min(x + w, width_px), min(y + h, height_px)
+
+
+def board_object_points(board: MarkerBoard, ids: np.ndarray) -> np.ndarray:
+    """(M,) ids present on the board -> (M, 4, 3) float m: their corners in the board frame."""
+    index = {int(i): k for k, i in enumerate(board.ids.tolist())}
+    try:
+        rows = [index[int(i)] for i in np.asarray(ids).reshape(-1)]
+    except KeyError as exc:
+        raise ValueError(f"marker id {exc.args[0]} is not on the board (ids {board.ids.tolist()})") from None
+    return board.corners_board_m()[rows]
