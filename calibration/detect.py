@@ -99,7 +99,7 @@ class MarkerDetector:
         self._detector = cv2.aruco.ArucoDetector(aruco_dictionary(board.dictionary), self.config.parameters())
         self._board_ids = set(board.ids.tolist())
 
-    def detect(self, image: np.ndarray, roi_px: tuple[int, int, int, int] | None = None) -> MarkerDetections:
+    def detect(self, image: np.ndarray, roi_px: tuple[float, float, float, float] | None = None) -> MarkerDetections:
         """(H, W) or (H, W, 3) uint8 image -> the board's markers, corners in full-image px.
 
         ``roi_px = (x, y, w, h)`` limits the search to that rectangle (clipped to the image). Ids not on the
@@ -133,9 +133,9 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"expected an (H, W) or (H, W, 3) image, got shape {image.shape}")
 
 
-def clip_roi(roi_px: tuple[int, int, int, int], width_px: int, height_px: int) -> tuple[int, int, int, int]:
+def clip_roi(roi_px: tuple[float, float, float, float], width_px: int, height_px: int) -> tuple[int, int, int, int]:
     """``(x, y, w, h)`` -> ``(x0, y0, x1, y1)`` clipped to a ``width_px`` x ``height_px`` image."""
-    x, y, w, h = (int(round(v)) for v in roi_px)
+    x, y, w, h = (round(float(v)) for v in roi_px)
     return max(x, 0), max(y, 0), min(x + w, width_px), min(y + h, height_px)
 
 
