@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from calibration.boards import MarkerBoard, aruco_dictionary
+from calibration.edges import refine_corners_by_edges
 
 _REFINEMENT = {
     "none": cv2.aruco.CORNER_REFINE_NONE,
@@ -29,16 +30,23 @@ class DetectorConfig:
     Attributes:
         refinement: corner refinement, one of none, subpix, contour, apriltag. Sub-pixel refinement on the
             marker's own black-white corners is the most precise on sharp and mildly blurred images.
-        refine_win_px: half-size of the sub-pixel refinement window.
+        refine_win_px: largest half-size of the sub-pixel refinement window.
+        refine_win_rel: the window's half-size as a fraction of the marker's module (bit) size. OpenCV's default,
+            0.3, leaves a 3x3 window on markers under about 20 px, where cornerSubPix slides off the corner;
+            0.75 keeps it inside the black border and clear of the inner bits' edges.
         adaptive_win_step: step between the adaptive-threshold window sizes tried (3..23 px); a finer step
             finds more markers in soft or unevenly lit images at a small cost.
         min_perimeter_rate: smallest marker perimeter accepted, as a fraction of the image's larger side.
+        edge_refine: then locate each marker's corners on its four edges (calibration.edges), several times
+            more precise than any corner-window method on small, blurred markers.
     """
 
     refinement: str = field(default="subpix")
     refine_win_px: int = 5
+    refine_win_rel: float = 0.75
     adaptive_win_step: int = 4
     min_perimeter_rate: float = 0.02
+    edge_refine: bool = True
 
     def __post_init__(self) -> None:
         if self.refinement not in _REFINEMENT:
@@ -46,6 +54,8 @@ class DetectorConfig:
         if self.refine_win_px < 1 or self.adaptive_win_step < 1:
             raise ValueError(f"refine_win_px and adaptive_win_step must be >= 1, got "
                              f"{self.refine_win_px} and {self.adaptive_win_step}")
+        if not 0.0 < self.refine_win_rel <= 1.0:
+            raise ValueError(f"refine_win_rel must be in (0, 1], got {self.refine_win_rel}")
         if not 0.0 < self.min_perimeter_rate < 4.0:
             raise ValueError(f"min_perimeter_rate must be in (0, 4), got {self.min_perimeter_rate}")
 
@@ -53,6 +63,7 @@ class DetectorConfig:
         p = cv2.aruco.DetectorParameters()
         p.cornerRefinementMethod = _REFINEMENT[self.refinement]
         p.cornerRefinementWinSize = self.refine_win_px
+        p.relativeCornerRefinmentWinSize = self.refine_win_rel
         p.cornerRefinementMaxIterations = 50
         p.cornerRefinementMinAccuracy = 0.01
         p.adaptiveThreshWinSizeStep = self.adaptive_win_step
@@ -67,16 +78,23 @@ class MarkerDetections:
     Attributes:
         ids: (M,) int64 marker ids, unique, ascending.
         corners_px: (M, 4, 2) float64 corners (TL, TR, BR, BL of the marker image), full-image pixels.
+        refined: (M,) bool, whether edge refinement located the marker's four sides (all True when it was
+            not asked for). A marker whose edges cannot be found is often partly covered.
     """
 
     ids: np.ndarray
     corners_px: np.ndarray
+    refined: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         ids = np.asarray(self.ids, dtype=np.int64).reshape(-1)
         corners = np.asarray(self.corners_px, dtype=np.float64).reshape(len(ids), 4, 2)
+        refined = np.ones(len(ids), bool) if self.refined is None else np.asarray(self.refined, bool).reshape(-1)
+        if refined.shape != ids.shape:
+            raise ValueError(f"refined must have shape {ids.shape}, got {refined.shape}")
         object.__setattr__(self, "ids", ids)
         object.__setattr__(self, "corners_px", corners)
+        object.__setattr__(self, "refined", refined)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -87,17 +105,26 @@ class MarkerDetections:
 
     def select(self, keep: np.ndarray) -> MarkerDetections:
         """(M,) bool mask or index array -> the detections it picks."""
-        return MarkerDetections(self.ids[keep], self.corners_px[keep])
+        assert self.refined is not None  # set in __post_init__
+        return MarkerDetections(self.ids[keep], self.corners_px[keep], self.refined[keep])
 
 
 class MarkerDetector:
-    """Detects one board's markers; reusable across frames (keeps the OpenCV detector)."""
+    """Detects one board's markers; reusable across frames (keeps the OpenCV detector).
 
-    def __init__(self, board: MarkerBoard, config: DetectorConfig | None = None) -> None:
+    With the camera's ``K`` (3, 3) and ``dist`` (5,), edge refinement fits the sides as straight lines in
+    undistorted coordinates, exact even where the lens bends them.
+    """
+
+    def __init__(self, board: MarkerBoard, config: DetectorConfig | None = None, *,
+                 K: np.ndarray | None = None, dist: np.ndarray | None = None) -> None:
         self.board = board
         self.config = config or DetectorConfig()
-        self._detector = cv2.aruco.ArucoDetector(aruco_dictionary(board.dictionary), self.config.parameters())
+        dictionary = aruco_dictionary(board.dictionary)
+        self._detector = cv2.aruco.ArucoDetector(dictionary, self.config.parameters())
+        self._bits = int(dictionary.markerSize)
         self._board_ids = set(board.ids.tolist())
+        self._K, self._dist = K, dist
 
     def detect(self, image: np.ndarray, roi_px: tuple[float, float, float, float] | None = None) -> MarkerDetections:
         """(H, W) or (H, W, 3) uint8 image -> the board's markers, corners in full-image px.
@@ -121,7 +148,12 @@ class MarkerDetector:
         good = {int(i) for i, c in zip(unique, counts, strict=True) if c == 1} & self._board_ids
         keep = np.array([int(i) in good for i in ids], dtype=bool)
         order = np.argsort(ids[keep], kind="stable")
-        return MarkerDetections(ids[keep][order], pts[keep][order])
+        ids, pts = ids[keep][order], pts[keep][order]
+        if not self.config.edge_refine or len(ids) == 0:
+            return MarkerDetections(ids, pts)
+        full = to_gray(image)
+        refined_px, ok = refine_corners_by_edges(full, pts, self._bits, K=self._K, dist=self._dist)
+        return MarkerDetections(ids, refined_px, ok)
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:

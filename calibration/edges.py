@@ -34,7 +34,7 @@ class EdgeRefineConfig:
     side_trim: float = 0.12
     reach_modules: float = 0.6
     step_px: float = 0.25
-    max_shift_px: float = 4.0
+    max_shift_px: float = 6.0
 
     def __post_init__(self) -> None:
         if self.samples_per_side < 3:

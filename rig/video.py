@@ -49,7 +49,8 @@ class VideoInfo:
     fourcc: str
 
 
-def _open(path: Path) -> cv2.VideoCapture:
+def open_video(path: Path) -> cv2.VideoCapture:
+    """A cv2.VideoCapture (FFmpeg backend) of ``path``; MediaError when missing or unreadable."""
     path = Path(path)
     if not path.is_file():
         raise MediaError(f"{path}: video file does not exist")
@@ -64,7 +65,7 @@ def probe_video(path: Path, *, count_frames: bool = False) -> VideoInfo:
 
     Raises MediaError for a missing, unreadable or empty file.
     """
-    cap = _open(path)
+    cap = open_video(path)
     try:
         code = int(cap.get(cv2.CAP_PROP_FOURCC))
         fourcc = "".join(chr((code >> (8 * i)) & 0xFF) for i in range(4)).strip("\x00")
@@ -85,7 +86,7 @@ def probe_video(path: Path, *, count_frames: bool = False) -> VideoInfo:
 
 def iter_frames(path: Path, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
     """Yield ``(index, (H, W, 3) uint8 BGR frame)`` for frames ``start <= index < stop``, decoding once."""
-    cap = _open(path)
+    cap = open_video(path)
     try:
         index = 0
         while stop is None or index < stop:

@@ -1,9 +1,79 @@
-"""Placeholder being written now; replaced by its real subcommand."""
+"""``rig calibrate room``: the ceiling camera's pose in the room from a floor board or measured floor points."""
 
 from __future__ import annotations
 
 import argparse
+import textwrap
+from pathlib import Path
+
+_EPILOG = textwrap.dedent("""\
+    reference (exactly one):
+      --board FLOOR_BOARD.yaml --board-pose POSE.yaml   board pose file with a board_to_room block
+                                                        (p_room = rotation @ p_board + translation_m)
+      --board FLOOR_BOARD.yaml --board-at X Y YAW_DEG   board origin at room (X, Y) on the floor, face up,
+                                                        its u axis turned YAW_DEG from room x towards y
+      --points POINTS.csv|.yaml                         measured floor points, at least 4 (6+ spread
+                                                        over the image recommended), no 3 on a line
+
+    points file, CSV: a header row, then one row per point ('#' comments; z_m and name optional):
+        name,x_m,y_m,u_px,v_px
+        door corner,0.00,0.00,112.4,80.1
+    points file, YAML:
+        points:
+          - {name: door corner, x_m: 0.0, y_m: 0.0, u_px: 112.4, v_px: 80.1}
+          - [1.50, 1.25, 401.0, 298.7]      # [x_m, y_m, u_px, v_px]
+
+    A video source: corners are averaged over up to 30 frames spread over it (camera and board still).
+    Writes ROOM.yaml and, unless --no-plot, ROOM_check.png beside it: detected corners (green),
+    reprojected ones (red), the room outline and a 0.5 m floor grid drawn through the estimated pose.
+    """)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    pass
+    p = sub.add_parser(
+        "room", help="ceiling camera pose in the room (room.yaml) from a floor board or measured floor points",
+        description="Estimate the ceiling camera's pose in the room frame and write room.yaml (camera_to_room).",
+        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("source", metavar="IMAGE_OR_VIDEO", help="ceiling camera image (.png, .jpg, ...) or video")
+    p.add_argument("--intrinsics", required=True, metavar="CAMERA_INFO.yaml",
+                   help="the ceiling camera's intrinsics (ROS camera_info YAML), for this resolution")
+    p.add_argument("--board", metavar="FLOOR_BOARD.yaml", help="the floor reference board (board YAML)")
+    pose = p.add_mutually_exclusive_group()
+    pose.add_argument("--board-pose", metavar="POSE.yaml", help="the board's room pose (board_to_room block)")
+    pose.add_argument("--board-at", nargs=3, type=float, metavar=("X", "Y", "YAW_DEG"),
+                      help="the board's room pose inline: origin at room (X, Y) m on the floor, yaw in degrees")
+    p.add_argument("--points", metavar="POINTS.csv", help="measured floor points instead of a board (see below)")
+    p.add_argument("--room-size", required=True, nargs=2, type=float, metavar=("W", "D"),
+                   help="room extent in x (along the relay wall) and y, metres")
+    p.add_argument("--out", required=True, metavar="ROOM.yaml", help="room.yaml to write")
+    p.add_argument("--no-plot", action="store_true", help="do not write the <out stem>_check.png overlay")
+    p.set_defaults(func=cmd_calibrate_room)
+
+
+def cmd_calibrate_room(args: argparse.Namespace) -> int:
+    from rig.room_calib import board_pose_at, calibrate_room
+
+    board_pose = board_pose_at(*args.board_at) if args.board_at is not None else None
+    report = calibrate_room(
+        Path(args.source), Path(args.intrinsics),
+        board_path=Path(args.board) if args.board else None,
+        board_pose_path=Path(args.board_pose) if args.board_pose else None,
+        board_pose=board_pose,
+        points_path=Path(args.points) if args.points else None,
+        room_size_m=(args.room_size[0], args.room_size[1]),
+        out_path=Path(args.out), plot=not args.no_plot)
+    pose = report.pose
+    x, y, z = pose.T_room_from_cam.translation_m
+    used = (f"{pose.markers_used} markers, {pose.points_used} corners" if report.method == "board"
+            else f"{pose.points_used} measured points")
+    if report.frames_used > 1:
+        used += f", averaged over {report.frames_used} frames"
+    print(f"wrote {report.out_path} ({report.method}: {used})")
+    print(f"  residual     {pose.residual_rms_px:.3f} px RMS, {pose.residual_max_px:.3f} px max")
+    print(f"  camera       x {x:.3f} m, y {y:.3f} m in the room, {z:.3f} m above the floor")
+    print(f"  tilt         {pose.tilt_deg:.2f} deg from straight down")
+    if report.check_path is not None:
+        print(f"  check image  {report.check_path}")
+    for w in pose.warnings:
+        print(f"  warning: {w}")
+    return 0

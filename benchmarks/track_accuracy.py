@@ -1,0 +1,83 @@
+"""Accuracy of `rig track` against the simulator's ground truth (RMS / max x-y error, share measured).
+
+    python benchmarks/track_accuracy.py [--out /tmp/bench_track] [--width 1920 --height 1080] [--walk-s 12]
+        [--seeds 0 1 2] [--lossy] [--reuse]
+
+Simulates one session per seed (ceiling camera at the given size, motion blur and noise on, the
+default 4 x 3 m room), tracks its ceiling video with the default policy (all four markers) and
+compares each measured frame's board origin with the simulator's true position at mid-exposure.
+"Non-occluded" frames are those where the whole board is in view and no marker is covered.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from rig.sim.config import build_config
+from rig.sim.session import simulate_session
+from rig.track import TrackConfig, run_track
+from rig.track_io import load_track_csv
+
+
+def evaluate(session: Path, take: str, config: TrackConfig, out: Path) -> dict[str, float]:
+    raw = session / "raw" / take
+    video = next(p for p in raw.iterdir() if p.stem == "ceiling" and p.suffix != ".csv")
+    cal = session / "calibration"
+    summary = run_track(video, cal / "ceiling_camera_info.yaml", cal / "room.yaml", cal / "head_board.yaml",
+                        out / f"{session.name}_{take}.csv", config=config, plot=True)
+    track = load_track_csv(summary.csv_path)
+    with (session / "truth" / take / "ceiling.csv").open(newline="") as fh:
+        truth = list(csv.DictReader(fh))
+    xy_true = np.array([[float(r["x_m"]), float(r["y_m"])] for r in truth])
+    clear = np.array([r["board_in_view"] == "1" and not r["hidden_markers"] for r in truth])
+    err_mm = 1000.0 * np.linalg.norm(track.position_room_m[:, :2] - xy_true, axis=1)
+    measured = track.valid
+    e = err_mm[measured]
+    return {"frames": len(track.valid), "non_occluded": int(clear.sum()), "measured": int(measured.sum()),
+            "measured_of_non_occluded": float(np.mean(measured[clear])),
+            "measured_while_occluded": int(np.sum(measured & ~clear)),
+            "rms_mm": float(np.sqrt(np.mean(e ** 2))), "max_mm": float(e.max()), "median_mm": float(np.median(e)),
+            "track_fps": summary.frames / summary.seconds}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="/tmp/bench_track")
+    ap.add_argument("--width", type=int, default=1920)
+    ap.add_argument("--height", type=int, default=1080)
+    ap.add_argument("--walk-s", type=float, default=12.0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--lossy", action="store_true", help="MJPG ceiling video instead of FFV1")
+    ap.add_argument("--reuse", action="store_true", help="reuse sessions already simulated in --out")
+    args = ap.parse_args()
+    out = Path(args.out)
+    rows = []
+    for seed in args.seeds:
+        session = out / f"seed{seed}"
+        if not (args.reuse and (session / "session.yaml").is_file()):
+            ceiling = {"width_px": args.width, "height_px": args.height}
+            if args.lossy:
+                ceiling["codec"] = "MJPG"
+            cfg = build_config("default", overrides={"seed": seed, "charuco_frames": 0, "ceiling": ceiling,
+                                                     "timing": {"walk_s": args.walk_s}})
+            simulate_session(session, cfg, overwrite=True, progress=True)
+        result = evaluate(session, "take01", TrackConfig(), out)
+        result["seed"] = seed
+        rows.append(result)
+        print(json.dumps(result), flush=True)
+    allerr = {k: float(np.median([r[k] for r in rows])) for k in ("rms_mm", "max_mm", "measured_of_non_occluded")}
+    print(f"median over seeds: RMS {allerr['rms_mm']:.2f} mm, max {allerr['max_mm']:.2f} mm, "
+          f"{100 * allerr['measured_of_non_occluded']:.1f} % of non-occluded frames measured; "
+          f"worst max {max(r['max_mm'] for r in rows):.2f} mm, "
+          f"occluded frames measured: {sum(r['measured_while_occluded'] for r in rows)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
