@@ -21,6 +21,8 @@ from calibration.room import RigidTransform
 
 # A pose candidate needs this much more error than the best before it is no longer a plausible twin.
 _AMBIGUITY_RATIO = 2.0
+# Errors below this are corner noise: a ratio between two such errors says nothing about which is right.
+_NOISE_FLOOR_PX = 0.1
 # Two candidates closer than this (degrees) are the same solution found twice.
 _SAME_POSE_DEG = 1.0
 
@@ -95,8 +97,9 @@ def estimate_board_pose(detections: MarkerDetections, board: MarkerBoard, cam: C
     """(M, 4, 2) px marker corners -> the board's pose, or None when no pose explains them.
 
     ``prior`` (the previous frame's ``T_cam_from_board``) seeds one more candidate and, among
-    candidates whose errors are within a factor of 2, the one whose rotation is closest to the
-    prior wins. Without a prior the lowest error wins.
+    candidates whose errors are within a factor of 2 (of the best error, or of 0.1 px when that is
+    smaller: below it the difference is corner noise), the one whose rotation is closest to the prior
+    wins. Without a prior the lowest error wins.
     """
     if len(detections) == 0:
         return None
@@ -111,7 +114,7 @@ def estimate_board_pose(detections: MarkerDetections, board: MarkerBoard, cam: C
     # Distinct runner-up: the best candidate that is a different solution, not the same one twice.
     rivals = [int(i) for i in order[1:]
               if rotation_angle_deg(cands[i].rotation, cands[best].rotation) > _SAME_POSE_DEG]
-    floor = max(float(errs[best]), 1e-6)
+    floor = max(float(errs[best]), _NOISE_FLOOR_PX)
     ambiguity = float(errs[rivals[0]]) / floor if rivals else float("inf")
     chosen, used_prior = best, False
     if prior is not None and rivals and ambiguity < _AMBIGUITY_RATIO:

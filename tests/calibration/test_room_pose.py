@@ -33,22 +33,6 @@ ROOM_SIZE = (3.0, 2.5)
 
 
 @dataclass(frozen=True)
-class WideSubpixConfig(DetectorConfig):
-    """The shared detector with OpenCV's relative sub-pixel window raised (0.3 -> 0.75 of a marker module).
-
-    Test-only: shows what the pose estimate gives once corners are refined properly on 15 px markers
-    (see the note on detect.py in the room-calibration report).
-    """
-
-    relative_win: float = 0.75
-
-    def parameters(self) -> cv2.aruco.DetectorParameters:
-        p = super().parameters()
-        p.relativeCornerRefinmentWinSize = self.relative_win
-        return p
-
-
-@dataclass(frozen=True)
 class Example:
     cam: CameraIntrinsics
     board: MarkerBoard
@@ -86,16 +70,16 @@ def floor_grid_m(room_size_m: tuple[float, float], step_m: float = 0.5) -> np.nd
 
 
 def test_example_board_with_shared_detector(example: Example) -> None:
-    # Measured with detect.py as it is (OpenCV clamps its sub-pixel window to 3x3 px on these 15 px
-    # markers): 147 mm, 2.85 deg, 0.885 px RMS, 0.24 px and 2.4 mm at the room centre. The thresholds
-    # leave ~20% margin; they are loose because of the detector, see the WideSubpix test for the PnP.
+    # Measured with the shared detector (edge-refined corners): 9.0 mm, 0.17 deg, 0.046 px RMS
+    # (0.071 max); 0.021 px and 0.20 mm at the room centre; 0.39 px at worst over the floor (0.5 m grid).
+    # The camera's position along its axis is what one 0.45 m board 2.9 m away pins down least.
     detections = MarkerDetector(example.board).detect(example.image)
     assert detections.ids.tolist() == [10, 11, 12, 13]
     result = pose_from_board(example.cam, example.board, detections, example.T_room_from_board,
                              room_size_m=ROOM_SIZE)
     err_mm, err_deg = pose_errors(result.T_room_from_cam, example.T_room_from_cam_true)
-    assert err_mm < 180.0 and err_deg < 3.3, (err_mm, err_deg)
-    assert result.residual_rms_px < 1.1 and result.residual_max_px < 1.6
+    assert err_mm < 13.0 and err_deg < 0.25, (err_mm, err_deg)
+    assert result.residual_rms_px < 0.1 and result.residual_max_px < 0.15
     assert result.points_used == 16 and result.markers_used == 4
     assert result.warnings == ()
     assert np.isinf(result.ambiguity_ratio)  # the two IPPE poses converge to one: nothing to choose
@@ -104,20 +88,24 @@ def test_example_board_with_shared_detector(example: Example) -> None:
     centre_m = np.array([[1.5, 1.25, 0.0]])
     px_true = project_room_points(example.cam, example.T_room_from_cam_true, centre_m)
     px_est = project_room_points(example.cam, result.T_room_from_cam, centre_m)
-    assert np.linalg.norm(px_true - px_est) < 0.5
+    assert np.linalg.norm(px_true - px_est) < 0.1
     back_m = pixels_to_floor(example.cam, result.T_room_from_cam, px_true)
-    assert 1000.0 * np.linalg.norm(back_m - centre_m) < 5.0
+    assert 1000.0 * np.linalg.norm(back_m - centre_m) < 1.0
+    grid_m = floor_grid_m(ROOM_SIZE)
+    diff_px = (project_room_points(example.cam, result.T_room_from_cam, grid_m)
+               - project_room_points(example.cam, example.T_room_from_cam_true, grid_m))
+    assert np.nanmax(np.linalg.norm(diff_px, axis=1)) < 0.6
 
 
-def test_example_board_with_wide_subpixel_window(example: Example) -> None:
-    # Measured: 11.9 mm, 0.256 deg, 0.241 px RMS (0.333 max); 0.012 px and 0.12 mm at the room centre;
-    # 0.60 px at worst over the whole floor (0.5 m grid).
-    detections = MarkerDetector(example.board, WideSubpixConfig()).detect(example.image)
+def test_example_board_with_opencv_subpixel_corners_only(example: Example) -> None:
+    # Without edge refinement (OpenCV's cornerSubPix, window 0.75 module): 11.9 mm, 0.256 deg, 0.241 px
+    # RMS (0.333 max); 0.012 px and 0.12 mm at the room centre; 0.60 px at worst over the floor.
+    detections = MarkerDetector(example.board, DetectorConfig(edge_refine=False)).detect(example.image)
     result = pose_from_board(example.cam, example.board, detections, example.T_room_from_board,
                              room_size_m=ROOM_SIZE)
     err_mm, err_deg = pose_errors(result.T_room_from_cam, example.T_room_from_cam_true)
     assert err_mm < 20.0 and err_deg < 0.4, (err_mm, err_deg)
-    assert result.residual_rms_px < 0.35
+    assert result.residual_rms_px < 0.35 and not result.residual_rms_px < 0.1  # edges do better (above)
     centre_m = np.array([[1.5, 1.25, 0.0]])
     px_true = project_room_points(example.cam, example.T_room_from_cam_true, centre_m)
     assert np.linalg.norm(px_true - project_room_points(example.cam, result.T_room_from_cam, centre_m)) < 0.1

@@ -61,12 +61,12 @@ def test_board_pose_file(cal: Path, truth: RigidTransform, tmp_path: Path, capsy
     assert "residual" in stdout and "above the floor" in stdout and "tilt" in stdout
     room = load_room(out)
     assert room.room_size_m == (3.0, 2.5)
-    # Shared detector as it is: 147 mm, 2.85 deg (see tests/calibration/test_room_pose.py).
-    assert_close(room.T_room_from_cam, truth, 180.0, 3.3)
+    # 9.0 mm, 0.17 deg measured (see tests/calibration/test_room_pose.py).
+    assert_close(room.T_room_from_cam, truth, 13.0, 0.25)
     data = yaml.safe_load(out.read_text())
     assert set(CONTRACT_EXTRAS) <= set(data)
     assert data["method"] == "board" and data["points_used"] == 16 and data["markers_used"] == 4
-    assert data["residual_px"] < 1.1 and data["residual_max_px"] >= data["residual_px"]
+    assert data["residual_px"] < 0.1 and data["residual_max_px"] >= data["residual_px"]
     assert data["source"].endswith("floor_board.png") and data["intrinsics"].endswith("ceiling_camera_info.yaml")
     check = cv2.imread(str(tmp_path / "room_check.png"))
     assert check is not None and check.shape == (1200, 1600, 3)
@@ -99,7 +99,7 @@ def test_video_source_averages_frames(cal: Path, truth: RigidTransform, tmp_path
                             board_pose_path=cal / "floor_board_pose.yaml", room_size_m=(3.0, 2.5),
                             out_path=tmp_path / "room.yaml", plot=False)
     assert report.frames_used == 6 and report.method == "board"
-    assert_close(report.room.T_room_from_cam, truth, 180.0, 3.3)
+    assert_close(report.room.T_room_from_cam, truth, 13.0, 0.25)
     assert load_room(tmp_path / "room.yaml").extra is not None
 
 
@@ -238,8 +238,9 @@ def test_reference_options_are_checked(cal: Path, tmp_path: Path, capsys: pytest
 
 
 def test_fresh_simulated_session_is_right_or_refused(sim_session: Path, tmp_path: Path) -> None:
-    # The tiny preset's floor board is small (640x480, markers ~12 px, only 2 of 4 detected today): the
-    # pose is then ambiguous (the best solution was 515 mm off) and must be refused, never written wrong.
+    # The tiny preset's floor board is small (640x480, markers ~12 px, 2 of 4 detected): with OpenCV's
+    # corners the pose was ambiguous (best solution 515 mm off) and refused; with edge-refined corners
+    # it is found 32 mm off, with a warning about the missing markers. Either way never written wrong.
     cal, out = sim_session / "calibration", tmp_path / "room.yaml"
     truth = load_room(sim_session / "truth" / "room.yaml")
     try:
@@ -250,4 +251,5 @@ def test_fresh_simulated_session_is_right_or_refused(sim_session: Path, tmp_path
         assert "ambiguous" in str(exc) or "not found" in str(exc), str(exc)
         assert not out.exists()
         return
-    assert_close(report.room.T_room_from_cam, truth.T_room_from_cam, 180.0, 3.3)
+    assert_close(report.room.T_room_from_cam, truth.T_room_from_cam, 45.0, 1.0)
+    assert any("not detected" in w for w in report.pose.warnings)
