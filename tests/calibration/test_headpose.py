@@ -10,8 +10,13 @@ from calibration.boards import MarkerBoard, aruco_dictionary, square_board
 from calibration.camera import CameraIntrinsics
 from calibration.detect import DetectorConfig, MarkerDetections, MarkerDetector, board_object_points
 from calibration.edges import refine_corners_by_edges
-from calibration.headpose import (board_bbox_px, estimate_board_pose, reprojection_rms_px, rotation_angle_deg,
-                                  yaw_roll_pitch)
+from calibration.headpose import (
+    board_bbox_px,
+    estimate_board_pose,
+    reprojection_rms_px,
+    rotation_angle_deg,
+    yaw_roll_pitch,
+)
 from calibration.room import RigidTransform, rotation_from_rpy
 
 CAM = CameraIntrinsics(1280, 960, np.array([[700.0, 0, 639.5], [0, 702.0, 479.5], [0, 0, 1]]),
@@ -111,7 +116,7 @@ def render_marker(marker_id: int, corners_px: np.ndarray, size: tuple[int, int],
                               borderValue=255.0)
     img = cv2.resize(big, size, interpolation=cv2.INTER_AREA) * 0.7 + 20.0
     if blur_px > 0:
-        k = np.ones((1, int(round(blur_px)) * 2 + 1), np.float32)
+        k = np.ones((1, round(blur_px) * 2 + 1), np.float32)
         img = cv2.filter2D(img, -1, k / k.sum())  # symmetric horizontal motion blur
     img += rng.normal(0.0, noise, img.shape)
     return np.clip(img, 0, 255).astype(np.uint8)

@@ -189,7 +189,7 @@ def test_track_csv_reader_names_the_problem(tmp_path: Path, tracked: Path) -> No
     lines = tracked.read_text().splitlines()
     skipped = tmp_path / "skip.csv"
     skipped.write_text("\n".join([lines[0], lines[1], lines[3]]) + "\n")
-    with pytest.raises(ConfigError, match="row 3.frame"):
+    with pytest.raises(ConfigError, match=r"row 3\.frame"):
         load_track_csv(skipped)
     shutil.copy(tracked, tmp_path / "copy.csv")
     assert len(load_track_csv(tmp_path / "copy.csv").frame) == 326
