@@ -158,11 +158,14 @@ class MarkerDetector:
 
 def to_gray(image: np.ndarray) -> np.ndarray:
     """(H, W) or (H, W, 3) BGR uint8 -> (H, W) uint8."""
-    if image.ndim == 2:
-        return image
-    if image.ndim == 3 and image.shape[2] == 3:
-        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    raise ValueError(f"expected an (H, W) or (H, W, 3) image, got shape {image.shape}")
+    arr = np.asarray(image)
+    if arr.dtype != np.uint8:
+        raise ValueError(f"image must be uint8, got {arr.dtype}")
+    if arr.ndim == 2:
+        return arr
+    if arr.ndim == 3 and arr.shape[2] == 3:
+        return cv2.cvtColor(arr, cv2.COLOR_BGR2GRAY)
+    raise ValueError(f"image must have shape (H, W) or (H, W, 3), got {arr.shape}")
 
 
 def clip_roi(roi_px: tuple[float, float, float, float], width_px: int, height_px: int) -> tuple[int, int, int, int]:

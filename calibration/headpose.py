@@ -17,7 +17,7 @@ import numpy as np
 from calibration.boards import MarkerBoard
 from calibration.camera import CameraIntrinsics
 from calibration.detect import MarkerDetections, board_object_points
-from calibration.room import RigidTransform
+from calibration.room import RigidTransform, rotation_angle_deg
 
 # A pose candidate needs this much more error than the best before it is no longer a plausible twin.
 _AMBIGUITY_RATIO = 2.0
@@ -45,12 +45,6 @@ class BoardPose:
     markers: int
     ambiguity: float
     used_prior: bool
-
-
-def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """(3, 3), (3, 3) rotations -> angle of ``R_a^T R_b`` in degrees."""
-    c = (np.trace(R_a.T @ R_b) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 def _to_transform(rvec: np.ndarray, tvec: np.ndarray) -> RigidTransform:

@@ -27,6 +27,7 @@ import numpy as np
 
 from calibration.boards import CharucoSpec, aruco_dictionary, dictionary_size
 from calibration.camera import CameraIntrinsics
+from calibration.detect import to_gray
 
 log = logging.getLogger(__name__)
 
@@ -114,18 +115,6 @@ class CharucoViewDetector:
 def detect_charuco(image: np.ndarray, spec: CharucoSpec, frame: int = 0) -> CharucoView:
     """(H, W) or (H, W, 3) uint8 image -> its ChArUco view (one-off; use CharucoViewDetector for many)."""
     return CharucoViewDetector(spec).detect(image, frame)
-
-
-def to_gray(image: np.ndarray) -> np.ndarray:
-    """(H, W) or (H, W, 3) BGR uint8 -> (H, W) uint8."""
-    arr = np.asarray(image)
-    if arr.dtype != np.uint8:
-        raise ValueError(f"image must be uint8, got {arr.dtype}")
-    if arr.ndim == 2:
-        return arr
-    if arr.ndim == 3 and arr.shape[2] == 3:
-        return cv2.cvtColor(arr, cv2.COLOR_BGR2GRAY)
-    raise ValueError(f"image must have shape (H, W) or (H, W, 3), got {arr.shape}")
 
 
 def board_sharpness(gray: np.ndarray, corners_px: np.ndarray) -> float:
@@ -638,4 +627,4 @@ def _check_size(image_size: tuple[int, int]) -> tuple[int, int]:
 __all__ = ["COMMON_DICTIONARIES", "CalibrationConfig", "CharucoView", "CharucoViewDetector", "IntrinsicsResult",
            "NotEnoughViewsError", "RejectedView", "SelectionConfig", "board_outline_px", "board_sharpness",
            "calibrate_views", "count_markers", "coverage_fraction", "detect_charuco", "diagnose_detection",
-           "grid_cells_of", "grid_shape", "select_views", "to_gray", "view_points"]
+           "grid_cells_of", "grid_shape", "select_views", "view_points"]

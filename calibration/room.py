@@ -60,6 +60,12 @@ def is_rotation(R: np.ndarray, tol: float = 1e-6) -> bool:
     return bool(np.allclose(R @ R.T, np.eye(3), atol=tol) and abs(np.linalg.det(R) - 1.0) < tol)
 
 
+def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """(3, 3), (3, 3) rotations -> the angle of the rotation taking one to the other, degrees."""
+    c = (float(np.trace(np.asarray(R_a).T @ np.asarray(R_b))) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
 def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """Rotation (3, 3) = Rz(yaw) @ Ry(pitch) @ Rx(roll), radians."""
     cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)

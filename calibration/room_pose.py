@@ -28,7 +28,7 @@ import numpy as np
 from calibration.boards import MarkerBoard
 from calibration.camera import CameraIntrinsics
 from calibration.detect import MarkerDetections, board_object_points
-from calibration.room import RigidTransform
+from calibration.room import RigidTransform, rotation_angle_deg
 
 #: Fewest points a planar pose is solved from: the plane-to-image homography needs 4.
 MIN_POINTS = 4
@@ -222,12 +222,6 @@ def camera_tilt_deg(T_room_from_cam: RigidTransform) -> float:
     return math.degrees(math.acos(float(np.clip(-axis_room[2], -1.0, 1.0))))
 
 
-def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """(3, 3), (3, 3) rotations -> the angle of the rotation taking one to the other, degrees."""
-    c = (float(np.trace(np.asarray(R_a).T @ np.asarray(R_b))) - 1.0) / 2.0
-    return math.degrees(math.acos(float(np.clip(c, -1.0, 1.0))))
-
-
 def project_room_points(cam: CameraIntrinsics, T_room_from_cam: RigidTransform, points_room_m: np.ndarray
                         ) -> np.ndarray:
     """(N, 3) m in the room frame -> (N, 2) px (NaN for points behind the camera)."""
@@ -390,4 +384,4 @@ def _camera_warnings(T_room_from_cam: RigidTransform, room_size_m: tuple[float, 
 
 __all__ = ["MIN_POINTS", "AmbiguousPoseError", "RoomPoseConfig", "RoomPoseError", "RoomPoseResult",
            "camera_tilt_deg", "pixels_to_floor", "pose_from_board", "pose_from_floor_points",
-           "project_room_points", "rotation_angle_deg"]
+           "project_room_points"]

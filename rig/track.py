@@ -347,3 +347,36 @@ def write_outputs(track: TrackResult, out_csv: Path, attrs: dict[str, Any], room
     finally:
         for p in tmp.values():
             p.unlink(missing_ok=True)
+
+
+def session_track_path(session_folder: Path, take: str) -> Path:
+    """Where ``rig track SESSION`` writes a take's track: ``SESSION/processed/<take>/track.csv``."""
+    return Path(session_folder) / "processed" / take / "track.csv"
+
+
+def track_session(session: Path, *, takes: list[str] | None = None, config: TrackConfig | None = None,
+                  progress: bool = False, plot: bool = True, allow_truncated: bool = False
+                  ) -> list[tuple[str, TrackSummary]]:
+    """Track every take of a session (or those named) with the session's intrinsics, room and head board."""
+    from rig.session import load_session
+
+    sess = load_session(Path(session))
+    cal = sess.calibration
+    missing = [key for key, value in (("calibration.ceiling_intrinsics", cal.ceiling_intrinsics),
+                                      ("calibration.room", cal.room)) if value is None]
+    if missing:
+        raise ConfigError(sess.manifest, missing[0],
+                          "needed for tracking: run `rig calibrate intrinsics` / `rig calibrate room` and add it")
+    assert cal.ceiling_intrinsics is not None and cal.room is not None
+    chosen = list(sess.takes) if not takes else [t for t in sess.takes if t.name in takes]
+    unknown = sorted(set(takes or []) - {t.name for t in sess.takes})
+    if unknown:
+        raise ConfigError(sess.manifest, "takes",
+                          f"no take called {unknown[0]!r} (takes: {', '.join(t.name for t in sess.takes)})")
+    results = []
+    for take in chosen:
+        summary = run_track(sess.path(take.ceiling), sess.path(cal.ceiling_intrinsics), sess.path(cal.room),
+                            sess.path(sess.boards.head), session_track_path(sess.folder, take.name), config=config,
+                            progress=progress, plot=plot, allow_truncated=allow_truncated)
+        results.append((take.name, summary))
+    return results

@@ -8,15 +8,28 @@ from pathlib import Path
 
 def cmd_track(args: argparse.Namespace) -> int:
     from rig.configio import load_dataclass
-    from rig.track import TrackConfig, run_track
+    from rig.errors import ConfigError
+    from rig.track import TrackConfig, run_track, track_session
 
     options = {"min_markers": args.min_markers, "max_reproj_px": args.max_reproj_px}
     if args.no_roi:
         options["roi"] = False
     config = load_dataclass(TrackConfig, {k: v for k, v in options.items() if v is not None}, "rig track options")
-    summary = run_track(Path(args.video), Path(args.intrinsics), Path(args.room), Path(args.board), Path(args.out),
-                        config=config, progress=not args.quiet, plot=not args.no_plot,
-                        allow_truncated=args.allow_truncated)
+    common = {"config": config, "progress": not args.quiet, "plot": not args.no_plot,
+              "allow_truncated": args.allow_truncated}
+    source = Path(args.video)
+    if source.is_dir():
+        given = [name for name in ("intrinsics", "room", "board", "out") if getattr(args, name)]
+        if given:
+            raise ConfigError("rig track", f"--{given[0]}", f"{source} is a session folder: its session.yaml names "
+                                                            "the intrinsics, room and head board (drop the option)")
+        for take, summary in track_session(source, takes=args.take, **common):
+            print(f"{take}: {summary.format()}")
+        return 0
+    needed = [name for name in ("intrinsics", "room", "board", "out") if not getattr(args, name)]
+    if needed:
+        raise ConfigError("rig track", f"--{needed[0]}", f"required when tracking one video ({source})")
+    summary = run_track(source, Path(args.intrinsics), Path(args.room), Path(args.board), Path(args.out), **common)
     print(summary.format())
     return 0
 
@@ -26,12 +39,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "track", help="measure the head board's room position in every frame of a ceiling video",
         description="Writes TRACK.csv (one row per frame: frame,x_m,y_m,z_m,valid,markers,reproj_px,...), "
                     "TRACK.h5 beside it (per-frame marker corners, board poses, inputs and settings) and "
-                    "TRACK_track.png (the path and, per frame, what was measured).")
-    p.add_argument("video", help="ceiling video")
-    p.add_argument("--intrinsics", required=True, help="ceiling camera_info YAML (rig calibrate intrinsics)")
-    p.add_argument("--room", required=True, help="room.yaml (rig calibrate room)")
-    p.add_argument("--board", required=True, help="head board YAML")
-    p.add_argument("--out", required=True, help="track CSV to write")
+                    "TRACK_track.png (the path and, per frame, what was measured). Given a session folder "
+                    "instead of a video, tracks every take (or --take) with the session's calibration into "
+                    "SESSION/processed/<take>/track.csv.")
+    p.add_argument("video", help="ceiling video, or a session folder")
+    p.add_argument("--intrinsics", help="ceiling camera_info YAML (rig calibrate intrinsics)")
+    p.add_argument("--room", help="room.yaml (rig calibrate room)")
+    p.add_argument("--board", help="head board YAML")
+    p.add_argument("--out", help="track CSV to write")
+    p.add_argument("--take", action="append", help="with a session folder: only this take (repeatable)")
     p.add_argument("--min-markers", type=int,
                    help="accept a position from this many markers (default: all of the board's, the paper's rule); "
                         "each row's rule column says which rule produced it")

@@ -14,10 +14,9 @@ from calibration.headpose import (
     board_bbox_px,
     estimate_board_pose,
     reprojection_rms_px,
-    rotation_angle_deg,
     yaw_roll_pitch,
 )
-from calibration.room import RigidTransform, rotation_from_rpy
+from calibration.room import RigidTransform, rotation_angle_deg, rotation_from_rpy
 
 CAM = CameraIntrinsics(1280, 960, np.array([[700.0, 0, 639.5], [0, 702.0, 479.5], [0, 0, 1]]),
                        np.array([-0.1, 0.012, 0.0005, -0.0004, 0.0]), "test")

@@ -16,7 +16,7 @@ import pytest
 from calibration.boards import MarkerBoard, load_board
 from calibration.camera import CameraIntrinsics, load_camera_info
 from calibration.detect import DetectorConfig, MarkerDetections, MarkerDetector
-from calibration.room import RigidTransform, load_room, load_transform, rotation_from_rpy
+from calibration.room import RigidTransform, load_room, load_transform, rotation_angle_deg, rotation_from_rpy
 from calibration.room_pose import (
     AmbiguousPoseError,
     RoomPoseError,
@@ -26,7 +26,6 @@ from calibration.room_pose import (
     pose_from_board,
     pose_from_floor_points,
     project_room_points,
-    rotation_angle_deg,
 )
 
 ROOM_SIZE = (3.0, 2.5)

@@ -12,8 +12,7 @@ import yaml
 
 from calibration.boards import MarkerBoard, load_board, save_board
 from calibration.camera import load_camera_info
-from calibration.room import RigidTransform, load_room, load_transform
-from calibration.room_pose import rotation_angle_deg
+from calibration.room import RigidTransform, load_room, load_transform, rotation_angle_deg
 from rig.cli import main
 from rig.errors import RigError
 from rig.room_calib import calibrate_room, load_floor_points

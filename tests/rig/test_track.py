@@ -193,3 +193,20 @@ def test_track_csv_reader_names_the_problem(tmp_path: Path, tracked: Path) -> No
         load_track_csv(skipped)
     shutil.copy(tracked, tmp_path / "copy.csv")
     assert len(load_track_csv(tmp_path / "copy.csv").frame) == 326
+
+
+def test_session_folder_tracks_every_take(example_session: Path, tracked: Path, tmp_path: Path,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    session = tmp_path / "example"
+    shutil.copytree(example_session, session)
+    assert main(["track", "-q", "--no-plot", str(session)]) == 0
+    assert "take01:" in capsys.readouterr().out
+    out = session / "processed" / "take01" / "track.csv"
+    assert out.read_text() == tracked.read_text()
+    assert out.with_suffix(".h5").is_file()
+    assert main(["track", "-q", str(session), "--room", "x.yaml"]) == 2
+    assert "session folder" in capsys.readouterr().err
+    assert main(["track", "-q", str(session), "--take", "take09"]) == 2
+    assert "take09" in capsys.readouterr().err
+    assert main(["track", "-q", str(example_session / "raw" / "take01" / "ceiling.avi")]) == 2
+    assert "--intrinsics" in capsys.readouterr().err

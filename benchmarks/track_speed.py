@@ -1,0 +1,70 @@
+"""Speed of `rig track` against decoding alone (cv2.VideoCapture reading every frame), as a ratio.
+
+    python benchmarks/track_speed.py [--session /tmp/bench_track/seed0] [--repeats 3]
+
+Uses a session written by benchmarks/track_accuracy.py (simulated 1920x1080 FFV1 ceiling video), or
+simulates one. Decoding alone and the whole `rig track` (decode, detect, refine, pose, write the CSV
+and HDF5; no plot) alternate, `--repeats` times each; the ratio of their median frame rates is what
+counts, since both run on the same noisy machine in the same minute.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+
+from rig.sim.config import build_config
+from rig.sim.session import simulate_session
+from rig.track import run_track
+
+
+def decode_only(video: Path) -> tuple[int, float]:
+    cap = cv2.VideoCapture(str(video), cv2.CAP_FFMPEG)
+    t0 = time.perf_counter()
+    n = 0
+    while True:
+        ok, _ = cap.read()
+        if not ok:
+            break
+        n += 1
+    cap.release()
+    return n, time.perf_counter() - t0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--session", default="/tmp/bench_track/seed0")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    session = Path(args.session)
+    if not (session / "session.yaml").is_file():
+        cfg = build_config("default", overrides={"seed": 0, "charuco_frames": 0, "timing": {"walk_s": 12.0},
+                                                 "ceiling": {"width_px": 1920, "height_px": 1080}})
+        simulate_session(session, cfg, overwrite=True, progress=True)
+    video = next(p for p in (session / "raw" / "take01").iterdir() if p.stem == "ceiling" and p.suffix != ".csv")
+    cal = session / "calibration"
+    decode_fps, track_fps = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(args.repeats):
+            n, s = decode_only(video)
+            decode_fps.append(n / s)
+            t0 = time.perf_counter()
+            summary = run_track(video, cal / "ceiling_camera_info.yaml", cal / "room.yaml", cal / "head_board.yaml",
+                                Path(tmp) / f"t{i}.csv", plot=False)
+            track_fps.append(summary.frames / (time.perf_counter() - t0))
+            print(f"run {i}: decode {decode_fps[-1]:.1f} frames/s, rig track {track_fps[-1]:.1f} frames/s "
+                  f"({summary.roi_frames}/{summary.frames} frames found in the window)", flush=True)
+    d, t = statistics.median(decode_fps), statistics.median(track_fps)
+    print(f"{video.name} {n} frames: decode {d:.1f} frames/s, rig track {t:.1f} frames/s, ratio {t / d:.3f} "
+          f"(medians of {args.repeats})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
