@@ -58,11 +58,13 @@ def main() -> int:
             summary = run_track(video, cal / "ceiling_camera_info.yaml", cal / "room.yaml", cal / "head_board.yaml",
                                 Path(tmp) / f"t{i}.csv", plot=False)
             track_fps.append(summary.frames / (time.perf_counter() - t0))
-            print(f"run {i}: decode {decode_fps[-1]:.1f} frames/s, rig track {track_fps[-1]:.1f} frames/s "
+            print(f"run {i}: decode {decode_fps[-1]:.1f} frames/s, rig track {track_fps[-1]:.1f} frames/s, "
+                  f"ratio {track_fps[-1] / decode_fps[-1]:.3f} "
                   f"({summary.roi_frames}/{summary.frames} frames found in the window)", flush=True)
     d, t = statistics.median(decode_fps), statistics.median(track_fps)
-    print(f"{video.name} {n} frames: decode {d:.1f} frames/s, rig track {t:.1f} frames/s, ratio {t / d:.3f} "
-          f"(medians of {args.repeats})")
+    per_run = statistics.median(tf / df for tf, df in zip(track_fps, decode_fps, strict=True))
+    print(f"{video.name} {n} frames: decode {d:.1f} frames/s, rig track {t:.1f} frames/s; ratio of medians "
+          f"{t / d:.3f}, median of per-run ratios {per_run:.3f} ({args.repeats} runs)")
     return 0
 
 

@@ -152,7 +152,8 @@ def calibrate_intrinsics(source: Path, board_path: Path, out_path: Path, *, came
                          config: CalibrationConfig | None = None) -> IntrinsicsRun:
     """Calibrate a camera from a ChArUco video or image folder and write ``out_path`` (camera_info YAML).
 
-    Extra keys written: ``reprojection_error_px``, ``views_used``, ``frames_used`` (frame numbers),
+    Extra keys written: ``reprojection_error_px``, ``frames_used`` and ``views_used`` (how many views went
+    into the calibration), ``view_frames`` (their frame numbers),
     ``views_rejected`` (frame numbers), ``view_errors_px``, ``coverage``, ``source``, ``board``,
     ``calibrated_at`` (ISO time, UTC) and ``warnings``; for an image folder also ``images_used``.
     With ``plot`` also ``<out stem>_coverage.png`` beside it.
@@ -183,8 +184,9 @@ def calibrate_intrinsics(source: Path, board_path: Path, out_path: Path, *, came
 
     extra: dict[str, object] = {
         "reprojection_error_px": round(result.rms_px, 4),
+        "frames_used": len(result.frames_used),
         "views_used": len(result.frames_used),
-        "frames_used": [int(f) for f in result.frames_used],
+        "view_frames": [int(f) for f in result.frames_used],
         "views_rejected": [int(r.frame) for r in result.rejected],
         "view_errors_px": [round(float(e), 4) for e in result.view_err_px],
         "coverage": round(result.coverage, 4),

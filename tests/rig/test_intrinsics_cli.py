@@ -60,7 +60,7 @@ def test_cli_writes_camera_info_with_provenance_and_a_plot(tmp_path: Path, video
     assert raw["distortion_coefficients"]["cols"] == 5 and len(raw["distortion_coefficients"]["data"]) == 5
     assert raw["reprojection_error_px"] < 0.5
     assert raw["views_rejected"] == [] and raw["source"] == "charuco.avi" and raw["board"] == board.name
-    assert raw["views_used"] == len(raw["frames_used"]) >= 20
+    assert raw["views_used"] == raw["frames_used"] == len(raw["view_frames"]) >= 20
     assert 0.8 < raw["coverage"] <= 1.0 and "calibrated_at" in raw and raw["warnings"] == []
     plot = tmp_path / "cal" / "ceiling_camera_info_coverage.png"
     with Image.open(plot) as im:
