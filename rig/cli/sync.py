@@ -1,0 +1,74 @@
+"""``rig sync``: align a take's wall and ceiling videos from the light pulses both saw (sync JSON + plot)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def cmd_sync(args: argparse.Namespace) -> int:
+    from rig.errors import ConfigError
+    from rig.signals import SignalSource
+    from rig.sync_run import run_sync, sync_session, with_overrides
+
+    common = {"max_drift_ppm": args.max_drift_ppm, "progress": not args.quiet, "plot": not args.no_plot}
+    wall_video = Path(args.wall)
+    if wall_video.is_dir():
+        if args.ceiling is not None or args.out is not None:
+            raise ConfigError("rig sync", "CEILING/--out", f"{wall_video} is a session folder: its session.yaml names "
+                                                           "the videos; the results go to processed/<take>/sync.json")
+        for take, run in sync_session(wall_video, takes=args.take, **common):
+            print(f"{take}:\n{run.format()}")
+        return 0
+    if args.ceiling is None or args.out is None:
+        raise ConfigError("rig sync", "CEILING/--out", "give WALL CEILING --out SYNC.json, or a session folder")
+    wall = with_overrides(SignalSource(wall_video), args.wall_roi, args.wall_shutter, args.wall_readout,
+                          args.wall_timestamps)
+    ceiling = with_overrides(SignalSource(Path(args.ceiling)), args.ceiling_roi, args.ceiling_shutter,
+                             args.ceiling_readout, args.ceiling_timestamps)
+    run = run_sync(wall, ceiling, Path(args.out), pulse_s=_pulse_s(args.pulse_s), **common)
+    print(run.format())
+    return 0
+
+
+def _pulse_s(text: str) -> float | None:
+    from rig.errors import ConfigError
+
+    if text == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not value > 0:
+        raise ConfigError("rig sync", "--pulse-s", f"expected seconds > 0 or 'auto', got {text!r}")
+    return value
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sync", help="align a take's wall and ceiling videos from the light pulses (sync JSON + plot)",
+        description="Finds the light pulses in both videos to a fraction of a frame, pairs them and fits "
+                    "ceiling_frame = scale * wall_frame + offset. Writes SYNC.json and SYNC_sync.png. Given a "
+                    "session folder, syncs every take (or --take) with the session's camera settings into "
+                    "SESSION/processed/<take>/sync.json. A missing pulse, an extra flash or frames dropped "
+                    "between the pulses stop it with a message saying which stream and pulse.")
+    p.add_argument("wall", help="wall video, or a session folder")
+    p.add_argument("ceiling", nargs="?", help="ceiling video")
+    p.add_argument("--out", help="sync JSON to write")
+    p.add_argument("--take", action="append", help="with a session folder: only this take (repeatable)")
+    for cam in ("wall", "ceiling"):
+        p.add_argument(f"--{cam}-roi", nargs=4, type=int, metavar=("X", "Y", "W", "H"),
+                       help=f"where the pulse light is seen in the {cam} video (default: found automatically)")
+        p.add_argument(f"--{cam}-timestamps", help=f"the {cam} video's per-frame timestamps CSV (finds dropped frames)")
+        p.add_argument(f"--{cam}-shutter", type=float,
+                       help=f"{cam} exposure time over frame period (default 1: exposed the whole frame)")
+        p.add_argument(f"--{cam}-readout", type=float, help=f"{cam} rolling-shutter readout over frame period")
+    p.add_argument("--pulse-s", default="0.2",
+                   help="the pulse light's pulse length in seconds (default 0.2, the rig's pulse light), or 'auto' "
+                        "to measure it (needs a camera exposed for the whole frame)")
+    p.add_argument("--max-drift-ppm", type=float, default=1000.0,
+                   help="how far the two clocks may disagree about time (default 1000 ppm)")
+    p.add_argument("--no-plot", action="store_true", help="do not write the PNG")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_sync)
