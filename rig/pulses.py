@@ -208,7 +208,8 @@ def _not_a_pulse(pulse: Pulse, band_noise: float, pulse_frames: float | None) ->
         return "no step up"
     misfit = max(4.0 * band_noise, 0.15 * pulse.amplitude)
     if pulse.residual > misfit:
-        return f"not a flat pulse (misfit {pulse.residual:.2f} grey levels, a pulse fits within {misfit:.2f})"
+        return (f"not a flat pulse (misfit {pulse.residual:.2f} grey levels, a pulse fits within {misfit:.2f}): "
+                "something moving in the region, or a person in front of the light")
     if pulse_frames is not None:
         lit = pulse.last_frame - pulse.first_frame + 1
         if abs(lit - pulse_frames) > 2.0:

@@ -39,6 +39,9 @@ class SignalSource:
         shutter: exposure time over frame period, in (0, 1].
         readout: rolling-shutter readout time over frame period (0 for a global shutter).
         timestamps: per-frame timestamps CSV (its ``sensor_frame`` column numbers the frames), or None.
+        surround: subtract the mean of the region's outer ring from every band. The light is small and
+            bright in the middle of its region; a person passing, a shadow or a change of gain shifts the
+            ring as much as the middle, and cancels.
     """
 
     video: Path
@@ -47,6 +50,7 @@ class SignalSource:
     shutter: float = 1.0
     readout: float = 0.0
     timestamps: Path | None = None
+    surround: bool = True
 
 
 @dataclass(frozen=True)
@@ -104,21 +108,54 @@ def read_signal(src: SignalSource, *, progress: bool = False, desc: str = "", pu
         values, roi, centres = _find_light(data, info.fps, width, height, sensor, src.shutter, frames)
         found = True
     else:
-        values, roi = data, src.roi_px
-        centres = np.array([(a + b - 1) / 2.0 for a, b in _band_rows(roi[1], roi[3], src.bands)])
+        (values, centres), roi = region_signal(data, src), src.roi_px
         found = False
     offset = src.readout * (centres + 0.5) / height
     return StreamData(StreamSignal(values, sensor, offset, info.fps, src.shutter), roi, n, (width, height), found)
 
 
 def _reduce(frame: np.ndarray, src: SignalSource) -> np.ndarray:
-    """One BGR frame -> (B,) band means of the region, or (gy * gx,) grid cell means without a region."""
+    """One BGR frame -> its (h, w) uint8 grey region, or (gy * gx,) grid cell means without a region."""
     if src.roi_px is None:
         small = cv2.resize(frame, GRID, interpolation=cv2.INTER_AREA)
         return cv2.cvtColor(small, cv2.COLOR_BGR2GRAY).astype(np.float32).reshape(-1)
     x, y, w, h = src.roi_px
-    gray = cv2.cvtColor(frame[y:y + h, x:x + w], cv2.COLOR_BGR2GRAY)
-    return np.array([gray[a - y:b - y].mean() for a, b in _band_rows(y, h, src.bands)], dtype=np.float32)
+    return cv2.cvtColor(frame[y:y + h, x:x + w], cv2.COLOR_BGR2GRAY)
+
+
+#: A pixel that reaches this level in any frame is clipped while the light is on: left out, since a
+#: clipped pixel is no longer proportional to the time the light was on.
+SATURATED = 250
+
+
+def region_signal(crops: np.ndarray, src: SignalSource) -> tuple[np.ndarray, np.ndarray]:
+    """(N, h, w) uint8 region per frame -> (N, B) float band means over the pixels that never clip, (B,) band rows.
+
+    With ``src.surround`` the mean of the region's outer ring is subtracted from every band.
+    """
+    assert src.roi_px is not None
+    _, y, _, h = src.roi_px
+    good = crops.max(axis=0) < SATURATED
+    if good.sum() < max(4, good.size // 20):  # almost everything clips: use what there is
+        good = np.ones_like(good)
+    data = crops.astype(np.float32)
+    bands, centres = [], []
+    for a, b in _band_rows(y, h, src.bands):
+        m = good[a - y:b - y]
+        if m.any():
+            bands.append(data[:, a - y:b - y][:, m].mean(axis=1))
+            centres.append((a + b - 1) / 2.0)
+    values = np.stack(bands, axis=1)
+    rows = np.array(centres)
+    ring = max(1, min(crops.shape[1:]) // 8)
+    if not src.surround or min(crops.shape[1:]) < 4 * ring + 2:
+        return values, rows
+    outer = np.ones(good.shape, dtype=bool)
+    outer[ring:-ring, ring:-ring] = False
+    outer &= good
+    if not outer.any():
+        return values, rows
+    return values - data[:, outer].mean(axis=1)[:, None], rows
 
 
 def _sensor_frames(src: SignalSource, n: int) -> np.ndarray:

@@ -138,10 +138,12 @@ def test_extra_flash(sim_session: Path, frames: dict[str, np.ndarray], tmp_path:
                      capsys: pytest.CaptureFixture[str]) -> None:
     t = truth_of(sim_session)
     video = frames["wall"].copy()
-    x, y, w, h = _roi(sim_session, "wall")
+    on = int(t["wall"]["pulse_onsets_video"][0])
+    glow = video[on + 2].astype(np.int16) - video[on - 2].astype(np.int16)  # what the pulse light adds
     mid = int(np.mean(t["wall"]["pulse_onsets_video"]))
-    flash = video[mid:mid + 5, y:y + h, x:x + w].astype(np.int16) + 60  # somebody's camera flash
-    video[mid:mid + 5, y:y + h, x:x + w] = np.clip(flash, 0, 255).astype(np.uint8)
+    # The button pressed once more in the middle of the take (a camera flash, lighting everything
+    # evenly, is cancelled by the surround and never counts).
+    video[mid:mid + 5] = np.clip(video[mid:mid + 5].astype(np.int16) + glow, 0, 255).astype(np.uint8)
     wall = write(tmp_path / "wall.mkv", video, t["wall"]["fps"])
     out = tmp_path / "sync.json"
     err = refused(capsys, sync_args(sim_session, wall, sim_session / "raw" / "take01" / "ceiling.mkv", out,
@@ -186,3 +188,17 @@ def test_bad_options_and_files(sim_session: Path, tmp_path: Path, capsys: pytest
     assert "not the timestamps of this video" in err
     err = refused(capsys, ["sync", str(raw / "wall.mkv"), str(tmp_path / "nope.mkv"), "--out", str(out)], out)
     assert "nope.mkv" in err
+
+
+def test_camera_flash_lighting_everything_is_not_a_pulse(sim_session: Path, frames: dict[str, np.ndarray],
+                                                          tmp_path: Path) -> None:
+    t = truth_of(sim_session)
+    video = frames["wall"].copy()
+    mid = int(np.mean(t["wall"]["pulse_onsets_video"]))
+    video[mid:mid + 3] = np.clip(video[mid:mid + 3].astype(np.int16) + 60, 0, 255).astype(np.uint8)
+    wall = write(tmp_path / "wall.mkv", video, t["wall"]["fps"])
+    raw = sim_session / "raw" / "take01"
+    out = tmp_path / "sync.json"
+    args = sync_args(sim_session, wall, raw / "ceiling.mkv", out)
+    assert main([*args, "--wall-timestamps", str(raw / "wall_timestamps.csv")]) == 0
+    assert len(json.loads(out.read_text())["wall"]["pulse_onsets"]) == 2

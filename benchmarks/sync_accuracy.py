@@ -1,0 +1,97 @@
+"""Accuracy of `rig sync` against the simulator's truth over a grid of rates, drifts, pulse lengths, shutters.
+
+    python benchmarks/sync_accuracy.py [--out /tmp/bench_sync] [--quick]
+
+Each grid point simulates one short take (default 4 x 3 m room; small images, 480x360 ceiling and
+160x120 wall, so the grid runs in minutes), syncs it the way
+`rig sync SESSION` does (the session's regions, shutters, pulse length and timestamps) and compares:
+- onset error: |measured - true| pulse onset, video frames, per stream;
+- mapping error: |mapped - true| ceiling frame of every wall frame's mid-exposure, over the whole take;
+- for short shutters, whether the truth lies within the onset uncertainty the sync states.
+Drift is drawn up to 500 ppm per clock, start offsets up to 1.5 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from rig.sim.config import build_config
+from rig.sim.session import simulate_session
+from rig.sync import SyncError
+from rig.sync_io import load_sync
+from rig.sync_run import sync_session
+
+
+def one(out: Path, seed: int, wall_fps: float, ceiling_fps: float, pulse_frames: float | None, shutter: float,
+        lossy: bool, noise: float) -> dict[str, float | str]:
+    pulse_s = 0.2 if pulse_frames is None else pulse_frames / max(wall_fps, ceiling_fps)
+    codec = "MJPG" if lossy else "FFV1"
+    cfg = build_config("default", overrides={
+        "seed": seed, "charuco_frames": 0,
+        "ceiling": {"fps": ceiling_fps, "shutter": shutter, "codec": codec, "noise_sigma": noise, "width_px": 480,
+                    "height_px": 360, "drop_prob": 0.0, "occlusions_per_min": 0},
+        "wall": {"fps": wall_fps, "codec": codec, "noise_sigma": noise * 4 / 3, "width_px": 160, "height_px": 120},
+        "timing": {"pulse_s": pulse_s, "max_drift_ppm": 500.0, "start_spread_s": 1.5, "walk_s": 3.0}})
+    session = out / f"s{seed}"
+    simulate_session(session, cfg, overwrite=True)
+    (_, run), = sync_session(session, plot=False)
+    truth = json.loads((session / "truth" / "take01" / "truth.json").read_text())
+    data = json.loads(run.json_path.read_text())
+    onset_err = {s: float(np.max(np.abs(np.array(data[s]["pulse_onsets"]) - truth[s]["pulse_onsets_video"])))
+                 for s in ("wall", "ceiling")}
+    beyond = float(np.max(np.abs(np.array(data["ceiling"]["pulse_onsets"]) - truth["ceiling"]["pulse_onsets_video"])
+                          - np.array(data["ceiling"]["onset_uncertainty"])))
+    sync = load_sync(run.json_path)
+    f = np.arange(truth["wall"]["frames"]) + 0.5
+    t = truth["ceiling_frame_of_wall_frame"]
+    map_err = float(np.max(np.abs(sync.ceiling_sensor_of_wall_video(f) - (t["scale"] * sync.wall.to_sensor(f)
+                                                                           + t["offset"]))))
+    return {"wall_fps": wall_fps, "ceiling_fps": ceiling_fps, "pulse_frames": round(pulse_s * ceiling_fps, 2),
+            "shutter": shutter, "codec": codec, "noise": noise, "wall_onset_err": onset_err["wall"],
+            "ceiling_onset_err": onset_err["ceiling"], "ceiling_beyond_stated": beyond, "map_err": map_err,
+            "ceiling_unc": float(max(data["ceiling"]["onset_uncertainty"])),
+            "drift_ppm_true": (t["scale"] * wall_fps / ceiling_fps - 1) * 1e6}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="/tmp/bench_sync")
+    ap.add_argument("--quick", action="store_true", help="a quarter of the grid")
+    args = ap.parse_args()
+    out = Path(args.out)
+    rates = [(25.0, 30.0), (30.0, 25.0), (25.0, 50.0), (60.0, 30.0), (50.0, 60.0)]
+    grid = list(itertools.product(rates, [None, 1.5], [1.0, 0.35], [False, True], [1.5]))
+    # Noisier cameras (grey levels of sensor noise, 1.5 by default).
+    grid += [((25.0, 30.0), None, 1.0, False, 4.0), ((25.0, 30.0), None, 0.35, False, 4.0)]
+    if args.quick:
+        grid = grid[::4]
+    rows = []
+    for seed, ((wf, cf), pf, sh, lossy, noise) in enumerate(grid):
+        try:
+            row = one(out, seed, wf, cf, pf, sh, lossy, noise)
+        except SyncError as exc:  # a refusal is a result too: it must say why
+            print(json.dumps({"wall_fps": wf, "ceiling_fps": cf, "shutter": sh, "lossy": lossy, "refused": str(exc)}))
+            continue
+        rows.append(row)
+        print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
+    for codec in ("FFV1", "MJPG"):
+        for full in (True, False):
+            sel = [r for r in rows if r["codec"] == codec and (r["shutter"] == 1.0) == full]
+            if not sel:
+                continue
+            key = "full exposure" if full else "shutter 0.35"
+            print(f"{codec}, {key}: {len(sel)} takes; worst wall onset {max(r['wall_onset_err'] for r in sel):.4f}, "
+                  f"worst ceiling onset {max(r['ceiling_onset_err'] for r in sel):.4f}, worst mapping "
+                  f"{max(r['map_err'] for r in sel):.4f} frames; truth beyond the stated uncertainty by at most "
+                  f"{max(r['ceiling_beyond_stated'] for r in sel):+.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
