@@ -29,7 +29,7 @@ from rig.sync_run import sync_session
 
 
 def one(out: Path, seed: int, wall_fps: float, ceiling_fps: float, pulse_frames: float | None, shutter: float,
-        lossy: bool, noise: float) -> dict[str, float | str]:
+        lossy: bool, noise: float, train: int = 1) -> dict[str, float | str]:
     pulse_s = 0.2 if pulse_frames is None else pulse_frames / max(wall_fps, ceiling_fps)
     codec = "MJPG" if lossy else "FFV1"
     cfg = build_config("default", overrides={
@@ -37,7 +37,8 @@ def one(out: Path, seed: int, wall_fps: float, ceiling_fps: float, pulse_frames:
         "ceiling": {"fps": ceiling_fps, "shutter": shutter, "codec": codec, "noise_sigma": noise, "width_px": 480,
                     "height_px": 360, "drop_prob": 0.0, "occlusions_per_min": 0},
         "wall": {"fps": wall_fps, "codec": codec, "noise_sigma": noise * 4 / 3, "width_px": 160, "height_px": 120},
-        "timing": {"pulse_s": pulse_s, "max_drift_ppm": 500.0, "start_spread_s": 1.5, "walk_s": 3.0}})
+        "timing": {"pulse_s": pulse_s, "max_drift_ppm": 500.0, "start_spread_s": 1.5, "walk_s": 3.0,
+                   "pulses_per_mark": train}})
     session = out / f"s{seed}"
     simulate_session(session, cfg, overwrite=True)
     (_, run), = sync_session(session, plot=False)
@@ -53,6 +54,7 @@ def one(out: Path, seed: int, wall_fps: float, ceiling_fps: float, pulse_frames:
     map_err = float(np.max(np.abs(sync.ceiling_sensor_of_wall_video(f) - (t["scale"] * sync.wall.to_sensor(f)
                                                                            + t["offset"]))))
     return {"wall_fps": wall_fps, "ceiling_fps": ceiling_fps, "pulse_frames": round(pulse_s * ceiling_fps, 2),
+            "pulses_per_mark": train,
             "shutter": shutter, "codec": codec, "noise": noise, "wall_onset_err": onset_err["wall"],
             "ceiling_onset_err": onset_err["ceiling"], "ceiling_beyond_stated": beyond, "map_err": map_err,
             "ceiling_unc": float(max(data["ceiling"]["onset_uncertainty"])),
@@ -69,27 +71,37 @@ def main() -> int:
     grid = list(itertools.product(rates, [None, 1.5], [1.0, 0.35], [False, True], [1.5]))
     # Noisier cameras (grey levels of sensor noise, 1.5 by default).
     grid += [((25.0, 30.0), None, 1.0, False, 4.0), ((25.0, 30.0), None, 0.35, False, 4.0)]
+    grid = [(*g, 1) for g in grid]
+    # A short train of three pulses at each mark: the short shutter's gaps cut each other down.
+    grid += [(r, None, 0.35, lossy, 1.5, 3) for r in rates for lossy in (False, True)]
     if args.quick:
         grid = grid[::4]
     rows = []
-    for seed, ((wf, cf), pf, sh, lossy, noise) in enumerate(grid):
+    refusals: list[str] = []
+    for seed, ((wf, cf), pf, sh, lossy, noise, train) in enumerate(grid):
         try:
-            row = one(out, seed, wf, cf, pf, sh, lossy, noise)
+            row = one(out, seed, wf, cf, pf, sh, lossy, noise, train)
         except SyncError as exc:  # a refusal is a result too: it must say why
-            print(json.dumps({"wall_fps": wf, "ceiling_fps": cf, "shutter": sh, "lossy": lossy, "refused": str(exc)}))
+            print(json.dumps({"wall_fps": wf, "ceiling_fps": cf, "shutter": sh, "lossy": lossy, "train": train,
+                              "refused": str(exc)}))
+            refusals.append(str(exc))
             continue
         rows.append(row)
         print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
     for codec in ("FFV1", "MJPG"):
-        for full in (True, False):
-            sel = [r for r in rows if r["codec"] == codec and (r["shutter"] == 1.0) == full]
+        for full, train in ((True, 1), (False, 1), (False, 3)):
+            sel = [r for r in rows if r["codec"] == codec and (r["shutter"] == 1.0) == full
+                   and r["pulses_per_mark"] == train]
             if not sel:
                 continue
-            key = "full exposure" if full else "shutter 0.35"
+            key = ("full exposure" if full else "shutter 0.35") + (f", trains of {train}" if train > 1 else "")
             print(f"{codec}, {key}: {len(sel)} takes; worst wall onset {max(r['wall_onset_err'] for r in sel):.4f}, "
                   f"worst ceiling onset {max(r['ceiling_onset_err'] for r in sel):.4f}, worst mapping "
                   f"{max(r['map_err'] for r in sel):.4f} frames; truth beyond the stated uncertainty by at most "
                   f"{max(r['ceiling_beyond_stated'] for r in sel):+.4f}")
+    covered = sum("not a flat pulse" in r or "different numbers" in r for r in refusals)
+    print(f"refused {len(refusals)} of {len(grid)} takes ({covered} with a pulse not seen or not pulse-shaped in one "
+          "stream: the simulated person passes between the ceiling camera and the light)")
     return 0
 
 

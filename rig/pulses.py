@@ -40,7 +40,7 @@ class PulseConfig:
 
     baseline_s: float = 2.0
     k_sigma: float = 8.0
-    min_fraction: float = 0.3
+    min_fraction: float = 0.15
     min_amplitude: float = 2.0
     search_step: float = 0.002
 
@@ -184,11 +184,23 @@ def detect_pulses(signal: StreamSignal, *, pulse_frames: float | None = None,
     # Lit frames: above half the pulse height, so partly lit edge frames do not merge two close pulses.
     runs = [(a, b) for (a, b), p in zip(runs, peaks, strict=True) if p >= threshold]
     pulses, rejected = [], []
+    # Pulses of a train can merge into one run above the noise (partly lit frames between them): each
+    # stretch above half the run's height is one pulse.
+    cores: list[tuple[int, int]] = []
     for a, b in runs:
-        height = float(np.median(resid[a:b + 1]))
-        core = _runs(resid[a:b + 1] > 0.5 * height)
-        first, last = a + core[0][0], a + core[-1][1]
-        pulse = fit_pulse(signal, first, last, pulse_frames, cfg)
+        height = float(np.max(resid[a:b + 1]))
+        for c0, c1 in _runs(resid[a:b + 1] > 0.5 * height):
+            # A dip of a single frame is noise or something passing, not the dark time between two pulses.
+            if cores and cores[-1][0] >= a and a + c0 - cores[-1][1] - 1 < 2:
+                cores[-1] = (cores[-1][0], a + c1)
+            else:
+                cores.append((a + c0, a + c1))
+    sf = signal.sensor_frame
+    for i, (first, last) in enumerate(cores):
+        # The fit sees this pulse's frames and its edges, never a neighbour's partly lit frames.
+        lo = int(sf[cores[i - 1][1]]) + 2 if i > 0 else None
+        hi = int(sf[cores[i + 1][0]]) - 2 if i + 1 < len(cores) else None
+        pulse = fit_pulse(signal, first, last, pulse_frames, cfg, lo, hi)
         why = _not_a_pulse(pulse, band_noise, pulse_frames)
         if why:
             rejected.append((pulse.first_frame, pulse.last_frame, why))
@@ -218,12 +230,18 @@ def _not_a_pulse(pulse: Pulse, band_noise: float, pulse_frames: float | None) ->
 
 
 def fit_pulse(signal: StreamSignal, first: int, last: int, pulse_frames: float | None,
-              cfg: PulseConfig) -> Pulse:
-    """Fit one pulse whose lit frames are the recorded frames ``first..last`` (indices into the signal)."""
+              cfg: PulseConfig, lo_frame: int | None = None, hi_frame: int | None = None) -> Pulse:
+    """Fit one pulse whose lit frames are the recorded frames ``first..last`` (indices into the signal).
+
+    The fit uses the sensor frames from six before to six after the lit ones, within ``lo_frame`` ..
+    ``hi_frame`` when given (to keep a neighbouring pulse out).
+    """
     sf = signal.sensor_frame
     k0, k1 = sf[first], sf[last]
-    # Frames round the pulse: two before and after the lit ones, plus a few more for the baseline line.
-    sel = np.flatnonzero((sf >= k0 - 6) & (sf <= k1 + 6))
+    lo = k0 - 6 if lo_frame is None else max(k0 - 6, min(lo_frame, k0 - 1))
+    hi = k1 + 6 if hi_frame is None else min(k1 + 6, max(hi_frame, k1 + 1))
+    # Frames round the pulse: its edges and a few more for the baseline line.
+    sel = np.flatnonzero((sf >= lo) & (sf <= hi))
     k = sf[sel].astype(np.float64)
     y = signal.values[sel]  # (M, B)
     s = signal.shutter
@@ -249,11 +267,11 @@ def fit_pulse(signal: StreamSignal, first: int, last: int, pulse_frames: float |
     m = int(np.argmin(profile))
     dof = max(y.size - 4, 1)
     sigma2 = max(float(profile[m]) / dof, 1e-6)
-    good = np.flatnonzero(profile <= profile[m] + 4.0 * sigma2)
+    good = np.flatnonzero(profile <= profile[m] + 9.0 * sigma2)
     if len(good) == len(ons_f) or good[0] == 0 or good[-1] == len(ons_f) - 1:
         # The ambiguous interval runs past the fine window: widen to the coarse grid.
         prof_c = np.min(sse, axis=1)
-        good_c = np.flatnonzero(prof_c <= prof_c.min() + 4.0 * sigma2)
+        good_c = np.flatnonzero(prof_c <= prof_c.min() + 9.0 * sigma2)
         lo, hi = float(ons[good_c[0]]), float(ons[good_c[-1]])
     else:
         lo, hi = float(ons_f[good[0]]), float(ons_f[good[-1]])

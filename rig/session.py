@@ -106,6 +106,7 @@ class PulseLight:
     baud: int = field(default=115200, metadata=positive())
     pulse_s: float = field(default=0.2, metadata=positive("a pulse length > 0 s"))
     gap_s: float = field(default=1.0, metadata=non_negative())
+    pulses: int = field(default=1, metadata=check(lambda v: 1 <= v <= 10, "1..10 pulses at each start and stop mark"))
 
 
 @dataclass(frozen=True)

@@ -121,6 +121,8 @@ def pair_and_fit(wall: StreamSync, ceiling: StreamSync, *, max_drift_ppm: float 
     w = 1.0 / (unc_u ** 2 * nominal ** 2 + unc_v ** 2 + 1e-4)
     A = np.stack([u, np.ones_like(u)], axis=1) * np.sqrt(w)[:, None]
     scale, offset = np.linalg.lstsq(A, v * np.sqrt(w), rcond=None)[0]
+    if len(u) > 2:
+        scale, offset = _interval_centre(u, v, unc_u * nominal + unc_v + 0.002, (float(scale), float(offset)))
     residuals = scale * u + offset - v
     drift_ppm = (scale / nominal - 1.0) * 1e6
     worst = int(np.argmax(np.abs(residuals)))
@@ -129,6 +131,31 @@ def pair_and_fit(wall: StreamSync, ceiling: StreamSync, *, max_drift_ppm: float 
                         f"{residuals[worst]:+.2f} ceiling frames off ({residuals[worst] / ceiling.fps:+.3f} s); "
                         "an extra flash, or frames dropped between pulses?")
     return float(scale), float(offset), residuals, float(drift_ppm)
+
+
+def _interval_centre(u: np.ndarray, v: np.ndarray, half: np.ndarray, fallback: tuple[float, float]
+                     ) -> tuple[float, float]:
+    """The mapping deepest inside every pulse's interval ``|scale u_i + offset - v_i| <= half_i``.
+
+    An onset whose edges fell between exposures is only known to lie in an interval; with more than two
+    pulses the intervals cut each other down. The mapping is parametrized by its values at the first and
+    last pulse (both in ceiling frames, so "deepest" is a distance in frames) and the Chebyshev centre of
+    the feasible set is found by a linear program. Intervals that do not intersect (noise) -> ``fallback``.
+    """
+    from scipy.optimize import linprog
+
+    lam = (u - u[0]) / (u[-1] - u[0])
+    coef = np.stack([1.0 - lam, lam], axis=1)  # mapping at pulse i = coef_i . (c0, c1)
+    norm = np.linalg.norm(coef, axis=1)
+    A = np.concatenate([np.column_stack([coef, norm]), np.column_stack([-coef, norm])])
+    b = np.concatenate([v + half, -(v - half)])
+    res = linprog(c=[0.0, 0.0, -1.0], A_ub=A, b_ub=b, bounds=[(None, None), (None, None), (0.0, None)],
+                  method="highs")
+    if not res.success:
+        return fallback
+    c0, c1, _ = res.x
+    scale = (c1 - c0) / (u[-1] - u[0])
+    return float(scale), float(c0 - scale * u[0])
 
 
 def _where(name: str, s: StreamSync) -> str:

@@ -23,6 +23,10 @@ class TimingConfig:
     walk_s: float = field(default=12.0, metadata=positive())
     tail_s: float = field(default=0.8, metadata=positive())
     pulse_s: float = field(default=0.2, metadata=positive())
+    pulses_per_mark: int = field(default=1, metadata=check(lambda v: 1 <= v <= 10, "1..10"))
+    # Pulse + gap = 0.413 s: a third of a frame's phase apart at 25 fps, 0.4 at 30, 0.67 at 50, 0.8 at
+    # 60, so that the pulses of a train do not all land at the same phase of the frames.
+    train_gap_s: float = field(default=0.213, metadata=positive())
     start_spread_s: float = field(default=1.5, metadata=non_negative())
     max_drift_ppm: float = field(default=200.0, metadata=non_negative())
     host_latency_s: float = field(default=0.012, metadata=non_negative())

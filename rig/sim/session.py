@@ -183,8 +183,11 @@ def _write_take(root: Path, name: str, scene: _Scene, rng: np.random.Generator, 
     # Jitter so that onsets fall at arbitrary sub-frame phases, as a hand on the button would.
     on1 = float(starts.max() + tc.lead_in_s + rng.uniform(0.0, 0.2))
     on2 = on1 + tc.walk_s + float(rng.uniform(0.0, 0.04))
-    pulses = np.array([[on1, on1 + tc.pulse_s], [on2, on2 + tc.pulse_s]])
-    end = on2 + tc.pulse_s + tc.tail_s
+    # A mark is one pulse, or a short train of pulses train_gap_s apart.
+    step = tc.pulse_s + tc.train_gap_s
+    pulses = np.array([[on + i * step, on + i * step + tc.pulse_s] for on in (on1, on2)
+                       for i in range(tc.pulses_per_mark)])
+    end = float(pulses[-1, 1]) + tc.tail_s
     wall_clock = _clock(rng, cfg.wall.fps, float(starts[0]), end + rng.uniform(0, 0.3), tc.max_drift_ppm,
                         cfg.wall.rolling_shutter_readout)
     ceil_clock = _clock(rng, cfg.ceiling.fps, float(starts[1]), end + rng.uniform(0, 0.3), tc.max_drift_ppm,
@@ -316,7 +319,8 @@ def _write_manifest(root: Path, scene: _Scene, calib: dict[str, str], takes: lis
         "boards": {"head": "calibration/head_board.yaml", "floor": "calibration/floor_board.yaml",
                    "charuco": "calibration/charuco_board.yaml"},
         "calibration": calib,
-        "pulse_light": {"port": "/dev/ttyACM0", "baud": 115200, "pulse_s": cfg.timing.pulse_s},
+        "pulse_light": {"port": "/dev/ttyACM0", "baud": 115200, "pulse_s": cfg.timing.pulse_s,
+                        "gap_s": cfg.timing.train_gap_s, "pulses": cfg.timing.pulses_per_mark},
         "takes": takes,
     }
     write_yaml(root / MANIFEST_NAME, to_plain(manifest),

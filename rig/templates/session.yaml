@@ -69,6 +69,8 @@ pulse_light:                       # the serial-driven light that flashes in bot
   baud: 115200                     # serial baud rate (> 0)
   pulse_s: 0.2                     # how long each pulse stays on, seconds (> 0)
   gap_s: 1.0                       # dark time between pulses, seconds (>= 0)
+  pulses: 1                        # pulses fired at each start and stop mark (a short train pins the sync
+                                   # down when a camera's short exposure leaves gaps between frames)
 
 # Recorded takes, in order. Replace [] with entries like this one (names: letters, digits, '_', '-', '.'):
 #   - name: walk01

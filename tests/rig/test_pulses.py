@@ -107,3 +107,19 @@ def test_config_checks() -> None:
         PulseConfig(min_fraction=0.0)
     with pytest.raises(ValueError, match="shutter"):
         StreamSignal(np.zeros((5, 1)), np.arange(5), np.zeros(1), 25.0, 1.5)
+
+
+def test_interval_centre_narrows_gapped_onsets(rng: np.random.Generator) -> None:
+    from rig.sync import _interval_centre
+
+    scale, offset = 1.2004, 17.3
+    u = np.array([30.0, 37.5, 45.0, 330.0, 337.5, 345.0])  # trains of three at start and stop
+    truth = scale * u + offset
+    # Each onset known only to a 0.6-frame interval that holds the truth somewhere inside it.
+    centres = truth + rng.uniform(-0.3, 0.3, len(u))
+    s, o = _interval_centre(u, centres, np.full(len(u), 0.3), (0.0, 0.0))
+    err = np.abs(s * u + o - truth)
+    naive = np.abs(np.polyval(np.polyfit(u, centres, 1), u) - truth)
+    assert err.max() < 0.2 and err.max() < naive.max() + 0.02, (err.max(), naive.max())
+    # Intervals that cannot all hold: the fallback is returned.
+    assert _interval_centre(u, centres + np.array([0, 0, 5, 0, 0, 0]), np.full(len(u), 0.3), (1.0, 2.0)) == (1.0, 2.0)
