@@ -108,7 +108,7 @@ def read_signal(src: SignalSource, *, progress: bool = False, desc: str = "", pu
         values, roi, centres = _find_light(data, info.fps, width, height, sensor, src.shutter, frames)
         found = True
     else:
-        (values, centres), roi = region_signal(data, src), src.roi_px
+        (values, centres), roi = region_signal(data, src, info.fps), src.roi_px
         found = False
     offset = src.readout * (centres + 0.5) / height
     return StreamData(StreamSignal(values, sensor, offset, info.fps, src.shutter), roi, n, (width, height), found)
@@ -128,10 +128,13 @@ def _reduce(frame: np.ndarray, src: SignalSource) -> np.ndarray:
 SATURATED = 250
 
 
-def region_signal(crops: np.ndarray, src: SignalSource) -> tuple[np.ndarray, np.ndarray]:
-    """(N, h, w) uint8 region per frame -> (N, B) float band means over the pixels that never clip, (B,) band rows.
+def region_signal(crops: np.ndarray, src: SignalSource, fps: float = 25.0) -> tuple[np.ndarray, np.ndarray]:
+    """(N, h, w) uint8 region per frame -> (N, B) float band means over the light's pixels, (B,) band rows.
 
-    With ``src.surround`` the mean of the region's outer ring is subtracted from every band.
+    Pixels that clip in any frame are left out. With ``src.surround`` the mean of the region's outer ring
+    is subtracted. The light is often small in its region (a bright spot in a box drawn round it): the
+    pixels it lights are found from the data (those that brighten most in the frames where the region's
+    middle brightens most, at least twice, a second apart) and only they are averaged.
     """
     assert src.roi_px is not None
     _, y, _, h = src.roi_px
@@ -139,23 +142,49 @@ def region_signal(crops: np.ndarray, src: SignalSource) -> tuple[np.ndarray, np.
     if good.sum() < max(4, good.size // 20):  # almost everything clips: use what there is
         good = np.ones_like(good)
     data = crops.astype(np.float32)
+    ring = max(1, min(crops.shape[1:]) // 8)
+    outer = np.ones(good.shape, dtype=bool)
+    if min(crops.shape[1:]) >= 4 * ring + 2:
+        outer[ring:-ring, ring:-ring] = False
+    else:
+        outer[:] = False
+    outer &= good
+    background = data[:, outer].mean(axis=1) if src.surround and outer.any() else np.zeros(len(data), np.float32)
+    use = _light_pixels(data, good & ~outer, background, fps)
     bands, centres = [], []
     for a, b in _band_rows(y, h, src.bands):
-        m = good[a - y:b - y]
+        m = use[a - y:b - y]
         if m.any():
-            bands.append(data[:, a - y:b - y][:, m].mean(axis=1))
+            bands.append(data[:, a - y:b - y][:, m].mean(axis=1) - background)
             centres.append((a + b - 1) / 2.0)
-    values = np.stack(bands, axis=1)
-    rows = np.array(centres)
-    ring = max(1, min(crops.shape[1:]) // 8)
-    if not src.surround or min(crops.shape[1:]) < 4 * ring + 2:
-        return values, rows
-    outer = np.ones(good.shape, dtype=bool)
-    outer[ring:-ring, ring:-ring] = False
-    outer &= good
-    if not outer.any():
-        return values, rows
-    return values - data[:, outer].mean(axis=1)[:, None], rows
+    return np.stack(bands, axis=1), np.array(centres)
+
+
+def _light_pixels(data: np.ndarray, inner: np.ndarray, background: np.ndarray, fps: float) -> np.ndarray:
+    """(N, h, w) frames, (h, w) candidate pixels -> (h, w) bool: the pixels the light brightens.
+
+    Falls back to every candidate pixel when no two flashes stand out.
+    """
+    if not inner.any():
+        return inner
+    s = data[:, inner].mean(axis=1) - background
+    n = len(s)
+    window = min(max(5, round(2.0 * fps) | 1), n - (1 - n % 2))
+    resid = s - median_filter(s, size=window, mode="nearest")
+    order = np.argsort(-resid)
+    first = int(order[0])
+    far = [int(k) for k in order[1:] if abs(int(k) - first) > max(fps, 3)]
+    if not far or resid[far[0]] <= 0:
+        return inner
+    level = 0.5 * min(resid[first], resid[far[0]])
+    lit = resid > level
+    dark = np.abs(resid) < 0.25 * level
+    if lit.sum() < 2 or dark.sum() < 2:
+        return inner
+    gain = data[lit].mean(axis=0) - data[dark].mean(axis=0)
+    gain[~inner] = 0.0
+    use = inner & (gain >= 0.3 * gain.max())
+    return use if use.sum() >= 3 else inner
 
 
 def _sensor_frames(src: SignalSource, n: int) -> np.ndarray:

@@ -202,3 +202,23 @@ def test_camera_flash_lighting_everything_is_not_a_pulse(sim_session: Path, fram
     args = sync_args(sim_session, wall, raw / "ceiling.mkv", out)
     assert main([*args, "--wall-timestamps", str(raw / "wall_timestamps.csv")]) == 0
     assert len(json.loads(out.read_text())["wall"]["pulse_onsets"]) == 2
+
+
+def test_trains_of_pulses_pin_down_a_short_shutter(tmp_path: Path) -> None:
+    # A 0.35 shutter leaves each single onset uncertain by +-0.3 frames; three pulses at each mark, at
+    # different phases of the frames, cut the intervals down (this seed: 0.14 frames -> 0.01).
+    from rig.sim.config import build_config
+    from rig.sim.session import simulate_session
+
+    cfg = build_config("default", overrides={
+        "seed": 102, "charuco_frames": 0,
+        "ceiling": {"fps": 30.0, "shutter": 0.35, "width_px": 480, "height_px": 360, "drop_prob": 0.0,
+                    "occlusions_per_min": 0},
+        "wall": {"fps": 25.0, "width_px": 160, "height_px": 120},
+        "timing": {"max_drift_ppm": 500.0, "start_spread_s": 1.5, "walk_s": 3.0, "pulses_per_mark": 3}})
+    session = simulate_session(tmp_path / "train", cfg).folder
+    assert main(["sync", "-q", "--no-plot", str(session)]) == 0
+    out = session / "processed" / "take01" / "sync.json"
+    assert len(json.loads(out.read_text())["ceiling"]["pulse_onsets"]) == 6
+    err = check_against_truth(out, truth_of(session))
+    assert err["ceiling_unc"] > 0.1 and err["map"] < 0.05, err
