@@ -204,19 +204,32 @@ def test_camera_flash_lighting_everything_is_not_a_pulse(sim_session: Path, fram
     assert len(json.loads(out.read_text())["wall"]["pulse_onsets"]) == 2
 
 
-def test_trains_of_pulses_pin_down_a_short_shutter(tmp_path: Path) -> None:
-    # A 0.35 shutter leaves each single onset uncertain by +-0.3 frames; three pulses at each mark, at
-    # different phases of the frames, cut the intervals down (this seed: 0.14 frames -> 0.01).
+def small_session(folder: Path, seed: int, shutter: float, pulses_per_mark: int = 1, codec: str = "FFV1") -> Path:
+    """A 3 s take in the default room, small images, 25 fps wall and 30 fps ceiling, clocks up to 500 ppm off."""
     from rig.sim.config import build_config
     from rig.sim.session import simulate_session
 
     cfg = build_config("default", overrides={
-        "seed": 102, "charuco_frames": 0,
-        "ceiling": {"fps": 30.0, "shutter": 0.35, "width_px": 480, "height_px": 360, "drop_prob": 0.0,
-                    "occlusions_per_min": 0},
-        "wall": {"fps": 25.0, "width_px": 160, "height_px": 120},
-        "timing": {"max_drift_ppm": 500.0, "start_spread_s": 1.5, "walk_s": 3.0, "pulses_per_mark": 3}})
-    session = simulate_session(tmp_path / "train", cfg).folder
+        "seed": seed, "charuco_frames": 0,
+        "ceiling": {"fps": 30.0, "shutter": shutter, "width_px": 480, "height_px": 360, "drop_prob": 0.0,
+                    "occlusions_per_min": 0, "codec": codec},
+        "wall": {"fps": 25.0, "width_px": 160, "height_px": 120, "codec": codec},
+        "timing": {"max_drift_ppm": 500.0, "start_spread_s": 1.5, "walk_s": 3.0, "pulses_per_mark": pulses_per_mark}})
+    return simulate_session(folder, cfg).folder
+
+
+def test_whole_frame_exposures_within_five_hundredths_of_a_frame(tmp_path: Path) -> None:
+    for codec, target in (("FFV1", 0.05), ("MJPG", 0.15)):
+        session = small_session(tmp_path / codec, 101, 1.0, codec=codec)
+        assert main(["sync", "-q", "--no-plot", str(session)]) == 0
+        err = check_against_truth(session / "processed" / "take01" / "sync.json", truth_of(session))
+        assert err["wall"] < target and err["map"] < target, (codec, err)
+
+
+def test_trains_of_pulses_pin_down_a_short_shutter(tmp_path: Path) -> None:
+    # A 0.35 shutter leaves each single onset uncertain by +-0.3 frames; three pulses at each mark, at
+    # different phases of the frames, cut the intervals down (this seed: 0.14 frames -> 0.01).
+    session = small_session(tmp_path / "train", 102, 0.35, pulses_per_mark=3)
     assert main(["sync", "-q", "--no-plot", str(session)]) == 0
     out = session / "processed" / "take01" / "sync.json"
     assert len(json.loads(out.read_text())["ceiling"]["pulse_onsets"]) == 6
