@@ -1,0 +1,49 @@
+"""``rig process``: sessions -> dataset (tracking, sync, cleaning, packaging; a quick-look page per take)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def cmd_process(args: argparse.Namespace) -> int:
+    from rig.configio import load_dataclass
+    from rig.package import PackageConfig
+    from rig.process import process
+
+    options = {"clip_frames": args.clip_frames, "stride": args.stride, "max_fill": args.max_fill}
+    if args.high_precision:
+        options["high_precision"] = True
+    config = load_dataclass(PackageConfig, {k: v for k, v in options.items() if v is not None}, "rig process options")
+    from rig.track import TrackConfig
+
+    track = TrackConfig() if args.min_markers is None else load_dataclass(
+        TrackConfig, {"min_markers": args.min_markers}, "rig process options")
+    summary = process([Path(s) for s in args.sessions], Path(args.out), config=config, force=args.force,
+                      jobs=args.jobs, progress=not args.quiet, report=not args.no_report, track_config=track)
+    print(summary.format())
+    print(f"dataset in {args.out} (manifest.json; quick-look pages in {Path(args.out) / 'reports'})")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "process", help="turn sessions into a dataset: track, sync, clean, package (NLOS-Track layout)",
+        description="For every take: tracks the head board and syncs the streams (reusing results newer than "
+                    "their inputs), fills short gaps of the trajectory, samples it at every wall frame between "
+                    "the start and stop marks and writes clips to OUT/real-shot/NNNN/{video_128.npy, route.mat} "
+                    "with OUT/manifest.json and a quick-look page per take in OUT/reports/. Re-running resumes.")
+    p.add_argument("sessions", nargs="+", help="session folder(s)")
+    p.add_argument("--out", required=True, help="dataset folder")
+    p.add_argument("--clip-frames", type=int, help="wall frames per clip (default 250)")
+    p.add_argument("--stride", type=int, help="frames between clip starts (default: the clip length)")
+    p.add_argument("--max-fill", type=int, help="fill runs of at most this many minus one missing frames (default 10)")
+    p.add_argument("--min-markers", type=int,
+                   help="tracking: accept a position from this many markers (default: all, the paper's rule)")
+    p.add_argument("--high-precision", action="store_true",
+                   help="also write video_128_f16.npy, the area average before rounding to 8 bits")
+    p.add_argument("--force", action="store_true", help="start afresh a dataset made with other settings")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes for tracking and sync of several sessions")
+    p.add_argument("--no-report", action="store_true", help="skip the quick-look pages")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_process)
