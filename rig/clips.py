@@ -35,22 +35,26 @@ class WallRoute:
     ceiling_sensor: np.ndarray
 
 
-def sensor_track(track: CleanTrack, ceiling_sensor_of_video: np.ndarray) -> CleanTrack:
-    """Re-index a cleaned track from ceiling video frames to sensor frames (dropped frames: unusable)."""
-    n = int(ceiling_sensor_of_video[-1]) + 1
-    if len(ceiling_sensor_of_video) != len(track.xyz_m):
-        raise ValueError(f"the track has {len(track.xyz_m)} frames but the sync numbers "
-                         f"{len(ceiling_sensor_of_video)} ceiling video frames")
+def on_sensor_axis(xyz_m: np.ndarray, valid: np.ndarray, ceiling_sensor_of_video: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(N_video, 3), (N_video,) per ceiling video frame -> (N_sensor, 3), (N_sensor,) per sensor frame.
+
+    Frames the recorder dropped become missing points, so that the cleaning fills them like any other
+    short gap (the track must be cleaned on this axis: it is the one that runs at a constant rate).
+    """
+    s = np.asarray(ceiling_sensor_of_video, dtype=np.int64)
+    if len(s) != len(xyz_m):
+        raise ValueError(f"the track has {len(xyz_m)} frames but the sync numbers {len(s)} ceiling video frames")
+    n = int(s[-1]) + 1
     xyz = np.full((n, 3), np.nan)
-    flags = {name: np.zeros(n, dtype=bool) for name in ("measured", "filled", "flagged")}
-    xyz[ceiling_sensor_of_video] = track.xyz_m
-    for name, arr in flags.items():
-        arr[ceiling_sensor_of_video] = getattr(track, name)
-    return CleanTrack(xyz, flags["measured"], flags["filled"], flags["flagged"], track.config)
+    ok = np.zeros(n, dtype=bool)
+    xyz[s] = xyz_m
+    ok[s] = valid
+    return xyz, ok
 
 
 def route_at_wall_frames(track_by_sensor: CleanTrack, sync: SyncMap, n_wall: int) -> WallRoute:
-    """Sensor-indexed cleaned ceiling track -> the route at the mid-exposure of each of ``n_wall`` wall frames."""
+    """Cleaned ceiling track on the sensor axis -> the route at the mid-exposure of each of ``n_wall`` wall frames."""
     c = sync.ceiling_sensor_of_wall_video(np.arange(n_wall) + 0.5)
     # Ceiling sample k is at coordinate k + 0.5: interpolate between k0 = floor(c - 0.5) and k0 + 1.
     pos = c - 0.5

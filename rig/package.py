@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from rig.clean import CleanConfig, CleanTrack, clean_track
-from rig.clips import WallRoute, clip_ranges, route_at_wall_frames, sensor_track, walk_window
+from rig.clips import WallRoute, clip_ranges, on_sensor_axis, route_at_wall_frames, walk_window
 from rig.configio import check, non_negative, positive
 from rig.dataset import Clip, write_clip
 from rig.errors import ConfigError
@@ -132,8 +132,9 @@ def package_take(sess: Session, take_name: str, track_csv: Path, sync_json: Path
     if len(sync.wall.sensor_of_video) != info.frames:
         raise ConfigError(sync_json, "wall.frames", f"says {len(sync.wall.sensor_of_video)} frames but "
                                                     f"{wall_video} holds {info.frames}: a sync of another video?")
-    cleaned = clean_track(track.position_room_m, track.valid, sess.cameras.ceiling.fps, config.clean())
-    route = route_at_wall_frames(sensor_track(cleaned, sync.ceiling.sensor_of_video), sync, info.frames)
+    xyz_s, valid_s = on_sensor_axis(track.position_room_m, track.valid, sync.ceiling.sensor_of_video)
+    cleaned = clean_track(xyz_s, valid_s, sess.cameras.ceiling.fps, config.clean())
+    route = route_at_wall_frames(cleaned, sync, info.frames)
     window = walk_window(np.array(sync_data["wall"]["pulse_onsets"]), np.array(sync_data["wall"]["pulse_ends"]),
                          sess.pulse_light.pulses, info.frames, config.guard_frames)
     ranges = clip_ranges(route.usable, window, config.clip_frames, config.stride)

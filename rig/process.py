@@ -138,6 +138,14 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
                     "clips": [], "takes": []}
     lines: list[str] = []
     folders = [Path(s) for s in sessions]
+    names: dict[str, Path] = {}
+    for folder in folders:
+        sess = load_session(folder)
+        name = sess.name or sess.folder.name
+        if name in names:
+            raise ConfigError(sess.manifest, "name", f"{name!r} is also the name of {names[name]}: clips are "
+                                                     "filed by session name, so each session needs its own")
+        names[name] = folder
     # Tracking and sync are the heavy part and independent per session: worker processes when asked.
     if jobs > 1 and len(folders) > 1:
         with ProcessPoolExecutor(max_workers=jobs) as pool:

@@ -153,3 +153,27 @@ def test_cleaning_fills_nine_but_not_ten() -> None:
     cleaned = clean_track(np.where(valid[:, None], xyz, np.nan), valid, 25.0, CleanConfig())
     assert cleaned.filled[10:19].all() and not cleaned.filled[30:40].any()
     assert np.allclose(cleaned.xyz_m[10:19], xyz[10:19])
+
+
+def test_several_sessions_in_worker_processes(processed: tuple[Path, Path], tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    import yaml
+
+    session, _ = processed
+    copies = []
+    for name in ("lab-a", "lab-b"):
+        copy = tmp_path / name
+        shutil.copytree(session, copy, ignore=shutil.ignore_patterns("processed"))
+        manifest = yaml.safe_load((copy / "session.yaml").read_text())
+        manifest["name"] = name
+        (copy / "session.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))
+        copies.append(str(copy))
+    out = tmp_path / "d"
+    assert main(["process", "-q", "--no-report", *copies, "--out", str(out), "--min-markers", "3",
+                 "--jobs", "2"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert [(c["id"], c["session"]) for c in manifest["clips"]] == [("0000", "lab-a"), ("0001", "lab-b")]
+    assert verify(out) == []
+    # Two sessions under one name would file their clips together: refused.
+    assert main(["process", "-q", copies[0], copies[0], "--out", str(tmp_path / "e")]) == 2
+    assert "also the name of" in capsys.readouterr().err
