@@ -84,11 +84,14 @@ def main() -> int:
         stage = out / "stage"
         shutil.rmtree(stage, ignore_errors=True)
         t0 = time.perf_counter()
-        package_take(sess, take.name, session_track_path(sess.folder, take.name),
-                     session_sync_path(sess.folder, take.name), stage, config)
+        result = package_take(sess, take.name, session_track_path(sess.folder, take.name),
+                              session_sync_path(sess.folder, take.name), stage, config)
         t_pack = time.perf_counter() - t0
-        ratios.append(t_dec / t_pack)
-        print(f"run {i}: decode {n / t_dec:.0f} frames/s, packaging {n / t_pack:.0f} frames/s, ratio {ratios[-1]:.3f}")
+        # Packaging decodes the wall video up to the end of its last clip: rates per frame decoded.
+        n_pack = max(c["wall_frames"][1] for c in result.clips)
+        ratios.append((n_pack / t_pack) / (n / t_dec))
+        print(f"run {i}: decode {n / t_dec:.0f} frames/s, packaging {n_pack / t_pack:.0f} frames/s "
+              f"({n_pack} frames decoded), ratio {ratios[-1]:.3f}")
     print(f"packaging throughput over decoding alone: median ratio {statistics.median(ratios):.3f} "
           f"({args.repeats} runs, {n} wall frames at {sess.cameras.wall.resolution})")
     return 0

@@ -24,7 +24,7 @@ from rig.errors import ConfigError
 from rig.session import CameraSpec, Session
 from rig.sync_io import load_sync
 from rig.track_io import load_track_csv
-from rig.video import open_video, probe_video
+from rig.video import decoded_frames, probe_video
 
 log = logging.getLogger(__name__)
 
@@ -146,12 +146,13 @@ def package_take(sess: Session, take_name: str, track_csv: Path, sync_json: Path
     for i, (a, b) in enumerate(ranges):  # clips may overlap (stride < clip_frames)
         for j in range(a, b):
             wanted.setdefault(j, []).append(i)
-    cap = open_video(wall_video)
+    j = 0
+    last = ranges[-1][1] if ranges else 0
+    # Decoding runs ahead in a thread (far enough to keep going while a finished clip is written).
+    frames = decoded_frames(wall_video, buffer=64)
     try:
-        j = 0
-        while ranges and j < ranges[-1][1]:
-            ok, frame = cap.read()
-            if not ok:
+        for frame in frames:
+            if j >= last:
                 break
             if j in wanted:
                 small = transform(frame)
@@ -164,7 +165,7 @@ def package_take(sess: Session, take_name: str, track_csv: Path, sync_json: Path
                                               sync_data, info.fps, (W, D), config))
             j += 1
     finally:
-        cap.release()
+        frames.close()
     if len(entries) < len(ranges):
         raise ConfigError(wall_video, "", f"ended at frame {j} before the clips it should hold were read")
     by_usable = int(route.usable[window[0]:window[1]].sum())

@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import json
 import logging
-import queue
-import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -35,7 +33,7 @@ from calibration.room import RigidTransform, RoomCalibration, load_room
 from rig.configio import check, non_negative, positive, to_plain
 from rig.errors import ConfigError, MediaError
 from rig.track_io import REASONS, RULES, SEARCHES, TrackResult, csv_text, partial_path, write_track_h5
-from rig.video import open_video, probe_video
+from rig.video import decoded_frames, probe_video
 
 log = logging.getLogger(__name__)
 
@@ -168,45 +166,6 @@ def record(track: TrackResult, i: int, m: FrameMeasurement) -> None:
         track.reproj_px[i] = m.reproj_px
         track.ambiguity[i] = m.ambiguity
         track.yaw_rad[i] = m.yaw_rad
-
-
-def decoded_frames(path: Path, buffer: int = 8) -> Iterator[np.ndarray]:
-    """Yield a video's frames (BGR uint8), decoded in a background thread that stays ``buffer`` frames ahead.
-
-    OpenCV releases the GIL while decoding, so decoding overlaps the caller's work on the previous frames.
-    """
-    cap = open_video(path)
-    q: queue.Queue[np.ndarray | None] = queue.Queue(maxsize=buffer)
-    stop = threading.Event()
-
-    def run() -> None:
-        try:
-            while not stop.is_set():
-                ok, frame = cap.read()
-                if not ok:
-                    break
-                while not stop.is_set():
-                    try:
-                        q.put(frame, timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-        finally:
-            cap.release()
-            q.put(None)
-
-    thread = threading.Thread(target=run, name=f"decode {Path(path).name}", daemon=True)
-    thread.start()
-    try:
-        while (frame := q.get()) is not None:
-            yield frame
-    finally:
-        stop.set()
-        while thread.is_alive():  # unblock a producer waiting on a full queue
-            try:
-                q.get_nowait()
-            except queue.Empty:
-                thread.join(0.05)
 
 
 def track_frames(frames: Iterator[np.ndarray], tracker: BoardTracker, n_frames: int, *, progress: bool = False,

@@ -9,7 +9,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -193,3 +193,42 @@ class VideoWriter:
             self.close()
         else:
             self.abort()
+
+
+def decoded_frames(path: Path, buffer: int = 8) -> Generator[np.ndarray, None, None]:
+    """Yield a video's frames (BGR uint8), decoded in a background thread that stays ``buffer`` frames ahead.
+
+    OpenCV releases the GIL while decoding, so decoding overlaps the caller's work on the previous frames.
+    """
+    cap = open_video(path)
+    q: queue.Queue[np.ndarray | None] = queue.Queue(maxsize=buffer)
+    stop = threading.Event()
+
+    def run() -> None:
+        try:
+            while not stop.is_set():
+                ok, frame = cap.read()
+                if not ok:
+                    break
+                while not stop.is_set():
+                    try:
+                        q.put(frame, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+        finally:
+            cap.release()
+            q.put(None)
+
+    thread = threading.Thread(target=run, name=f"decode {Path(path).name}", daemon=True)
+    thread.start()
+    try:
+        while (frame := q.get()) is not None:
+            yield frame
+    finally:
+        stop.set()
+        while thread.is_alive():  # unblock a producer waiting on a full queue
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                thread.join(0.05)
