@@ -63,8 +63,7 @@ def camera_source(spec: CameraSpec, video: Path, timestamps: Path | None) -> Sig
     shutter = 1.0
     if spec.settings.exposure_ms is not None:
         shutter = min(1.0, spec.settings.exposure_ms * spec.fps / 1000.0)
-    roi = tuple(spec.pulse_roi_px) if spec.pulse_roi_px is not None else None
-    return SignalSource(video, roi, shutter=shutter, readout=spec.rolling_shutter_readout,  # type: ignore[arg-type]
+    return SignalSource(video, spec.pulse_roi_px, shutter=shutter, readout=spec.rolling_shutter_readout,
                         timestamps=timestamps)
 
 
@@ -102,15 +101,15 @@ def sync_session(session: Path, *, takes: list[str] | None = None, config: Pulse
 def with_overrides(src: SignalSource, roi: list[int] | None, shutter: float | None, readout: float | None,
                    timestamps: str | None) -> SignalSource:
     """Command-line options over a camera's settings."""
-    changes: dict[str, object] = {}
-    if roi is not None:
-        changes["roi_px"] = tuple(int(v) for v in roi)
-    if shutter is not None:
-        if not 0 < shutter <= 1:
-            raise ConfigError("rig sync", "--*-shutter", f"expected exposure/frame period in (0, 1], got {shutter}")
-        changes["shutter"] = shutter
-    if readout is not None:
-        changes["readout"] = readout
-    if timestamps is not None:
-        changes["timestamps"] = Path(timestamps)
-    return replace(src, **changes)  # type: ignore[arg-type]
+    if shutter is not None and not 0 < shutter <= 1:
+        raise ConfigError("rig sync", "--*-shutter", f"expected exposure/frame period in (0, 1], got {shutter}")
+    if readout is not None and not 0 <= readout < 1:
+        raise ConfigError("rig sync", "--*-readout", f"expected readout time/frame period in [0, 1), got {readout}")
+    if roi is not None and len(roi) != 4:
+        raise ConfigError("rig sync", "--*-roi", f"expected X Y W H, got {roi}")
+    return replace(
+        src,
+        roi_px=(int(roi[0]), int(roi[1]), int(roi[2]), int(roi[3])) if roi is not None else src.roi_px,
+        shutter=shutter if shutter is not None else src.shutter,
+        readout=readout if readout is not None else src.readout,
+        timestamps=Path(timestamps) if timestamps is not None else src.timestamps)

@@ -16,7 +16,7 @@ import json
 import logging
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -125,27 +125,21 @@ class BoardTracker:
         used = found.refined
         empty = FrameMeasurement(found, used, None, None, np.nan, np.nan, np.nan, False, "", "", search)
         if len(found) == 0:
-            return _replace(empty, reason="no_markers")
+            return replace(empty, reason="no_markers")
         if used.sum() < self.need:
             # Markers whose edges cannot be located are usually partly covered: not trusted.
-            return _replace(empty, reason="too_few_markers")
+            return replace(empty, reason="too_few_markers")
         pose = estimate_board_pose(found.select(used), self.board, self.cam, prior)
         if pose is None:
-            return _replace(empty, reason="no_pose")
+            return replace(empty, reason="no_pose")
         T_room_from_board = self.room.T_room_from_cam.compose(pose.T_cam_from_board)
         yaw, _, _ = yaw_roll_pitch(T_room_from_board.rotation)
-        m = _replace(empty, T_cam_from_board=pose.T_cam_from_board, position_room_m=T_room_from_board.translation_m,
+        m = replace(empty, T_cam_from_board=pose.T_cam_from_board, position_room_m=T_room_from_board.translation_m,
                      yaw_rad=yaw, reproj_px=pose.reproj_px, ambiguity=pose.ambiguity)
         if pose.reproj_px > self.config.max_reproj_px:
-            return _replace(m, reason="reproj")
+            return replace(m, reason="reproj")
         self._last = (self._frame, pose.T_cam_from_board)
-        return _replace(m, valid=True, rule="all" if pose.markers == len(self.board.ids) else "partial")
-
-
-def _replace(m: FrameMeasurement, **changes: Any) -> FrameMeasurement:
-    values = {name: getattr(m, name) for name in m.__dataclass_fields__}
-    values.update(changes)
-    return FrameMeasurement(**values)
+        return replace(m, valid=True, rule="all" if pose.markers == len(self.board.ids) else "partial")
 
 
 def record(track: TrackResult, i: int, m: FrameMeasurement) -> None:
