@@ -177,3 +177,35 @@ def test_several_sessions_in_worker_processes(processed: tuple[Path, Path], tmp_
     # Two sessions under one name would file their clips together: refused.
     assert main(["process", "-q", copies[0], copies[0], "--out", str(tmp_path / "e")]) == 2
     assert "also the name of" in capsys.readouterr().err
+
+
+def test_clips_load_like_the_public_loader_and_train_pacnet(processed: tuple[Path, Path]) -> None:
+    import torch
+
+    from model import build_model
+
+    _, dataset = processed
+    folder = dataset / SUBSET / "0000"
+    # What the public NLOS-Track loader does: np.load the video, loadmat the route, a random T' window.
+    video = np.load(folder / "video_128.npy")
+    mat = scipy.io.loadmat(folder / "route.mat")
+    route, map_size = mat["route"], mat["map_size"]
+    assert route.shape[0] == video.shape[1] and map_size.shape == (1, 2)
+    rng = np.random.default_rng(3)
+    T, W = 12, 4
+    start = int(rng.integers(0, video.shape[1] - T))
+    frames = torch.from_numpy(video[:, start:start + T]).permute(1, 0, 2, 3)[None].float() / 255.0
+    target = torch.from_numpy(route[start + W:start + T]).float()[None]
+    torch.manual_seed(0)
+    net = build_model("pacnet", warmup=W)
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-4, weight_decay=2e-3)
+    losses = []
+    for _ in range(4):
+        pred = net(frames)
+        loss = torch.nn.functional.mse_loss(pred, target) + 500 * torch.nn.functional.mse_loss(
+            pred.diff(dim=1), target.diff(dim=1))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.8 * losses[0], losses
