@@ -35,7 +35,7 @@ class SyncRun:
                      f"{r.relative_drift_ppm:+.0f} ppm; residuals "
                      + ", ".join(f"{x:+.4f}" for x in r.residuals) + " frames)")
         worst = max(p.onset_uncertainty for s in (r.wall, r.ceiling) for p in s.detection.pulses)
-        if worst > 0.1:
+        if worst > 0.1 and len(r.residuals) <= 2:
             lines.append(f"note: an onset is uncertain by up to ±{worst:.2f} frames: its edges fell between "
                          "exposures (short shutter); more pulses would pin it down")
         lines.append(f"wrote {self.json_path}" + (f" (plot {self.plot_path})" if self.plot_path else ""))

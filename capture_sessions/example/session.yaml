@@ -26,6 +26,6 @@ cameras:
 boards: {head: calibration/head_board.yaml, floor: calibration/floor_board.yaml, charuco: calibration/charuco_board.yaml}
 calibration: {ceiling_intrinsics: calibration/ceiling_camera_info.yaml, room: calibration/room.yaml, floor_image: calibration/floor_board.png,
   floor_board_pose: calibration/floor_board_pose.yaml, charuco_video: calibration/charuco.avi}
-pulse_light: {port: /dev/ttyACM0, baud: 115200, pulse_s: 0.2}
+pulse_light: {port: /dev/ttyACM0, baud: 115200, pulse_s: 0.2, gap_s: 0.213, pulses: 3}
 takes:
-- {name: take01, wall: raw/take01/wall.mkv, ceiling: raw/take01/ceiling.avi, outfit: white-shirt, ceiling_timestamps: raw/take01/ceiling_timestamps.csv}
+- {name: take01, wall: raw/take01/wall.mkv, ceiling: raw/take01/ceiling.avi, outfit: blue-coat, ceiling_timestamps: raw/take01/ceiling_timestamps.csv}

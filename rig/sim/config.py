@@ -80,9 +80,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     "example": {
         "name": "example",
         "room_size_m": [3.0, 2.5],
-        "ceiling": {"width_px": 800, "height_px": 600, "fps": 25.0, "codec": "MJPG"},
+        # Trains of three pulses at each mark (the ceiling's 0.35 shutter leaves gaps between frames), a walk
+        # long enough for a 250-frame clip between the marks, and hands over the board often enough to test
+        # the marker policy.
+        "ceiling": {"width_px": 800, "height_px": 600, "fps": 25.0, "codec": "MJPG", "occlusions_per_min": 12.0},
         "wall": {"width_px": 160, "height_px": 120},
-        "timing": {"walk_s": 10.6, "lead_in_s": 0.8, "tail_s": 0.6, "start_spread_s": 0.8},
+        "timing": {"walk_s": 11.8, "lead_in_s": 0.8, "tail_s": 0.6, "start_spread_s": 0.8, "pulses_per_mark": 3},
         "charuco_frames": 30,
     },
 }

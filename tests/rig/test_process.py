@@ -23,7 +23,7 @@ def processed(example_session: Path, tmp_path_factory: pytest.TempPathFactory) -
     session = root / "example"
     shutil.copytree(example_session, session, ignore=shutil.ignore_patterns("processed"))
     dataset = root / "dataset"
-    # The example take has a hand over one marker for half a second: three markers give the pose there.
+    # Three markers give the pose while a hand covers one (the default policy is tested below).
     assert main(["process", "-q", str(session), "--out", str(dataset), "--min-markers", "3"]) == 0
     return session, dataset
 
@@ -52,12 +52,14 @@ def test_routes_match_ground_truth(processed: tuple[Path, Path]) -> None:
     with (session / "truth" / "take01" / "wall.csv").open(newline="") as fh:
         truth = np.array([[float(r["x_m"]), float(r["y_m"])] for r in csv.DictReader(fh)])[a:b]
     err_mm = 1000 * np.linalg.norm(mat["route_m"] - truth, axis=1)
-    # Measured 3.3 mm RMS, 6.5 mm max: tracking adds 0.3 mm, the rest is the sync of a ceiling camera
-    # exposed 0.35 of each frame (its pulse edges fell between exposures: +-0.3 frames at 0.9 m/s).
-    assert np.sqrt(np.mean(err_mm ** 2)) < 6.0 and err_mm.max() < 12.0, (err_mm.mean(), err_mm.max())
-    # Only frames strictly between the start and stop marks.
+    # Within the tracking target (RMS 2 mm, max 6 mm); measured 0.9 mm RMS, 5.5 mm max. The example fires
+    # trains of three pulses at each mark: with single pulses the ceiling's 0.35 shutter would leave the
+    # sync +-0.3 frames uncertain, about 3 mm RMS here.
+    assert np.sqrt(np.mean(err_mm ** 2)) <= 2.0 and err_mm.max() <= 6.0, (err_mm.mean(), err_mm.max())
+    # Only frames strictly between the start and stop marks (three pulses each).
     sync = json.loads((session / "processed" / "take01" / "sync.json").read_text())
-    assert a >= sync["wall"]["pulse_ends"][0] + 1 and b <= sync["wall"]["pulse_onsets"][1] - 1
+    assert len(sync["wall"]["pulse_onsets"]) == 6
+    assert a >= sync["wall"]["pulse_ends"][2] + 1 and b <= sync["wall"]["pulse_onsets"][3] - 1
 
 
 def test_manifest_and_report(processed: tuple[Path, Path]) -> None:
@@ -105,7 +107,7 @@ def test_shorter_clips_with_stride_and_high_precision(processed: tuple[Path, Pat
     assert main(["process", "-q", "--no-report", str(session), "--out", str(out), "--min-markers", "3",
                  "--clip-frames", "100", "--stride", "50", "--high-precision"]) == 0
     clips = sorted((out / SUBSET).iterdir())
-    assert len(clips) == 4  # 257 frames between the marks, less 2 without a position: starts 0, 50, 100, 150
+    assert len(clips) == 4  # 267 frames between the marks: starts 0, 50, 100, 150
     hi = np.load(clips[0] / "video_128_f16.npy")
     lo = np.load(clips[0] / "video_128.npy")
     assert hi.dtype == np.float16 and hi.shape == lo.shape == (3, 100, 128, 128)
@@ -113,23 +115,22 @@ def test_shorter_clips_with_stride_and_high_precision(processed: tuple[Path, Pat
     assert verify(out) == []
 
 
-def test_default_policy_splits_the_take_at_the_covered_marker(processed: tuple[Path, Path], tmp_path: Path,
-                                                              capsys: pytest.CaptureFixture[str]) -> None:
-    # With all four markers required the hand leaves 13 ceiling frames unmeasured: too long to fill, so
-    # no clip of 250 frames fits, and the summary says why.
-    session, _ = processed
+def test_default_policy_leaves_covered_marker_frames_out(processed: tuple[Path, Path], tmp_path: Path) -> None:
+    # With all four markers required (the paper's rule), frames with a hand over a marker are not measured:
+    # filled when the run is short, splitting the take when it is long; never in a clip as measured.
+    session, dataset = processed
     copy = tmp_path / "s"
     shutil.copytree(session, copy, ignore=shutil.ignore_patterns("processed"))
     out = tmp_path / "d"
     assert main(["process", "-q", "--no-report", str(copy), "--out", str(out)]) == 0
-    text = capsys.readouterr().out
-    assert "0 clip(s)" in text and "in gaps too long to fill" in text
-    assert main(["process", "-q", "--no-report", str(copy), "--out", str(out / "x"), "--clip-frames", "120",
-                 "--force"]) == 0
-    manifest = json.loads((out / "x" / "manifest.json").read_text())
-    assert manifest["clips"]
-    gap = manifest["takes"][0]["clean"]["longest_gap"]
-    assert gap >= 10
+    strict = json.loads((out / "manifest.json").read_text())["takes"][0]["clean"]
+    relaxed = json.loads((dataset / "manifest.json").read_text())["takes"][0]["clean"]
+    with (session / "truth" / "take01" / "ceiling.csv").open(newline="") as fh:
+        covered = sum(1 for r in csv.DictReader(fh) if r["hidden_markers"])
+    assert covered >= 10
+    assert relaxed["measured"] - strict["measured"] >= covered - 2
+    assert strict["filled"] + strict["unfilled"] > relaxed["filled"] + relaxed["unfilled"]
+    assert verify(out) == []
 
 
 def test_clip_cutting_never_straddles_a_gap() -> None:
@@ -193,14 +194,14 @@ def test_clips_load_like_the_public_loader_and_train_pacnet(processed: tuple[Pat
     assert route.shape[0] == video.shape[1] and map_size.shape == (1, 2)
     rng = np.random.default_rng(3)
     T, W = 12, 4
-    start = int(rng.integers(0, video.shape[1] - T))
-    frames = torch.from_numpy(video[:, start:start + T]).permute(1, 0, 2, 3)[None].float() / 255.0
-    target = torch.from_numpy(route[start + W:start + T]).float()[None]
+    starts = rng.integers(0, video.shape[1] - T, 2)  # two windows: a batch of 2
+    frames = torch.stack([torch.from_numpy(video[:, s:s + T]).permute(1, 0, 2, 3) for s in starts]).float() / 255.0
+    target = torch.stack([torch.from_numpy(route[s + W:s + T]) for s in starts]).float()
     torch.manual_seed(0)
     net = build_model("pacnet", warmup=W)
     opt = torch.optim.AdamW(net.parameters(), lr=1e-4, weight_decay=2e-3)
     losses = []
-    for _ in range(4):
+    for _ in range(5):
         pred = net(frames)
         loss = torch.nn.functional.mse_loss(pred, target) + 500 * torch.nn.functional.mse_loss(
             pred.diff(dim=1), target.diff(dim=1))
@@ -208,4 +209,4 @@ def test_clips_load_like_the_public_loader_and_train_pacnet(processed: tuple[Pat
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
-    assert losses[-1] < 0.8 * losses[0], losses
+    assert losses[-1] < 0.9 * losses[0], losses

@@ -46,12 +46,12 @@ def test_example_session(example_session: Path, tmp_path: Path, capsys: pytest.C
     assert "ceiling_frame =" in capsys.readouterr().out
     out = session / "processed" / "take01" / "sync.json"
     err = check_against_truth(out, truth_of(session))
-    # Measured: wall onsets within 0.008 frames; the ceiling camera exposes 0.35 of each frame and both
-    # edges of its pulses fell between exposures, so its onsets are known to +-0.30 frames (stated in
-    # the file), and the mapping is within 0.2 frames at every wall frame.
+    # Measured: wall onsets within 0.005 frames. The ceiling camera exposes 0.35 of each frame, so an onset
+    # whose edges fell between exposures is known to +-0.30 frames (stated in the file); the example fires
+    # trains of three pulses, whose intervals cut each other down: the mapping is within 0.005 frames.
     assert err["wall"] < 0.05, err
     assert err["ceiling_beyond"] < 0.02, err
-    assert err["map"] < err["ceiling_unc"] + 0.02, err
+    assert err["ceiling_unc"] > 0.1 and err["map"] < 0.05, err
     assert (session / "processed" / "take01" / "sync_sync.png").stat().st_size > 20_000
 
 

@@ -54,14 +54,14 @@ def test_every_frame_has_a_row_in_the_contract_layout(tracked: Path, example_ses
     assert tuple(header[:len(CONTRACT_COLUMNS)]) == CONTRACT_COLUMNS and tuple(header) == COLUMNS
     track = load_track_csv(tracked)
     n_truth = len(load_truth(example_session).xy_m)
-    assert len(track.frame) == n_truth == 326
+    assert len(track.frame) == n_truth > 300
     assert np.array_equal(track.frame, np.arange(n_truth))
     assert np.all(np.isnan(track.position_room_m[~track.valid]))
     assert np.all(track.markers[track.valid] == 4) and set(track.rule[track.valid]) == {"all"}
 
 
 def test_accuracy_against_ground_truth(tracked: Path, example_session: Path) -> None:
-    # Measured on this 800x600 MJPG take: RMS 0.29 mm, max 1.7 mm, 305 of 313 clear frames.
+    # Measured on this 800x600 MJPG take: RMS 0.22 mm, max 0.94 mm, 348 of 353 clear frames.
     truth, track = load_truth(example_session), load_track_csv(tracked)
     err_mm = 1000.0 * np.linalg.norm(track.position_room_m[track.valid, :2] - truth.xy_m[track.valid], axis=1)
     assert np.sqrt(np.mean(err_mm ** 2)) <= 2.0 and err_mm.max() <= 6.0, (np.sqrt(np.mean(err_mm ** 2)), err_mm.max())
@@ -144,12 +144,13 @@ def test_truncated_video(example_session: Path, tmp_path: Path, capsys: pytest.C
     cut = tmp_path / "cut.avi"
     cut.write_bytes(src.read_bytes()[: src.stat().st_size // 2])
     out = tmp_path / "out" / "t.csv"
+    n = len(load_truth(example_session).xy_m)
     err = refused(capsys, track_args(example_session, video=cut), out)
-    assert str(cut) in err and "truncated" in err and "326" in err
+    assert str(cut) in err and "truncated" in err and str(n) in err
     assert main(["track", "-q", "--allow-truncated", "--no-plot", *track_args(example_session, video=cut),
                  "--out", str(out)]) == 0
     track, attrs = read_track_h5(out.with_suffix(".h5"))
-    assert 100 < len(track) < 326 and attrs["frames_expected"] == 326
+    assert 100 < len(track) < n and attrs["frames_expected"] == n
 
 
 def test_board_with_duplicate_ids(example_session: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -192,7 +193,7 @@ def test_track_csv_reader_names_the_problem(tmp_path: Path, tracked: Path) -> No
     with pytest.raises(ConfigError, match=r"row 3\.frame"):
         load_track_csv(skipped)
     shutil.copy(tracked, tmp_path / "copy.csv")
-    assert len(load_track_csv(tmp_path / "copy.csv").frame) == 326
+    assert len(load_track_csv(tmp_path / "copy.csv").frame) == len(lines) - 1
 
 
 def test_session_folder_tracks_every_take(example_session: Path, tracked: Path, tmp_path: Path,

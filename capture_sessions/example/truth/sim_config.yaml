@@ -21,7 +21,7 @@ ceiling:
   motion_blur: true
   drop_prob: 0.004
   drop_frames: []
-  occlusions_per_min: 4.0
+  occlusions_per_min: 12.0
   timestamps: true
   supersample: 2
   rolling_shutter_readout: 0.0
@@ -29,6 +29,6 @@ wall: {width_px: 160, height_px: 120, fps: 25.0, codec: FFV1, region_width_m: 1.
   camera_distance_m: 2.2, mean_level_dn: 120.0, noise_sigma: 2.0, flicker_amplitude: 0.0, flicker_hz: 0.35,
   rolling_shutter_readout: 0.0, timestamps: false, drop_prob: 0.0, lights: 3, grid_px: 10, ambient_ratio: 2.0,
   signal_gain: 1.0}
-timing: {lead_in_s: 0.8, walk_s: 10.6, tail_s: 0.6, pulse_s: 0.2, start_spread_s: 0.8, max_drift_ppm: 200.0,
-  host_latency_s: 0.012}
+timing: {lead_in_s: 0.8, walk_s: 11.8, tail_s: 0.6, pulse_s: 0.2, pulses_per_mark: 3, train_gap_s: 0.213,
+  start_spread_s: 0.8, max_drift_ppm: 200.0, host_latency_s: 0.012}
 charuco_frames: 30

@@ -136,9 +136,9 @@ def test_pulse_frames_are_brighter_exactly_where_truth_says(session: Path, strea
     frac = _exposed(truth, sensor.astype(float))
     for on, end in zip(truth["pulse_onsets"], truth["pulse_ends"], strict=True):
         # Around each pulse: a local baseline, since a person walking near the light changes it slowly.
-        near = (sensor >= on - 8) & (sensor <= end + 8)
+        near = (sensor >= on - 5) & (sensor <= end + 5)
         dark, lit = near & (frac == 0), near & (frac > 0.999)
-        assert dark.sum() >= 8 and lit.sum() >= 2
+        assert dark.sum() >= 4 and lit.sum() >= 2
         base = np.median(signal_dn[dark])
         noise = max(float(np.std(signal_dn[dark])), 0.2)
         step = signal_dn[lit].min() - base
@@ -185,8 +185,9 @@ def test_wall_changes_with_position_but_faintly(example_session: Path) -> None:
     frames = read_all_frames(sess.path(take.wall)).astype(np.float32)
     truth = load_take_truth(example_session, take.name)
     roi = sess.cameras.wall.pulse_roi_px
-    onsets = truth.info["wall"]["pulse_onsets"]
-    walking = np.arange(int(onsets[0]) + 8, int(onsets[1]) - 2)
+    onsets, ends = truth.info["wall"]["pulse_onsets"], truth.info["wall"]["pulse_ends"]
+    marks = len(onsets) // 2  # pulses at the start mark; as many at the stop mark
+    walking = np.arange(int(ends[marks - 1]) + 8, int(onsets[marks]) - 2)
     x, y, w, h = roi  # type: ignore[misc]
     mask = np.ones(frames.shape[1:3], bool)
     mask[max(0, y - 20):y + h + 20, max(0, x - 20):x + w + 20] = False  # away from the LED
