@@ -44,6 +44,19 @@ def test_clips_follow_the_contract(processed: tuple[Path, Path]) -> None:
     assert verify(dataset) == []
 
 
+def test_verify_command_finds_a_changed_file(processed: tuple[Path, Path], tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    _, dataset = processed
+    copy = tmp_path / "d"
+    shutil.copytree(dataset, copy)
+    assert main(["verify", str(copy)]) == 0
+    assert "every file verifies" in capsys.readouterr().out
+    route = copy / SUBSET / "0000" / "route.mat"
+    route.write_bytes(route.read_bytes()[:-8] + b"\0" * 8)
+    assert main(["verify", str(copy)]) == 1
+    assert "route.mat: checksum differs" in capsys.readouterr().out
+
+
 def test_routes_match_ground_truth(processed: tuple[Path, Path]) -> None:
     session, dataset = processed
     mat = scipy.io.loadmat(dataset / SUBSET / "0000" / "route.mat")
