@@ -132,11 +132,11 @@ class MarkerDetector:
         ``roi_px = (x, y, w, h)`` limits the search to that rectangle (clipped to the image). Ids not on the
         board are ignored; an id seen twice is dropped (it cannot be told which one is the board's).
         """
-        gray = to_gray(image)
-        x0, y0 = 0, 0
+        full = to_gray(image)
+        gray, x0, y0 = full, 0, 0
         if roi_px is not None:
-            x0, y0, x1, y1 = clip_roi(roi_px, gray.shape[1], gray.shape[0])
-            gray = gray[y0:y1, x0:x1]
+            x0, y0, x1, y1 = clip_roi(roi_px, full.shape[1], full.shape[0])
+            gray = full[y0:y1, x0:x1]
             if gray.size == 0:
                 return MarkerDetections.empty()
         corners, ids, _ = self._detector.detectMarkers(gray)
@@ -151,7 +151,6 @@ class MarkerDetector:
         ids, pts = ids[keep][order], pts[keep][order]
         if not self.config.edge_refine or len(ids) == 0:
             return MarkerDetections(ids, pts)
-        full = to_gray(image)
         refined_px, ok = refine_corners_by_edges(full, pts, self._bits, K=self._K, dist=self._dist)
         return MarkerDetections(ids, refined_px, ok)
 

@@ -95,21 +95,33 @@ def refine_corners_by_edges(gray: np.ndarray, corners_px: np.ndarray, bits: int,
         raise ValueError(f"gray must be a (H, W) image, got shape {gray.shape}")
     if len(corners) == 0:
         return corners.copy(), np.zeros(0, dtype=bool)
-    image = gray.astype(np.float32)
+    # Only the pixels round the markers are ever sampled: convert that window, not the whole frame (this
+    # runs on every frame of a take). The margin covers a profile's reach from a corner that a pass may
+    # have moved by up to max_shift_px.
+    module_px = np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=2).max() / (bits + 2)
+    margin = int(np.ceil(max(cfg.reach_modules * module_px, 1.5) + cfg.max_shift_px + 2.0))
+    h, w = gray.shape
+    x0 = int(np.clip(np.floor(corners[..., 0].min()) - margin, 0, w))
+    y0 = int(np.clip(np.floor(corners[..., 1].min()) - margin, 0, h))
+    x1 = int(np.clip(np.ceil(corners[..., 0].max()) + margin + 1, x0, w))
+    y1 = int(np.clip(np.ceil(corners[..., 1].max()) + margin + 1, y0, h))
+    window = gray[y0:y1, x0:x1].astype(np.float32)
+    origin = np.array([x0, y0], dtype=np.float64)
     current, ok = corners, np.zeros(len(corners), dtype=bool)
     # A second pass starts from the first pass's corners: the detector's corners can sit several px
     # inside a strongly blurred edge, and the profile is best centred on the edge.
     for _ in range(max(1, passes)):
-        current, ok_pass = _refine_once(image, current, bits, K, dist, cfg)
+        current, ok_pass = _refine_once(window, origin, current, bits, K, dist, cfg)
         ok |= ok_pass
     moved = np.linalg.norm(current - corners, axis=2)
     ok &= (moved < cfg.max_shift_px).all(axis=1)
     return np.where(ok[:, None, None], current, corners), ok
 
 
-def _refine_once(image: np.ndarray, corners: np.ndarray, bits: int, K: np.ndarray | None,
+def _refine_once(window: np.ndarray, origin: np.ndarray, corners: np.ndarray, bits: int, K: np.ndarray | None,
                  dist: np.ndarray | None, cfg: EdgeRefineConfig) -> tuple[np.ndarray, np.ndarray]:
-    """One pass of :func:`refine_corners_by_edges` (float32 image); unrefined markers keep their corners."""
+    """One pass of :func:`refine_corners_by_edges` on a float32 image window whose top-left pixel is at
+    ``origin`` (full-image px); unrefined markers keep their corners."""
     M = len(corners)
     S = cfg.samples_per_side
     start, end = corners, np.roll(corners, -1, axis=1)  # side k runs from corner k to corner k+1
@@ -126,8 +138,8 @@ def _refine_once(image: np.ndarray, corners: np.ndarray, bits: int, K: np.ndarra
     # turned by -90 degrees: (t_y, -t_x).
     outward = np.stack([tangent[..., 1], -tangent[..., 0]], axis=-1)  # (M, 4, 2)
     samples = base[..., None, :] + outward[:, :, None, None, :] * offsets[None, None, None, :, None]
-    flat = samples.reshape(-1, len(offsets), 2).astype(np.float32)
-    prof = cv2.remap(image, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR,
+    flat = (samples.reshape(-1, len(offsets), 2) - origin).astype(np.float32)
+    prof = cv2.remap(window, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR,
                      borderMode=cv2.BORDER_REPLICATE).reshape(M, 4, S, len(offsets))
 
     # Levels: the darkest sample inside (the black border is one module wide, so it is within reach
