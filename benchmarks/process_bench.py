@@ -21,9 +21,9 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import scipy.io
+from bench_common import decode_all
 
 from rig.package import PackageConfig, package_take
 from rig.process import process
@@ -32,15 +32,6 @@ from rig.sim.config import build_config
 from rig.sim.session import simulate_session
 from rig.sync_run import session_sync_path
 from rig.track import session_track_path
-
-
-def decode(path: Path) -> int:
-    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
-    n = 0
-    while cap.read()[0]:
-        n += 1
-    cap.release()
-    return n
 
 
 def main() -> int:
@@ -79,7 +70,7 @@ def main() -> int:
     ratios = []
     for i in range(args.repeats):
         t0 = time.perf_counter()
-        n = decode(wall)
+        n = decode_all(wall)
         t_dec = time.perf_counter() - t0
         stage = out / "stage"
         shutil.rmtree(stage, ignore_errors=True)

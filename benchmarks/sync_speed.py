@@ -17,21 +17,10 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
+from bench_common import decode_all, ensure_1080p_session
 
 from rig.session import load_session
-from rig.sim.config import build_config
-from rig.sim.session import simulate_session
 from rig.sync_run import sync_session
-
-
-def decode(path: Path) -> int:
-    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
-    n = 0
-    while cap.read()[0]:
-        n += 1
-    cap.release()
-    return n
 
 
 def main() -> int:
@@ -39,11 +28,7 @@ def main() -> int:
     ap.add_argument("--session", default="/tmp/bench_track/seed0")
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
-    session = Path(args.session)
-    if not (session / "session.yaml").is_file():
-        cfg = build_config("default", overrides={"seed": 0, "charuco_frames": 0, "timing": {"walk_s": 12.0},
-                                                 "ceiling": {"width_px": 1920, "height_px": 1080}})
-        simulate_session(session, cfg, overwrite=True, progress=True)
+    session = ensure_1080p_session(Path(args.session))
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp) / "s"
         shutil.copytree(session, work, ignore=shutil.ignore_patterns("processed"))
@@ -53,7 +38,7 @@ def main() -> int:
         ratios, decode_s, sync_s = [], [], []
         for i in range(args.repeats):
             t0 = time.perf_counter()
-            n = sum(decode(v) for v in videos)
+            n = sum(decode_all(v) for v in videos)
             decode_s.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             sync_session(work, plot=False)

@@ -17,24 +17,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
+from bench_common import decode_all, ensure_1080p_session
 
-from rig.sim.config import build_config
-from rig.sim.session import simulate_session
 from rig.track import run_track
-
-
-def decode_only(video: Path) -> tuple[int, float]:
-    cap = cv2.VideoCapture(str(video), cv2.CAP_FFMPEG)
-    t0 = time.perf_counter()
-    n = 0
-    while True:
-        ok, _ = cap.read()
-        if not ok:
-            break
-        n += 1
-    cap.release()
-    return n, time.perf_counter() - t0
 
 
 def main() -> int:
@@ -42,18 +27,15 @@ def main() -> int:
     ap.add_argument("--session", default="/tmp/bench_track/seed0")
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
-    session = Path(args.session)
-    if not (session / "session.yaml").is_file():
-        cfg = build_config("default", overrides={"seed": 0, "charuco_frames": 0, "timing": {"walk_s": 12.0},
-                                                 "ceiling": {"width_px": 1920, "height_px": 1080}})
-        simulate_session(session, cfg, overwrite=True, progress=True)
+    session = ensure_1080p_session(Path(args.session))
     video = next(p for p in (session / "raw" / "take01").iterdir() if p.stem == "ceiling" and p.suffix != ".csv")
     cal = session / "calibration"
     decode_fps, track_fps = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.repeats):
-            n, s = decode_only(video)
-            decode_fps.append(n / s)
+            t0 = time.perf_counter()
+            n = decode_all(video)
+            decode_fps.append(n / (time.perf_counter() - t0))
             t0 = time.perf_counter()
             summary = run_track(video, cal / "ceiling_camera_info.yaml", cal / "room.yaml", cal / "head_board.yaml",
                                 Path(tmp) / f"t{i}.csv", plot=False)
