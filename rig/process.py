@@ -138,14 +138,14 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
                     "clips": [], "takes": []}
     lines: list[str] = []
     folders = [Path(s) for s in sessions]
-    names: dict[str, Path] = {}
+    loaded: dict[str, Session] = {}  # by name, in order
     for folder in folders:
         sess = load_session(folder)
         name = sess.name or sess.folder.name
-        if name in names:
-            raise ConfigError(sess.manifest, "name", f"{name!r} is also the name of {names[name]}: clips are "
-                                                     "filed by session name, so each session needs its own")
-        names[name] = folder
+        if name in loaded:
+            raise ConfigError(sess.manifest, "name", f"{name!r} is also the name of {loaded[name].folder}: clips "
+                                                     "are filed by session name, so each session needs its own")
+        loaded[name] = sess
     # Tracking and sync are the heavy part and independent per session: worker processes when asked.
     if jobs > 1 and len(folders) > 1:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
@@ -160,9 +160,7 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
     _drop_incomplete_takes(dataset, manifest)
     have = {(t["session"], t["take"]) for t in manifest["takes"]}
     n_takes = skipped = written = 0
-    for folder in folders:
-        sess = load_session(folder)
-        name = sess.name or sess.folder.name
+    for name, sess in loaded.items():
         calib = _calibration_errors(sess)
         for take in sess.takes:
             n_takes += 1
