@@ -25,13 +25,13 @@ import numpy as np
 import scipy.io
 from bench_common import decode_all
 
-from rig.package import PackageConfig, package_take
-from rig.process import process
-from rig.session import load_session
+from rig.groundtruth.track import session_track_path
+from rig.package.take import PackageConfig, package_take
+from rig.pipeline import process
+from rig.session.manifest import load_session
 from rig.sim.config import build_config
 from rig.sim.session import simulate_session
-from rig.sync_run import session_sync_path
-from rig.track import session_track_path
+from rig.sync.run import session_sync_path
 
 
 def main() -> int:

@@ -2,9 +2,9 @@
 
 Run: ``python benchmarks/raw_write.py [--frames 100] [--repeats 5] [--size 1920x1080] [--dir DIR]``.
 
-Each repeat writes ``--frames`` noisy BGR frames with :class:`rig.rawvideo.RawVideoWriter` as fast as it
+Each repeat writes ``--frames`` noisy BGR frames with :class:`rig.media.rawvideo.RawVideoWriter` as fast as it
 goes, once with the default ``fsync_every_s=1.0`` and once with the periodic fsync off (one fsync at
-close), then reads them back with :class:`rig.rawvideo.RawVideoReader` (``read()``, a copy per frame).
+close), then reads them back with :class:`rig.media.rawvideo.RawVideoReader` (``read()``, a copy per frame).
 The three are alternated within each repeat so they share the machine's state; medians are reported with
 the ratio to the real-time rate of the wall camera (``--fps``, default 25). Last, a paced run writes at
 that rate for ``--paced-s`` seconds and reports how long single ``write()`` calls took (median, 99th
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rig.rawvideo import RawVideoReader, RawVideoWriter
+from rig.media.rawvideo import RawVideoReader, RawVideoWriter
 
 
 def write_fps(path: Path, frames: list[np.ndarray], fps: float, fsync_every_s: float) -> float:

@@ -5,7 +5,7 @@ device (a grab that comes more than 4 frame periods late finds frames lost, show
 gaps). Frames come from 16 pre-made images per camera (a smooth wall or floor with sensor noise of
 2 grey levels, so MJPG sees realistic detail) and are copied on every read, as a V4L2 grab hands
 over a new buffer; nothing is decoded, so the numbers are the recorder's own. Everything else is
-the real recorder (rig.record.record_take, its threads, queues, writers, fsync, take.json, session.yaml).
+the real recorder (rig.record.recorder.record_take, its threads, queues, writers, fsync, take.json, session.yaml).
 
 Measured: frames dropped (target 0), the writer's headroom = its throughput while busy / the camera's
 rate (target >= 1.5 for the wall), the process's CPU use, the disk write rate.
@@ -30,10 +30,10 @@ import numpy as np
 import yaml
 
 from rig.capture.camera import Camera, Frame, SettingResult, SettingsReport
-from rig.record import record_take
-from rig.record_config import RecordConfig
-from rig.session import CameraSpec
-from rig.session_tools import init_session
+from rig.record.config import RecordConfig
+from rig.record.recorder import record_take
+from rig.session.init import init_session
+from rig.session.manifest import CameraSpec
 
 WALL = {"resolution": [1920, 1080], "fps": 25.0, "codec": "RAW"}
 CEILING = {"resolution": [1280, 720], "fps": 30.0, "codec": "MJPG"}

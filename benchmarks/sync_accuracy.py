@@ -23,9 +23,9 @@ import numpy as np
 
 from rig.sim.config import build_config
 from rig.sim.session import simulate_session
-from rig.sync import SyncError
-from rig.sync_io import load_sync
-from rig.sync_run import sync_session
+from rig.sync.fit import SyncError
+from rig.sync.io import load_sync
+from rig.sync.run import sync_session
 
 
 def one(out: Path, seed: int, wall_fps: float, ceiling_fps: float, pulse_frames: float | None, shutter: float,

@@ -19,8 +19,8 @@ from pathlib import Path
 
 from bench_common import decode_all, ensure_1080p_session
 
-from rig.session import load_session
-from rig.sync_run import sync_session
+from rig.session.manifest import load_session
+from rig.sync.run import sync_session
 
 
 def main() -> int:

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from rig.groundtruth.io import load_track_csv
+from rig.groundtruth.track import TrackConfig, run_track
 from rig.sim.config import build_config
 from rig.sim.session import simulate_session
-from rig.track import TrackConfig, run_track
-from rig.track_io import load_track_csv
 
 
 def evaluate(session: Path, take: str, config: TrackConfig, out: Path) -> dict[str, float]:

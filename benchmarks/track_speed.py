@@ -19,7 +19,7 @@ from pathlib import Path
 
 from bench_common import decode_all, ensure_1080p_session
 
-from rig.track import run_track
+from rig.groundtruth.track import run_track
 
 
 def main() -> int:

@@ -15,8 +15,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from calibration.errors import FormatError
-from calibration.yamlio import describe, number, read_yaml_mapping, require, write_yaml
+from calibration.yamlio import number, require
+from nlos_core.config import describe, read_yaml_mapping, write_yaml
+from nlos_core.errors import FormatError
 
 # Corner offsets (in units of h) of a marker, OpenCV order: TL, TR, BR, BL.
 _CORNER_SIGNS = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])

@@ -12,8 +12,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from calibration.errors import FormatError
-from calibration.yamlio import describe, number_array, read_yaml_mapping, require, write_yaml
+from calibration.yamlio import number_array, require
+from nlos_core.config import describe, read_yaml_mapping, write_yaml
+from nlos_core.errors import FormatError
 
 
 @dataclass(frozen=True)

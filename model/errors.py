@@ -1,13 +1,16 @@
 """Errors of the model package that are the user's mistake (a bad file, option or dataset), not a bug.
 
 ``ModelInputError`` is a ``ValueError`` so that library callers can catch it as one; the ``rig`` CLI turns it
-into a message and exit code 2 without a traceback, while any other exception keeps its traceback.
+(a :class:`nlos_core.errors.UserError`) into a message and exit code 2 without a traceback, while any
+other exception keeps its traceback.
 """
 
 from __future__ import annotations
 
+from nlos_core.errors import UserError
 
-class ModelInputError(ValueError):
+
+class ModelInputError(UserError, ValueError):
     """A user mistake: the message names the file (or option), the key and what was expected."""
 
 

@@ -14,9 +14,8 @@ from rig.capture.camera import (
     SettingResult,
     SettingsReport,
     check_settings,
-    open_camera,
-    source_kind,
 )
+from rig.capture.factory import open_camera, source_kind
 from rig.capture.v4l2 import DeviceInfo, DeviceMode, list_devices
 
 __all__ = [

@@ -1,8 +1,8 @@
 """The camera interface of the capture rig: frames with timestamps, settings applied and read back.
 
-A :class:`Camera` is made by :func:`open_camera` from a manifest's :class:`~rig.session.CameraSpec`
-and is not opened yet: call :meth:`Camera.open` (or use it as a context manager, which opens it),
-then :meth:`Camera.apply` the spec's settings and give the :class:`SettingsReport` to
+A :class:`Camera` is made by :func:`rig.capture.factory.open_camera` from a manifest's
+:class:`~rig.session.manifest.CameraSpec` and is not opened yet: call :meth:`Camera.open` (or use it as a
+context manager, which opens it), then :meth:`Camera.apply` the spec's settings and give the :class:`SettingsReport` to
 :func:`check_settings`. :meth:`Camera.read` returns :class:`Frame` objects and never waits forever:
 a source that stops delivering raises :class:`CameraStalled`.
 
@@ -15,14 +15,12 @@ from __future__ import annotations
 import abc
 import logging
 from dataclasses import dataclass
-from pathlib import Path
 from types import TracebackType
-from typing import Literal
 
 import numpy as np
 
-from rig.errors import RigError
-from rig.session import CameraSpec
+from nlos_core.errors import UserError
+from rig.session.manifest import CameraSpec
 
 log = logging.getLogger(__name__)
 
@@ -106,7 +104,7 @@ def _show(value: object) -> str:
     return "-" if value is None else str(value)
 
 
-class CameraError(RigError):
+class CameraError(UserError):
     """A camera that cannot be opened, refuses a required setting or stops working."""
 
 
@@ -221,48 +219,3 @@ def check_settings(report: SettingsReport, spec: CameraSpec, *, name: str) -> li
     for w in warnings:
         log.warning("%s", w)
     return warnings
-
-
-SourceKind = Literal["device", "stream", "file"]
-
-
-def source_kind(source: int | str) -> SourceKind:
-    """-> how a manifest ``source`` is opened: a device index/path, a stream URL or a video file."""
-    if isinstance(source, int) or source.isdigit() or source.startswith("/dev/"):
-        return "device"
-    if "://" in source and not source.startswith("file://"):
-        return "stream"
-    return "file"
-
-
-def open_camera(spec: CameraSpec, *, name: str, folder: Path = Path("."),
-                replay: Literal["realtime", "fast"] = "realtime", timestamps: Path | None = None,
-                buffer_frames: int | None = None) -> Camera:
-    """-> an unopened Camera for ``spec.source``: call ``open()`` (or use ``with``) before ``read``.
-
-    ``source`` is a device index (``0`` or ``"0"``), a device path (``/dev/video0``), a stream URL
-    (``rtsp://...``, ``http://...``) or a video file (relative to ``folder``; any format
-    :func:`rig.video.open_video` reads, ``.rawv`` included). For files, ``replay`` paces frames at the
-    file's frame rate on the monotonic clock (``"realtime"``) or delivers them as fast as they are read
-    (``"fast"``); ``timestamps`` (a timestamps CSV of the file) makes the replay carry its ``sensor_frame``
-    numbers, so dropped frames show; ``buffer_frames`` (realtime only) makes the replay drop frames, as a
-    device with that many buffers does, when the reader falls more than that many frames behind
-    (None: it never drops). ``replay``, ``timestamps`` and ``buffer_frames`` apply only to files.
-    """
-    from rig.capture.file_camera import FileCamera
-    from rig.capture.opencv_camera import OpenCVCamera
-
-    kind = source_kind(spec.source)
-    if kind == "file":
-        src = Path(str(spec.source).removeprefix("file://"))
-        path = src if src.is_absolute() else Path(folder) / src
-        ts = None if timestamps is None else (timestamps if timestamps.is_absolute() else Path(folder) / timestamps)
-        return FileCamera(path, name=name, fps=spec.fps, resolution=spec.resolution, replay=replay,
-                          timestamps=ts, buffer_frames=buffer_frames)
-    if timestamps is not None:
-        raise CameraError(f"camera {name}: a timestamps CSV replays only with a video file source, "
-                          f"not {spec.source!r}")
-    source: int | str = spec.source
-    if isinstance(source, str) and source.isdigit():
-        source = int(source)
-    return OpenCVCamera(source, name=name, fps=spec.fps, resolution=spec.resolution, stream=(kind == "stream"))

@@ -1,8 +1,8 @@
 """A video file as a camera: replayed at its own frame rate ("realtime") or as fast as it decodes ("fast").
 
-Any file :func:`rig.video.open_video` reads works, the raw ``.rawv`` container included. Frames are
+Any file :func:`rig.media.video.open_video` reads works, the raw ``.rawv`` container included. Frames are
 decoded on a background thread a few frames ahead, so realtime pacing is set by the monotonic clock,
-not by the decoder. With a timestamps CSV (:mod:`rig.timestamps`) the replay carries its
+not by the decoder. With a timestamps CSV (:mod:`rig.media.timestamps`) the replay carries its
 ``sensor_frame`` numbers and spaces frames by them, so the drops of the original recording show.
 With ``buffer_frames`` a realtime replay behaves like a device with that many buffers: frames that
 arrive while all buffers are full (a reader that fell behind) are dropped and show as sensor gaps.
@@ -21,9 +21,9 @@ import numpy as np
 
 from rig.capture.camera import Camera, CameraError, CameraStalled, Frame, SettingsReport
 from rig.capture.opencv_camera import mode_results, not_applicable
-from rig.session import CameraSpec
-from rig.timestamps import load_timestamps
-from rig.video import decoded_frames, probe_video
+from rig.media.timestamps import load_timestamps
+from rig.media.video import decoded_frames, probe_video
+from rig.session.manifest import CameraSpec
 
 log = logging.getLogger(__name__)
 

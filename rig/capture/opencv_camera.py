@@ -22,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from nlos_core.errors import UserError
 from rig.capture.camera import (
     DEFAULT_TIMEOUT_S,
     FPS_TOLERANCE,
@@ -33,8 +34,7 @@ from rig.capture.camera import (
     SettingResult,
     SettingsReport,
 )
-from rig.errors import RigError
-from rig.session import CameraSpec
+from rig.session.manifest import CameraSpec
 
 log = logging.getLogger(__name__)
 
@@ -132,7 +132,7 @@ class ThreadedCamera(Camera):
                                 "(unplugged, taken by another program, or a stalled stream)") from None
         self._pending = False
         if res.error is not None:
-            if isinstance(res.error, RigError):
+            if isinstance(res.error, UserError):
                 raise res.error
             raise CameraError(f"{self.describe()}: grabbing a frame failed ({res.error})") from res.error
         if res.got is None:

@@ -13,8 +13,8 @@ from collections.abc import Callable, Sequence
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
+from nlos_core.errors import UserError
 from rig.cli import calibrate, cameras, evaluate, live, markers, process, pulse, record, sync, track, train, verify
-from rig.errors import USER_ERRORS
 
 log = logging.getLogger("rig")
 
@@ -31,7 +31,7 @@ def _version() -> str:
 
 
 def cmd_init(args: argparse.Namespace) -> int:
-    from rig.session_tools import init_session
+    from rig.session.init import init_session
 
     path = init_session(Path(args.session), name=args.name)
     print(f"wrote {path}: fill in the cameras, then run `rig check {args.session}`")
@@ -39,7 +39,7 @@ def cmd_init(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from rig.session_tools import check_session
+    from rig.session.check import check_session
 
     report = check_session(Path(args.session))
     print(report.format())
@@ -118,9 +118,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return func(args)
-    except USER_ERRORS as exc:
+    except UserError as exc:
         print(f"rig {args.command}: error: {exc}", file=sys.stderr)
-        return int(getattr(exc, "exit_code", 2))
+        return exc.exit_code
     except KeyboardInterrupt:
         print(f"rig {args.command}: interrupted", file=sys.stderr)
         return 130

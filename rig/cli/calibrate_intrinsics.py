@@ -19,7 +19,7 @@ not found), nothing written then.
 
 
 def cmd_intrinsics(args: argparse.Namespace) -> int:
-    from rig.intrinsics import calibrate_intrinsics, format_report
+    from rig.calibrate.intrinsics import calibrate_intrinsics, format_report
 
     run = calibrate_intrinsics(Path(args.source), Path(args.board), Path(args.out), camera_name=args.name,
                                max_views=args.max_views, progress=not args.quiet, plot=not args.no_plot)

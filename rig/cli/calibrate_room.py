@@ -51,7 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_calibrate_room(args: argparse.Namespace) -> int:
-    from rig.room_calib import board_pose_at, calibrate_room
+    from rig.calibrate.room import board_pose_at, calibrate_room
 
     board_pose = board_pose_at(*args.board_at) if args.board_at is not None else None
     report = calibrate_room(

@@ -15,16 +15,11 @@ def default_out(checkpoint: Path, split: str) -> Path:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from model.errors import ModelInputError
     from model.evaluate import evaluate, write_outputs
-    from rig.errors import RigError
 
-    try:
-        result = evaluate(Path(args.checkpoint), Path(args.dataset), split=args.split, batch_size=args.batch_size,
-                          device=args.device, split_file=Path(args.split_file) if args.split_file else None,
-                          progress=not args.quiet)
-    except ModelInputError as exc:  # FileNotFoundError subclasses included
-        raise RigError(str(exc)) from exc
+    result = evaluate(Path(args.checkpoint), Path(args.dataset), split=args.split, batch_size=args.batch_size,
+                      device=args.device, split_file=Path(args.split_file) if args.split_file else None,
+                      progress=not args.quiet)
     out = Path(args.out) if args.out else default_out(Path(args.checkpoint), result.split)
     paths = write_outputs(result, out)
     for note in result.notes:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 def cmd_live(args: argparse.Namespace) -> int:
     from model.errors import ModelInputError
-    from rig.errors import ConfigError, RigError
+    from nlos_core.errors import ConfigError
 
     if args.video is None and args.session is None:
         raise ConfigError("rig live options", "--video/--session", "give a video file (--video) or a session "
@@ -21,28 +21,25 @@ def cmd_live(args: argparse.Namespace) -> int:
     from model.checkpoint import load_model
     from model.evaluate import parse_device, resolve_checkpoint
     from model.live import OnlineTracker
-    from rig.live_input import camera_frames, video_frames
-    from rig.live_track import plot_track, run_live
-    from rig.session import load_session
+    from rig.live.frames import camera_frames, video_frames
+    from rig.live.run import plot_track, run_live
+    from rig.session.manifest import load_session
 
     sess = load_session(Path(args.session)) if args.session else None
     sizes = args.room_size if args.room_size else (sess.room_size_m if sess else None)
     room = (float(sizes[0]), float(sizes[1])) if sizes is not None else None
     if room is not None and min(room) <= 0:
         raise ConfigError("rig live options", "--room-size", f"expected two sizes W D > 0 in metres, got {room}")
-    try:
-        device = parse_device(args.device)
-        ckpt_path = resolve_checkpoint(Path(args.checkpoint))
-        net, ckpt = load_model(ckpt_path, map_location=device)
-        start = None
-        if getattr(net, "needs_start", False):
-            if args.start_m is None or room is None:
-                raise ModelInputError(f"{ckpt_path}: a {getattr(net, 'model_name', 'P-Net')} model accumulates "
-                                      "velocities from the true start: give --start-m X Y and the room size")
-            start = np.asarray(args.start_m, dtype=np.float64) / np.asarray(room)
-        tracker = OnlineTracker(net, mode=args.mode, window=args.window, device=device, start_xy=start)
-    except ModelInputError as exc:
-        raise RigError(str(exc)) from exc
+    device = parse_device(args.device)
+    ckpt_path = resolve_checkpoint(Path(args.checkpoint))
+    net, ckpt = load_model(ckpt_path, map_location=device)
+    start = None
+    if getattr(net, "needs_start", False):
+        if args.start_m is None or room is None:
+            raise ModelInputError(f"{ckpt_path}: a {getattr(net, 'model_name', 'P-Net')} model accumulates "
+                                  "velocities from the true start: give --start-m X Y and the room size")
+        start = np.asarray(args.start_m, dtype=np.float64) / np.asarray(room)
+    tracker = OnlineTracker(net, mode=args.mode, window=args.window, device=device, start_xy=start)
     image_size = ((ckpt.get("config") or {}).get("data") or {}).get("image_size")
     prepare = None
     if image_size is not None and int(image_size) != args.size:

@@ -15,7 +15,7 @@ that do not fit. Writes OUT/<board name>.png (dpi stored in the file) or .pdf.
 
 
 def cmd_markers(args: argparse.Namespace) -> int:
-    from rig.markers import write_marker_sheets
+    from rig.calibrate.markers import write_marker_sheets
 
     written = write_marker_sheets([Path(b) for b in args.boards], Path(args.out), fmt=args.format,
                                   dpi=args.dpi, paper=args.paper)

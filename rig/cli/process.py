@@ -7,15 +7,15 @@ from pathlib import Path
 
 
 def cmd_process(args: argparse.Namespace) -> int:
-    from rig.configio import load_dataclass
-    from rig.package import PackageConfig
-    from rig.process import process
+    from nlos_core.config import load_dataclass
+    from rig.package.take import PackageConfig
+    from rig.pipeline import process
 
     options = {"clip_frames": args.clip_frames, "stride": args.stride, "max_fill": args.max_fill}
     if args.high_precision:
         options["high_precision"] = True
     config = load_dataclass(PackageConfig, {k: v for k, v in options.items() if v is not None}, "rig process options")
-    from rig.track import TrackConfig
+    from rig.groundtruth.track import TrackConfig
 
     track = TrackConfig() if args.min_markers is None else load_dataclass(
         TrackConfig, {"min_markers": args.min_markers}, "rig process options")

@@ -9,8 +9,8 @@ from pathlib import Path
 
 
 def cmd_pulse(args: argparse.Namespace) -> int:
-    from rig.errors import ConfigError
-    from rig.pulselight import (
+    from nlos_core.errors import ConfigError
+    from rig.pulselight.client import (
         PulseLightClient,
         PulseRecord,
         device_delta_us,
@@ -18,7 +18,7 @@ def cmd_pulse(args: argparse.Namespace) -> int:
         mark_timing_ms,
         write_pulse_log,
     )
-    from rig.session import PulseLight, load_session, manifest_path
+    from rig.session.manifest import PulseLight, load_session, manifest_path
 
     source: str | Path = "rig pulse (defaults)"
     light = PulseLight()

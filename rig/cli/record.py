@@ -13,9 +13,9 @@ _CHECKS = ("rate", "write", "disk", "board", "pulse")
 def _config(args: argparse.Namespace) -> Any:
     import yaml
 
-    from rig.configio import load_dataclass, to_plain
-    from rig.errors import ConfigError
-    from rig.record_config import RecordConfig
+    from nlos_core.config import load_dataclass, to_plain
+    from nlos_core.errors import ConfigError
+    from rig.record.config import RecordConfig
 
     data: dict[str, Any] = {}
     for item in args.set or []:
@@ -31,14 +31,14 @@ def _config(args: argparse.Namespace) -> Any:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from rig.errors import ConfigError
-    from rig.record import record_take
+    from nlos_core.errors import ConfigError
+    from rig.record.recorder import record_take
 
     if args.recover is not None:
         if args.take is not None and args.take != args.recover:
             raise ConfigError("rig record", "--recover", "give either --take NAME or --recover NAME")
-        from rig.record_recover import recover_take
-        from rig.record_status import format_summary
+        from rig.record.recover import recover_take
+        from rig.record.status import format_summary
 
         manifest = recover_take(Path(args.session), args.recover)
         print(format_summary(manifest))
@@ -61,7 +61,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_import(args: argparse.Namespace) -> int:
-    from rig.importer import Mode, format_import, import_take
+    from rig.record.importer import Mode, format_import, import_take
 
     mode: Mode = "move" if args.move else "link" if args.link else "copy"
 
@@ -106,7 +106,7 @@ def register(sub: Any) -> None:
     p.add_argument("--disk-reserve-mb", type=float, help="stop before free disk space falls below this (2048)")
     p.add_argument("--queue-frames", type=int, help="frames buffered per camera between grab and write (48)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="any recorder setting (see rig.record_config.RecordConfig), e.g. --set fsync_every_s=0.5")
+                   help="any recorder setting (see rig.record.config.RecordConfig), e.g. --set fsync_every_s=0.5")
     _take_args(p)
     p.set_defaults(func=cmd_record)
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 
 def cmd_sync(args: argparse.Namespace) -> int:
-    from rig.errors import ConfigError
-    from rig.signals import SignalSource
-    from rig.sync_run import run_sync, sync_session, with_overrides
+    from nlos_core.errors import ConfigError
+    from rig.sync.run import run_sync, sync_session, with_overrides
+    from rig.sync.signals import SignalSource
 
     common = {"max_drift_ppm": args.max_drift_ppm, "progress": not args.quiet, "plot": not args.no_plot}
     wall_video = Path(args.wall)
@@ -32,7 +32,7 @@ def cmd_sync(args: argparse.Namespace) -> int:
 
 
 def _pulse_s(text: str) -> float | None:
-    from rig.errors import ConfigError
+    from nlos_core.errors import ConfigError
 
     if text == "auto":
         return None

@@ -7,9 +7,9 @@ from pathlib import Path
 
 
 def cmd_track(args: argparse.Namespace) -> int:
-    from rig.configio import load_dataclass
-    from rig.errors import ConfigError
-    from rig.track import TrackConfig, run_track, track_session
+    from nlos_core.config import load_dataclass
+    from nlos_core.errors import ConfigError
+    from rig.groundtruth.track import TrackConfig, run_track, track_session
 
     options = {"min_markers": args.min_markers, "max_reproj_px": args.max_reproj_px}
     if args.no_roi:

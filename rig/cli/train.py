@@ -10,15 +10,10 @@ from pathlib import Path
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from model.errors import ModelInputError
     from model.train import config_from_args, summary, train
-    from rig.errors import RigError
 
-    try:
-        config = config_from_args(args)
-        result = train(config, Path(args.dataset), Path(args.out), resume=args.resume, progress=not args.quiet)
-    except ModelInputError as exc:
-        raise RigError(str(exc)) from exc
+    config = config_from_args(args)
+    result = train(config, Path(args.dataset), Path(args.out), resume=args.resume, progress=not args.quiet)
     print(summary(result))
     return 0
 

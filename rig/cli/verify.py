@@ -7,7 +7,7 @@ from pathlib import Path
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
-    from rig.dataset import load_manifest, verify
+    from rig.package.dataset import load_manifest, verify
 
     dataset = Path(args.dataset)
     problems = verify(dataset)

@@ -26,8 +26,8 @@ import numpy as np
 from calibration.boards import CharucoSpec, MarkerBoard
 from calibration.camera import CameraIntrinsics, radial_fold
 from calibration.room import RigidTransform
+from rig.media.video import VideoWriter
 from rig.sim.render import RayCaster, Texture, board_texture, charuco_texture, sample_texture
-from rig.video import VideoWriter
 
 log = logging.getLogger(__name__)
 

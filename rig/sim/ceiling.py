@@ -16,7 +16,7 @@ import numpy as np
 from calibration.boards import MarkerBoard
 from calibration.camera import CameraIntrinsics, radial_fold
 from calibration.room import RigidTransform, rotation_from_rpy
-from rig.configio import check, non_negative, positive
+from nlos_core.config import check, non_negative, positive
 from rig.sim.render import RayCaster, Texture, board_texture, normalized_to_plane, sample_texture
 from rig.sim.walker import HeadMotion
 

@@ -8,8 +8,8 @@ from typing import Any
 
 import yaml
 
-from rig.configio import check, load_dataclass, non_negative, positive, read_yaml_mapping
-from rig.errors import ConfigError
+from nlos_core.config import check, load_dataclass, non_negative, positive, read_yaml_mapping
+from nlos_core.errors import ConfigError
 from rig.sim.ceiling import CeilingConfig
 from rig.sim.walker import WalkerConfig
 from rig.sim.wall import WallConfig

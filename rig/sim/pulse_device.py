@@ -25,7 +25,7 @@ import tty
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 
-from rig.pulselight import FIRMWARE_NAME, MAX_GAP_MS, MAX_MS, MAX_PULSES, MAX_SEQ
+from rig.pulselight.client import FIRMWARE_NAME, MAX_GAP_MS, MAX_MS, MAX_PULSES, MAX_SEQ
 
 log = logging.getLogger(__name__)
 

@@ -28,10 +28,12 @@ from tqdm import tqdm
 from calibration.boards import MarkerBoard, save_board, save_charuco, square_board
 from calibration.camera import CameraIntrinsics, save_camera_info
 from calibration.room import RigidTransform, RoomCalibration, rotation_from_rpy, save_room, save_transform
-from rig.configio import to_plain, write_yaml
-from rig.errors import RigError
-from rig.session import MANIFEST_NAME
-from rig.session_tools import default_charuco, default_floor_board
+from nlos_core.config import to_plain, write_yaml
+from nlos_core.errors import UserError
+from rig.media.timestamps import FrameTimestamps, save_timestamps
+from rig.media.video import VideoWriter, codec_extension
+from rig.session.init import default_charuco, default_floor_board
+from rig.session.manifest import MANIFEST_NAME
 from rig.sim import timing
 from rig.sim.calib_scenes import charuco_poses, render_floor_board_image, write_charuco_video
 from rig.sim.ceiling import (
@@ -46,8 +48,6 @@ from rig.sim.config import SimConfig
 from rig.sim.truth import save_take_truth
 from rig.sim.walker import HeadMotion, head_motion
 from rig.sim.wall import Person, WallRenderer, ceiling_lights
-from rig.timestamps import FrameTimestamps, save_timestamps
-from rig.video import VideoWriter, codec_extension
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +82,7 @@ def simulate_session(out_dir: Path, cfg: SimConfig, *, overwrite: bool = False, 
     """Write a simulated session to ``out_dir`` (refuses to replace one unless ``overwrite``)."""
     out_dir = Path(out_dir)
     if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
-        raise RigError(f"{out_dir} already exists and is not empty (pass --overwrite to replace it)")
+        raise UserError(f"{out_dir} already exists and is not empty (pass --overwrite to replace it)")
     tmp = out_dir.with_name(out_dir.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -117,7 +117,7 @@ def _build_scene(cfg: SimConfig, rng: np.random.Generator) -> _Scene:
     ceiling.set_floor(floor_texture(rng, cfg.room_size_m))
     for name, px, size in (("ceiling", ceiling.led_px, cam.size), ("wall", wall.led_px, wall.cam.size)):
         if not (4 <= px[0] < size[0] - 4 and 4 <= px[1] < size[1] - 4):
-            raise RigError(f"the pulse light at {wall.led_room_m.round(2).tolist()} m is outside the {name} "
+            raise UserError(f"the pulse light at {wall.led_room_m.round(2).tolist()} m is outside the {name} "
                            f"camera's view (pixel {px.round(1).tolist()}): change the room size or camera")
     return _Scene(cfg, board, cam, T_room_from_cam, ceiling, wall)
 
@@ -152,7 +152,7 @@ def _write_calibration(root: Path, scene: _Scene, rng: np.random.Generator, prog
     image = render_floor_board_image(scene.ceiling.caster, scene.ceiling.background, floor_board, T_cam_from_board,
                                      rng, noise_sigma=cfg.ceiling.noise_sigma)
     if not cv2.imwrite(str(cal / "floor_board.png"), image):
-        raise RigError(f"{cal / 'floor_board.png'}: cannot write the floor-board image")
+        raise UserError(f"{cal / 'floor_board.png'}: cannot write the floor-board image")
     entries.update(floor_image="calibration/floor_board.png", floor_board_pose="calibration/floor_board_pose.yaml")
 
     if cfg.charuco_frames > 0:

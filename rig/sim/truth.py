@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from calibration.yamlio import atomic_write_text
-from rig.errors import ConfigError
+from nlos_core.atomic import atomic_write
+from nlos_core.errors import ConfigError
 
 CEILING_COLUMNS = ("frame", "sensor_frame", "t_mid_s", "x_m", "y_m", "z_m", "yaw_rad", "roll_rad", "pitch_rad",
                    "board_in_view", "hidden_markers")
@@ -44,14 +44,14 @@ def _write_csv(path: Path, columns: tuple[str, ...], rows: list[tuple[Any, ...]]
     lines = [",".join(columns)]
     for row in rows:
         lines.append(",".join(f"{v:.6f}" if isinstance(v, float) else str(v) for v in row))
-    atomic_write_text(path, "\n".join(lines) + "\n")
+    atomic_write(path, "\n".join(lines) + "\n")
 
 
 def save_take_truth(folder: Path, info: dict[str, Any], ceiling_rows: list[tuple[Any, ...]],
                     wall_rows: list[tuple[Any, ...]]) -> None:
     """Write truth.json, ceiling.csv and wall.csv into ``folder``."""
     folder.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(folder / "truth.json", json.dumps(info, indent=2) + "\n")
+    atomic_write(folder / "truth.json", json.dumps(info, indent=2) + "\n")
     _write_csv(folder / "ceiling.csv", CEILING_COLUMNS, ceiling_rows)
     _write_csv(folder / "wall.csv", WALL_COLUMNS, wall_rows)
 

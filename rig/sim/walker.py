@@ -14,7 +14,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from calibration.room import RigidTransform, rotation_from_rpy
-from rig.configio import check, non_negative, positive
+from nlos_core.config import check, non_negative, positive
 
 
 @dataclass(frozen=True)

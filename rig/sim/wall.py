@@ -22,7 +22,7 @@ import numpy as np
 
 from calibration.camera import CameraIntrinsics
 from calibration.room import RigidTransform
-from rig.configio import check, non_negative, positive
+from nlos_core.config import check, non_negative, positive
 from rig.sim.ceiling import sensor_readout
 from rig.sim.render import RayCaster, look_at
 

@@ -10,8 +10,8 @@ import yaml
 
 from calibration.boards import load_board, save_board, square_board
 from calibration.camera import CameraIntrinsics, load_camera_info, save_camera_info
-from calibration.errors import FormatError
 from calibration.room import RigidTransform, RoomCalibration, load_room, rotation_from_rpy, save_room
+from nlos_core.errors import FormatError
 
 CONTRACT_CAMERA_INFO = """\
 image_width: 1920

@@ -23,7 +23,7 @@ from calibration.intrinsics import (
     diagnose_detection,
     select_views,
 )
-from rig.video import iter_frames
+from rig.media.video import iter_frames
 
 SIZE = (800, 600)
 

@@ -12,9 +12,9 @@ import yaml
 
 from calibration.camera import CameraIntrinsics, save_camera_info
 from calibration.room import RigidTransform, RoomCalibration, save_room
-from rig.session_tools import init_session
-from rig.timestamps import FrameTimestamps, save_timestamps
-from rig.video import VideoWriter
+from rig.media.timestamps import FrameTimestamps, save_timestamps
+from rig.media.video import VideoWriter
+from rig.session.init import init_session
 
 WALL_SIZE = (64, 48)
 CEILING_SIZE = (64, 48)

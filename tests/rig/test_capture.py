@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
+from nlos_core.errors import MediaError
 from rig.capture import (
     Camera,
     CameraError,
@@ -28,10 +29,9 @@ from rig.capture.camera import SensorCounter
 from rig.capture.opencv_camera import OpenCVCamera, ThreadedCamera
 from rig.capture.v4l2 import parse_formats
 from rig.cli import main
-from rig.errors import MediaError
-from rig.rawvideo import RawVideoWriter
-from rig.session import CameraSettings, CameraSpec, load_session
-from rig.timestamps import load_timestamps
+from rig.media.rawvideo import RawVideoWriter
+from rig.media.timestamps import load_timestamps
+from rig.session.manifest import CameraSettings, CameraSpec, load_session
 from tests.rig.conftest import TimestampsFactory
 
 W, H = 64, 48
@@ -321,7 +321,7 @@ def test_device_that_refuses_manual_exposure_and_a_mode_is_reported() -> None:
 def test_stream_backend_reads_frames_through_opencv(tmp_path: Path, make_video: object,
                                                     rng: np.random.Generator) -> None:
     frames = rng.integers(0, 256, (8, H, W, 3), dtype=np.uint8)
-    from rig.video import VideoWriter
+    from rig.media.video import VideoWriter
 
     with VideoWriter(tmp_path / "s.mkv", "FFV1", 25.0, (W, H)) as writer:
         for f in frames:
@@ -339,7 +339,7 @@ def test_stream_backend_reads_frames_through_opencv(tmp_path: Path, make_video: 
 
 def test_a_stream_that_stalls_raises_stalled_and_its_end_ends_the_camera(tmp_path: Path,
                                                                          rng: np.random.Generator) -> None:
-    from rig.video import VideoWriter
+    from rig.media.video import VideoWriter
 
     with VideoWriter(tmp_path / "s.mkv", "FFV1", 25.0, (W, H)) as writer:
         for _ in range(40):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rig.clean import CleanConfig, CleanTrack, clean_track, fill_gaps, flag_implausible
+from rig.groundtruth.clean import CleanConfig, CleanTrack, clean_track, fill_gaps, flag_implausible
 
 FPS = 30.0
 

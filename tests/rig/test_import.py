@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 import yaml
 
+from nlos_core.errors import MediaError
 from rig.cli import main
-from rig.errors import MediaError
-from rig.importer import check_video
-from rig.record_take import read_manifest
-from rig.session import load_session
-from rig.session_tools import check_session
+from rig.record.importer import check_video
+from rig.session.check import check_session
+from rig.session.manifest import load_session
+from rig.session.take import read_manifest
 
 
 @pytest.fixture
@@ -142,9 +142,9 @@ def test_a_file_that_does_not_match_the_manifest_is_refused(empty_session: Path,
 
 
 def test_takes_are_appended_to_the_template_keeping_its_comments(tmp_path: Path, card: Path) -> None:
-    from rig.errors import ConfigError
-    from rig.session_edit import append_take, take_entry
-    from rig.session_tools import init_session
+    from nlos_core.errors import ConfigError
+    from rig.session.edit import append_take, take_entry
+    from rig.session.init import init_session
 
     folder = tmp_path / "fresh"
     init_session(folder)

@@ -14,9 +14,9 @@ import yaml
 from PIL import Image
 
 from calibration.camera import load_camera_info
+from rig.calibrate.intrinsics import calibrate_intrinsics, format_report
 from rig.cli import main
-from rig.intrinsics import calibrate_intrinsics, format_report
-from rig.video import iter_frames
+from rig.media.video import iter_frames
 
 
 @pytest.fixture(scope="module")

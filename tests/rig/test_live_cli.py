@@ -19,8 +19,8 @@ import torch
 from model import build_model
 from model.checkpoint import save_checkpoint
 from rig.cli import main
-from rig.live_input import video_frames
-from rig.session import load_session
+from rig.live.frames import video_frames
+from rig.session.manifest import load_session
 
 REPO = Path(__file__).resolve().parents[2]
 WARMUP = 3
@@ -52,7 +52,7 @@ def test_video_track_has_a_row_per_tracked_frame(checkpoint: Path, example_sessi
                                                  capsys: pytest.CaptureFixture[str]) -> None:
     wall = example_session / "raw" / "take01" / "wall.mkv"
     short = tmp_path / "short.mkv"
-    from rig.video import VideoWriter, iter_frames, probe_video
+    from rig.media.video import VideoWriter, iter_frames, probe_video
 
     info = probe_video(wall)
     with VideoWriter(short, "FFV1", info.fps, (info.width, info.height)) as w:

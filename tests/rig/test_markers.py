@@ -11,8 +11,8 @@ import pytest
 from PIL import Image
 
 from calibration.boards import CharucoSpec, MarkerBoard, aruco_dictionary, load_board, load_charuco
+from rig.calibrate.markers import SheetError, marker_side_px, quiet_zone_warnings, render_sheet
 from rig.cli import main
-from rig.markers import SheetError, marker_side_px, quiet_zone_warnings, render_sheet
 
 DPI = 150.0  # enough modules per marker for detection, and quick
 

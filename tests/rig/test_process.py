@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import scipy.io
 
-from rig.clean import CleanConfig, clean_track
 from rig.cli import main
-from rig.clips import clip_ranges, walk_window
-from rig.dataset import SUBSET, read_clip, verify
+from rig.groundtruth.clean import CleanConfig, clean_track
+from rig.package.clips import clip_ranges, walk_window
+from rig.package.dataset import SUBSET, read_clip, verify
 
 
 @pytest.fixture(scope="module")
@@ -226,8 +226,8 @@ def test_clips_load_like_the_public_loader_and_train_pacnet(processed: tuple[Pat
 
 
 def test_stride_defaults_to_the_clip_length() -> None:
-    from rig.configio import load_dataclass
-    from rig.package import PackageConfig
+    from nlos_core.config import load_dataclass
+    from rig.package.take import PackageConfig
 
     assert PackageConfig().stride == 250
     assert load_dataclass(PackageConfig, {"clip_frames": 64}, "options").stride == 64  # not 250: no gaps

@@ -19,9 +19,9 @@ from typing import Any
 import pytest
 import serial
 
+from nlos_core.errors import ConfigError
 from rig.cli import main
-from rig.errors import ConfigError
-from rig.pulselight import (
+from rig.pulselight.client import (
     NoAnswer,
     PortBusy,
     PortLost,
@@ -36,8 +36,8 @@ from rig.pulselight import (
     read_pulse_log,
     write_pulse_log,
 )
-from rig.session import PulseLight
-from rig.session_tools import init_session
+from rig.session.init import init_session
+from rig.session.manifest import PulseLight
 from rig.sim.pulse_device import DeviceFault, SimulatedPulseLight, simulated_pulse_light
 from tests.rig.conftest import ManifestEditor
 

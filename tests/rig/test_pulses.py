@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rig.pulses import PulseConfig, StreamSignal, detect_pulses, overlap_fraction
-from rig.sync_io import FrameIndex
+from rig.sync.io import FrameIndex
+from rig.sync.pulses import PulseConfig, StreamSignal, detect_pulses, overlap_fraction
 
 
 def synth(rng: np.random.Generator, onsets: list[float], length: float, *, n: int = 300, shutter: float = 1.0,
@@ -110,7 +110,7 @@ def test_config_checks() -> None:
 
 
 def test_interval_centre_narrows_gapped_onsets(rng: np.random.Generator) -> None:
-    from rig.sync import _interval_centre
+    from rig.sync.fit import _interval_centre
 
     scale, offset = 1.2004, 17.3
     u = np.array([30.0, 37.5, 45.0, 330.0, 337.5, 345.0])  # trains of three at start and stop

@@ -1,4 +1,4 @@
-"""The .rawv container: bit-exact round trips, cut-off and killed recordings, headers, and rig.video on it."""
+"""The .rawv container: bit-exact round trips, cut-off and killed recordings, headers, and rig.media.video on it."""
 
 from __future__ import annotations
 
@@ -15,11 +15,11 @@ import cv2
 import numpy as np
 import pytest
 
-from rig.errors import ConfigError, MediaError
-from rig.rawvideo import HEADER_BYTES, MAGIC, RawVideoReader, RawVideoWriter, encode_header
-from rig.session import load_session
-from rig.session_tools import check_session
-from rig.video import CODECS, VideoWriter, decoded_frames, iter_frames, open_video, probe_video, read_all_frames
+from nlos_core.errors import ConfigError, MediaError
+from rig.media.rawvideo import HEADER_BYTES, MAGIC, RawVideoReader, RawVideoWriter, encode_header
+from rig.media.video import CODECS, VideoWriter, decoded_frames, iter_frames, open_video, probe_video, read_all_frames
+from rig.session.check import check_session
+from rig.session.manifest import load_session
 from tests.rig.conftest import ManifestEditor
 
 REPO = Path(__file__).resolve().parents[2]
@@ -85,7 +85,7 @@ def test_cut_off_file_reads_every_complete_frame(tmp_path: Path, rng: np.random.
     path = _write(tmp_path / "cut.rawv", frames)
     frame_bytes = W * H * 3
     os.truncate(path, HEADER_BYTES + 3 * frame_bytes + frame_bytes // 2)
-    with caplog.at_level(logging.WARNING, logger="rig.rawvideo"):
+    with caplog.at_level(logging.WARNING, logger="rig.media.rawvideo"):
         reader = RawVideoReader(path)
     assert (reader.frames, reader.truncated_bytes) == (3, frame_bytes // 2)
     assert "cut short" in caplog.text and "3 complete frames" in caplog.text
@@ -108,7 +108,7 @@ def test_header_only_file_has_no_frames(tmp_path: Path) -> None:
 _KILLED_WRITER = """
 import sys, time
 import numpy as np
-from rig.rawvideo import RawVideoWriter
+from rig.media.rawvideo import RawVideoWriter
 w, h = 64, 48
 writer = RawVideoWriter(sys.argv[1], 50.0, (w, h), fsync_every_s=1.0)
 i = 0
@@ -200,8 +200,8 @@ def test_writer_rejects_wrong_frames_and_writes_after_close(tmp_path: Path) -> N
 _LIMITED_WRITER = """
 import resource, signal, sys
 import numpy as np
-from rig.errors import MediaError
-from rig.rawvideo import RawVideoWriter
+from nlos_core.errors import MediaError
+from rig.media.rawvideo import RawVideoWriter
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # writes past the limit then fail with EFBIG, like a full disk
 limit = int(sys.argv[2])
 resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))

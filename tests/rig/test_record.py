@@ -23,16 +23,16 @@ import numpy as np
 import pytest
 import yaml
 
-from rig.errors import ConfigError, RigError
-from rig.rawvideo import RawVideoReader
-from rig.record import record_take
-from rig.record_config import RecordConfig
-from rig.record_recover import recover_take
-from rig.record_take import effective_state, read_manifest, unfinished_takes
-from rig.session_tools import check_session
+from nlos_core.errors import ConfigError, UserError
+from rig.media.rawvideo import RawVideoReader
+from rig.media.timestamps import load_timestamps, save_timestamps
+from rig.media.video import iter_frames, probe_video
+from rig.record.config import RecordConfig
+from rig.record.recorder import record_take
+from rig.record.recover import recover_take
+from rig.session.check import check_session
+from rig.session.take import effective_state, read_manifest, unfinished_takes
 from rig.sim.pulse_device import simulated_pulse_light
-from rig.timestamps import load_timestamps, save_timestamps
-from rig.video import iter_frames, probe_video
 
 REPO = Path(__file__).resolve().parents[2]
 WALL_SRC = "raw/take01/wall.mkv"
@@ -122,7 +122,7 @@ def test_recording_from_files_matches_the_sources(rec_session: Path) -> None:
     assert read_manifest(take)["state"] == "complete"
     assert "361 frames" in (take / "summary.txt").read_text()
     # Never overwrite a recording.
-    with pytest.raises(RigError, match=r"already in .*session.yaml"):
+    with pytest.raises(UserError, match=r"already in .*session.yaml"):
         record_take(rec_session, "walk", config=FAST, pulses=False, skip_preflight=True)
 
 
@@ -166,7 +166,7 @@ def test_cli_preflight_failure_prints_the_report_once_and_exits_2(rec_session: P
 
 def test_preflight_failures_write_nothing(rec_session: Path) -> None:
     _edit(rec_session, lambda d: d["cameras"]["wall"]["settings"].update(auto_exposure=True))
-    with pytest.raises(RigError, match=r"preflight failed.*wall settings: .*auto exposure.*pulse light"):
+    with pytest.raises(UserError, match=r"preflight failed.*wall settings: .*auto exposure.*pulse light"):
         record_take(rec_session, "nope", config=RecordConfig(preflight_s=0.3), skip=frozenset({"board", "disk"}))
     assert not (rec_session / "raw/nope").exists()
     _edit(rec_session, lambda d: d["cameras"]["ceiling"].update(codec="mp4v"))
@@ -181,7 +181,7 @@ def test_a_camera_that_stops_delivering_is_reported(rec_session: Path) -> None:
     n = probe_video(src / "silent.mkv").frames
     sensor = np.arange(n, dtype=np.int64) + np.where(np.arange(n) >= 20, 200, 0)
     t = 1_000_000_000 + sensor * 40_000_000
-    from rig.timestamps import FrameTimestamps
+    from rig.media.timestamps import FrameTimestamps
 
     save_timestamps(src / "silent_timestamps.csv", FrameTimestamps(np.arange(n), sensor, t, t + 1000, t))
     _edit(rec_session, lambda d: d["cameras"]["wall"].update(source="raw/take01/silent.mkv"))
@@ -245,7 +245,7 @@ def test_sigkill_keeps_all_but_the_last_second_and_recovers(rec_session: Path) -
     assert effective_state(read_manifest(take)) == "interrupted"
     [unfinished] = unfinished_takes(rec_session)
     assert unfinished.state == "interrupted" and "--recover killed" in unfinished.message
-    with pytest.raises(RigError, match=r"was interrupted.*--recover killed"):
+    with pytest.raises(UserError, match=r"was interrupted.*--recover killed"):
         record_take(rec_session, "killed", pulses=False, skip_preflight=True)
     assert any("--recover killed" in w.message for w in check_session(rec_session).warnings)  # rig check says so too
     manifest = recover_take(rec_session, "killed")

@@ -13,10 +13,10 @@ import yaml
 from calibration.boards import MarkerBoard, load_board, save_board
 from calibration.camera import load_camera_info
 from calibration.room import RigidTransform, load_room, load_transform, rotation_angle_deg
+from nlos_core.errors import UserError
+from rig.calibrate.room import calibrate_room, load_floor_points
 from rig.cli import main
-from rig.errors import RigError
-from rig.room_calib import calibrate_room, load_floor_points
-from rig.video import VideoWriter
+from rig.media.video import VideoWriter
 
 CONTRACT_EXTRAS = ("residual_px", "residual_max_px", "points_used", "markers_used", "method", "source",
                    "intrinsics", "calibrated_at")
@@ -230,7 +230,7 @@ def test_reference_options_are_checked(cal: Path, tmp_path: Path, capsys: pytest
     code, _, stderr = run(capsys, *board_args(cal), "--board-pose", cal / "floor_board_pose.yaml",
                           "--points", tmp_path / "p.csv", "--out", out)
     assert code == 2 and "not both" in stderr
-    with pytest.raises(RigError, match="room size"):
+    with pytest.raises(UserError, match="room size"):
         calibrate_room(cal / "floor_board.png", cal / "ceiling_camera_info.yaml", board_path=cal / "floor_board.yaml",
                        board_pose_path=cal / "floor_board_pose.yaml", room_size_m=(0.0, 2.5), out_path=out)
     assert not out.exists()
@@ -246,7 +246,7 @@ def test_fresh_simulated_session_is_right_or_refused(sim_session: Path, tmp_path
         report = calibrate_room(cal / "floor_board.png", cal / "ceiling_camera_info.yaml",
                                 board_path=cal / "floor_board.yaml", board_pose_path=cal / "floor_board_pose.yaml",
                                 room_size_m=truth.room_size_m, out_path=out)
-    except RigError as exc:
+    except UserError as exc:
         assert "ambiguous" in str(exc) or "not found" in str(exc), str(exc)
         assert not out.exists()
         return

@@ -1,4 +1,4 @@
-"""rig.session: the session.yaml schema, its template, and the messages for each kind of mistake."""
+"""rig.session.manifest: the session.yaml schema, its template, and the messages for each kind of mistake."""
 
 from __future__ import annotations
 
@@ -12,11 +12,10 @@ import pytest
 import yaml
 
 from calibration.boards import save_board, square_board
-from calibration.errors import FormatError
-from rig.errors import ConfigError, RigError
-from rig.session import CODECS, Session, load_session, referenced_files
-from rig.session_tools import init_session, template_text
-from rig.video import CODECS as VIDEO_CODECS
+from nlos_core.errors import ConfigError, FormatError, UserError
+from rig.media.video import CODECS as VIDEO_CODECS
+from rig.session.init import init_session, template_text
+from rig.session.manifest import CODECS, Session, load_session, referenced_files
 
 Change = Callable[[dict[str, Any]], None]
 
@@ -141,7 +140,7 @@ def test_each_manifest_mistake_names_file_key_and_expectation(tmp_path: Path, mi
     assert exc.key == key
     for fragment in fragments:
         assert fragment in message, (fragment, message)
-    assert isinstance(exc, RigError)  # the CLI turns it into a message, not a traceback
+    assert isinstance(exc, UserError)  # the CLI turns it into a message, not a traceback
 
 
 def test_duplicate_take_name_is_named(tmp_path: Path) -> None:

@@ -1,4 +1,4 @@
-"""rig.session_tools: ``rig init`` (session folder from the template) and ``rig check`` (every problem)."""
+"""rig.session.check: ``rig init`` (session folder from the template) and ``rig check`` (every problem)."""
 
 from __future__ import annotations
 
@@ -11,9 +11,10 @@ import pytest
 
 from calibration.boards import load_board, load_charuco
 from calibration.camera import CameraIntrinsics, save_camera_info
-from rig.errors import RigError
-from rig.session import load_session
-from rig.session_tools import Problem, SessionReport, check_session, init_session
+from nlos_core.errors import UserError
+from rig.session.check import Problem, SessionReport, check_session
+from rig.session.init import init_session
+from rig.session.manifest import load_session
 
 VideoFactory = Callable[..., Path]
 TimestampsFactory = Callable[..., Path]
@@ -73,7 +74,7 @@ def test_init_refuses_to_overwrite_a_session(tmp_path: Path) -> None:
     manifest = folder / "session.yaml"
     manifest.write_text(manifest.read_text(encoding="utf-8") + "# my edits\n", encoding="utf-8")
     before = manifest.read_text(encoding="utf-8")
-    with pytest.raises(RigError, match=r"session\.yaml already exists: not overwriting it"):
+    with pytest.raises(UserError, match=r"session\.yaml already exists: not overwriting it"):
         init_session(folder)
     assert manifest.read_text(encoding="utf-8") == before
 
@@ -90,7 +91,7 @@ def test_init_keeps_existing_board_files(tmp_path: Path) -> None:
 
 def test_init_refuses_a_file_in_place_of_the_folder(tmp_path: Path) -> None:
     (tmp_path / "s").write_text("", encoding="utf-8")
-    with pytest.raises(RigError, match="is not a folder"):
+    with pytest.raises(UserError, match="is not a folder"):
         init_session(tmp_path / "s")
 
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from rig.cli import main
-from rig.sync_io import load_sync
-from rig.video import VideoWriter, read_all_frames
+from rig.media.video import VideoWriter, read_all_frames
+from rig.sync.io import load_sync
 
 
 def truth_of(session: Path, take: str = "take01") -> dict[str, Any]:

@@ -13,8 +13,8 @@ import pytest
 import yaml
 
 from rig.cli import main
-from rig.track import TrackConfig, run_track
-from rig.track_io import COLUMNS, CONTRACT_COLUMNS, load_track_csv, read_track_h5
+from rig.groundtruth.io import COLUMNS, CONTRACT_COLUMNS, load_track_csv, read_track_h5
+from rig.groundtruth.track import TrackConfig, run_track
 
 
 @dataclass(frozen=True)
@@ -181,7 +181,7 @@ def test_missing_inputs_and_bad_options(example_session: Path, tmp_path: Path,
 
 
 def test_track_csv_reader_names_the_problem(tmp_path: Path, tracked: Path) -> None:
-    from rig.errors import ConfigError
+    from nlos_core.errors import ConfigError
 
     bad = tmp_path / "bad.csv"
     bad.write_text("frame,x_m,y_m\n0,1,2\n")

@@ -16,6 +16,7 @@ import pytest
 from calibration.boards import CharucoSpec, MarkerBoard, square_board
 from calibration.camera import CameraIntrinsics
 from calibration.room import RigidTransform, rotation_from_rpy
+from rig.media.video import probe_video, read_all_frames
 from rig.sim.calib_scenes import (
     charuco_poses,
     render_charuco_frames,
@@ -23,7 +24,6 @@ from rig.sim.calib_scenes import (
     write_charuco_video,
 )
 from rig.sim.render import RayCaster, look_at
-from rig.video import probe_video, read_all_frames
 
 DIST = np.array([-0.28, 0.08, 0.001, -0.0005, -0.01])
 CAM = CameraIntrinsics(640, 480, np.array([[400.0, 0.0, 322.0], [0.0, 401.0, 238.0], [0.0, 0.0, 1.0]]), DIST)

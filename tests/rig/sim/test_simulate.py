@@ -18,12 +18,12 @@ import pytest
 from calibration.boards import load_board
 from calibration.camera import load_camera_info
 from calibration.room import load_room
-from rig.session import load_session
-from rig.session_tools import check_session
+from rig.media.timestamps import load_timestamps
+from rig.media.video import probe_video, read_all_frames
+from rig.session.check import check_session
+from rig.session.manifest import load_session
 from rig.sim.config import build_config
 from rig.sim.truth import load_take_truth
-from rig.timestamps import load_timestamps
-from rig.video import probe_video, read_all_frames
 
 SESSIONS = ["sim_session", "example_session"]
 

@@ -1,0 +1,84 @@
+"""The one way a finished file is written: a temporary name beside it, fsync, rename, fsync of the folder.
+
+A reader therefore sees either the old file or the whole new one, never a half-written file under the final
+name, also after a crash or power loss. Writers that need a path (``np.save``, h5py, ``savemat``, matplotlib)
+use :func:`atomic_path`; text and bytes go through :func:`atomic_write`. A failed write (full disk, no
+permission) raises :class:`~nlos_core.errors.MediaError` naming the file, and leaves no temporary file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+from nlos_core.errors import MediaError
+
+
+def partial_path(path: Path) -> Path:
+    """``DIR/name.ext`` -> ``DIR/.name.partial.ext``: hidden, and keeps the suffix writers infer formats from."""
+    path = Path(path)
+    return path.with_name(f".{path.stem}.partial{path.suffix}")
+
+
+def fsync_folder(folder: Path) -> None:
+    """Make a rename or new file in ``folder`` durable (a no-op where folders cannot be opened, e.g. Windows)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some file systems refuse fsync on a folder; the rename itself is still atomic
+    finally:
+        os.close(fd)
+
+
+def _fsync_file(path: Path) -> None:
+    with open(path, "rb+") as fh:
+        os.fsync(fh.fileno())
+
+
+def _why(exc: OSError) -> str:
+    return exc.strerror or str(exc)
+
+
+@contextlib.contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """Yield a temporary path to write ``path``'s content to; on success it replaces ``path`` durably.
+
+    On any exception the temporary file is removed and ``path`` is left as it was.
+    """
+    path = Path(path)
+    tmp = partial_path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        yield tmp
+        _fsync_file(tmp)
+        os.replace(tmp, path)
+        fsync_folder(path.parent)
+    except OSError as exc:
+        raise MediaError(f"{path}: cannot be written ({_why(exc)})") from exc
+    finally:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+
+
+def atomic_write(path: Path, data: str | bytes) -> None:
+    """Write text (UTF-8) or bytes to ``path`` atomically and durably."""
+    with atomic_path(path) as tmp:
+        if isinstance(data, str):
+            tmp.write_text(data, encoding="utf-8")
+        else:
+            tmp.write_bytes(data)
+
+
+def replace_folder(src: Path, dst: Path) -> None:
+    """Move the finished folder ``src`` to ``dst`` (same file system) and make the rename durable."""
+    try:
+        os.replace(src, dst)
+    except OSError as exc:
+        raise MediaError(f"{dst}: cannot be moved into place from {src} ({_why(exc)})") from exc
+    fsync_folder(Path(dst).parent)

@@ -1,0 +1,299 @@
+"""Strict loading of frozen dataclasses from YAML mappings, and the one ``KEY=VALUE`` override syntax.
+
+One loader for every configuration and manifest of the project: unknown keys are rejected, missing
+required keys and wrong types are reported with the file and the dotted key, and YAML is read with the
+safe loader. Field constraints live in the dataclass as ``metadata={"check": (predicate, text)}``.
+Overrides are dotted keys with YAML-typed values (``--set tracking.min_markers=3``), merged into the
+mapping before it is loaded, so an override is checked exactly like the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from nlos_core.atomic import atomic_write
+from nlos_core.errors import ConfigError, FormatError
+
+T = TypeVar("T")
+
+Check = tuple[Callable[[Any], bool], str]
+
+
+def positive(what: str = "a number > 0") -> dict[str, Check]:
+    """Field metadata: value must be > 0."""
+    return {"check": (lambda v: v > 0, what)}
+
+
+def non_negative(what: str = "a number >= 0") -> dict[str, Check]:
+    """Field metadata: value must be >= 0."""
+    return {"check": (lambda v: v >= 0, what)}
+
+
+def check(predicate: Callable[[Any], bool], what: str) -> dict[str, Check]:
+    """Field metadata: value must satisfy ``predicate``; ``what`` says what was expected."""
+    return {"check": (predicate, what)}
+
+
+def load_dataclass(cls: type[T], data: Any, source: str | Path, key: str = "") -> T:
+    """Build the frozen dataclass ``cls`` from a mapping, strictly.
+
+    Unknown keys, missing required keys, wrong types and failed field checks raise
+    :class:`ConfigError` naming ``source`` and the dotted key.
+    """
+    return typing.cast(T, _convert(cls, data, source, key))
+
+
+def _join(key: str, sub: str | int) -> str:
+    if isinstance(sub, int):
+        return f"{key}[{sub}]"
+    return f"{key}.{sub}" if key else sub
+
+
+def _convert(tp: Any, value: Any, source: str | Path, key: str) -> Any:
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        return _convert_dataclass(tp, value, source, key)
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin is typing.Union or origin is types.UnionType:
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        errors = []
+        for a in inner:
+            try:
+                return _convert(a, value, source, key)
+            except ConfigError as exc:
+                errors.append(exc.problem)
+        raise ConfigError(source, key, " or ".join(errors))
+    if origin is typing.Literal:
+        if value in args:
+            return value
+        allowed = ", ".join(repr(a) for a in args)
+        raise ConfigError(source, key, f"expected one of {allowed}, got {describe(value)}")
+    if origin is tuple:
+        return _convert_tuple(args, value, source, key)
+    if origin in (dict, Mapping):
+        if not isinstance(value, dict):
+            raise ConfigError(source, key, f"expected a mapping, got {describe(value)}")
+        ktype, vtype = args
+        return {
+            _convert(ktype, k, source, key): _convert(vtype, v, source, _join(key, str(k)))
+            for k, v in value.items()
+        }
+    if tp is Any:
+        return value
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(source, key, f"expected true or false, got {describe(value)}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ConfigError(source, key, f"expected a whole number, got {describe(value)}")
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(source, key, f"expected a number, got {describe(value)}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(source, key, f"expected a string, got {describe(value)}")
+    if tp is Path:
+        if isinstance(value, str) and value:
+            return Path(value)
+        raise ConfigError(source, key, f"expected a file path, got {describe(value)}")
+    raise TypeError(f"configio cannot load type {tp!r} (field {key})")
+
+
+def _convert_tuple(args: tuple[Any, ...], value: Any, source: str | Path, key: str) -> tuple[Any, ...]:
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(source, key, f"expected a list, got {describe(value)}")
+    if len(args) == 2 and args[1] is Ellipsis:
+        return tuple(_convert(args[0], v, source, _join(key, i)) for i, v in enumerate(value))
+    if len(value) != len(args):
+        raise ConfigError(source, key, f"expected a list of {len(args)} items, got {len(value)}")
+    return tuple(_convert(a, v, source, _join(key, i)) for i, (a, v) in enumerate(zip(args, value, strict=True)))
+
+
+def _convert_dataclass(cls: type, value: Any, source: str | Path, key: str) -> Any:
+    if not isinstance(value, dict):
+        raise ConfigError(source, key, f"expected a mapping, got {describe(value)}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(map(str, value)) - set(fields))
+    if unknown:
+        known = ", ".join(sorted(fields))
+        raise ConfigError(source, _join(key, unknown[0]), f"unknown key (known keys here: {known})")
+    kwargs: dict[str, Any] = {}
+    for name, field in fields.items():
+        sub = _join(key, name)
+        if name not in value:
+            if field.default is dataclasses.MISSING and field.default_factory is dataclasses.MISSING:
+                raise ConfigError(source, sub, "required key is missing")
+            continue
+        converted = _convert(hints[name], value[name], source, sub)
+        rule = field.metadata.get("check")
+        if rule is not None and converted is not None:
+            predicate, what = rule
+            if not predicate(converted):
+                raise ConfigError(source, sub, f"expected {what}, got {describe(value[name])}")
+        kwargs[name] = converted
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:  # __post_init__ cross-field checks
+        raise ConfigError(source, key, str(exc)) from exc
+
+
+def to_plain(obj: Any) -> Any:
+    """A dataclass (nested) as plain YAML/JSON-ready values: tuples become lists, paths strings.
+
+    Only fields set at construction are kept, so the result loads back with :func:`load_dataclass`.
+    """
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
+    if isinstance(obj, (list, tuple)):
+        return [to_plain(v) for v in obj]
+    if isinstance(obj, dict):
+        return {str(k): to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def yaml_text(data: Any, header: str = "") -> str:
+    """A dataclass (or plain data) as block YAML (short lists inline), with an optional # header."""
+    text = yaml.safe_dump(to_plain(data), sort_keys=False, default_flow_style=None, width=100)
+    if header:
+        text = "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines()) + text
+    return text
+
+
+def write_yaml(path: Path, data: Any, header: str = "") -> None:
+    """Write a dataclass (or plain data) as YAML atomically and durably, with an optional # header."""
+    atomic_write(path, yaml_text(data, header))
+
+
+def read_yaml(path: Path) -> Any:
+    """Read one YAML document with the safe loader; errors name the file and the line."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise FormatError(path, "", "file does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FormatError(path, "", f"cannot be read ({exc})") from exc
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise FormatError(path, "", f"is not valid YAML{at}: {problem}") from exc
+
+
+def read_yaml_mapping(path: Path) -> dict[str, Any]:
+    """Read a YAML file whose top level must be a mapping."""
+    data = read_yaml(path)
+    if not isinstance(data, dict):
+        raise FormatError(path, "", f"expected a mapping of keys at the top level, got {describe(data)}")
+    return data
+
+
+def describe(value: Any) -> str:
+    """A short description of a YAML value for error messages."""
+    if value is None:
+        return "nothing (null)"
+    if isinstance(value, bool):
+        return f"a boolean ({value})"
+    if isinstance(value, (int, float)):
+        return f"a number ({value})"
+    if isinstance(value, str):
+        return f"a string ({value!r})"
+    if isinstance(value, list):
+        return f"a list of {len(value)} items"
+    if isinstance(value, dict):
+        return "a mapping"
+    return type(value).__name__
+
+
+def parse_assignments(items: Iterable[str], source: str = "--set") -> dict[str, Any]:
+    """``["wall.codec=MJPG", "timing.walk_s=5"]`` -> ``{"wall.codec": "MJPG", "timing.walk_s": 5}``.
+
+    Values are parsed as YAML scalars or flow collections (``3``, ``true``, ``null``, ``[1, 2]``).
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key or any(not part for part in key.split(".")):
+            raise ConfigError(source, item, "expected KEY=VALUE with a dotted key, e.g. tracking.min_markers=3")
+        try:
+            out[key] = yaml.safe_load(raw)
+        except yaml.YAMLError as exc:
+            raise ConfigError(source, key, f"the value {raw!r} is not valid YAML ({exc})") from None
+    return out
+
+
+def apply_overrides(data: Mapping[str, Any], overrides: Mapping[str, Any], source: str = "--set"
+                    ) -> dict[str, Any]:
+    """A nested mapping with dotted-key ``overrides`` set into it (a new mapping; ``data`` is not changed).
+
+    Keys that do not exist yet are created, so the strict loader that follows names an unknown one.
+    """
+    out = _deep_copy(data)
+    for dotted, value in overrides.items():
+        parts = dotted.split(".")
+        node = out
+        for i, part in enumerate(parts[:-1]):
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(source, ".".join(parts[:i + 1]),
+                                  f"is {describe(child)}, not a section: cannot set {dotted}")
+            node = child
+        node[parts[-1]] = value
+    return out
+
+
+def merge(base: Mapping[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
+    """``update`` merged into ``base`` section by section (a new mapping)."""
+    out = _deep_copy(base)
+    for key, value in update.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = _deep_copy(value) if isinstance(value, Mapping) else value
+    return out
+
+
+def _deep_copy(data: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: _deep_copy(v) if isinstance(v, Mapping) else v for k, v in data.items()}
+
+
+def differences(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Two configurations (dataclasses or plain mappings) -> ``["tracking.min_markers: 0 -> 3", ...]``."""
+    fa, fb = _flat(to_plain(a), prefix), _flat(to_plain(b), prefix)
+    missing = "(unset)"
+    return [f"{k}: {fa.get(k, missing)} -> {fb.get(k, missing)}" for k in sorted(set(fa) | set(fb))
+            if fa.get(k, missing) != fb.get(k, missing)]
+
+
+def _flat(data: Any, prefix: str) -> dict[str, Any]:
+    if not isinstance(data, Mapping):
+        return {prefix.rstrip("."): data}
+    out: dict[str, Any] = {}
+    for k, v in data.items():
+        if isinstance(v, Mapping) and v:
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+__all__ = ["apply_overrides", "check", "describe", "differences", "load_dataclass", "merge", "non_negative",
+           "parse_assignments", "positive", "read_yaml", "read_yaml_mapping", "to_plain", "write_yaml", "yaml_text"]

@@ -1,0 +1,55 @@
+"""A one-page picture of a tracked take: the path in the room and, frame by frame, what was measured."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure  # a bare Figure renders to files without pyplot or a GUI backend
+
+from rig.groundtruth.io import REASONS, TrackResult
+
+
+def plot_track(track: TrackResult, room_size_m: tuple[float, float], path: Path, title: str = "") -> None:
+    """Write a PNG: the x-y path over the room outline, and per frame markers used, error and validity."""
+    W, D = room_size_m
+    frames = np.arange(len(track))
+    fig = Figure(figsize=(11, 7), layout="constrained")
+    grid = fig.add_gridspec(3, 2, width_ratios=[1.1, 1.0])
+    ax = fig.add_subplot(grid[:, 0])
+    ax.plot([0, W, W, 0, 0], [0, 0, D, D, 0], color="0.3", lw=1)
+    xy = track.position_room_m[:, :2]
+    ok = track.valid
+    ax.plot(xy[:, 0], xy[:, 1], color="0.8", lw=0.8, zorder=1)
+    points = ax.scatter(xy[ok, 0], xy[ok, 1], c=frames[ok], s=4, cmap="viridis", zorder=2)
+    has_pose = np.isfinite(xy[:, 0]) & ~ok
+    ax.scatter(xy[has_pose, 0], xy[has_pose, 1], marker="x", s=14, color="tab:red", zorder=3,
+               label="pose not accepted")
+    fig.colorbar(points, ax=ax, label="frame", shrink=0.7)
+    ax.set(xlabel="x (m, along the relay wall)", ylabel="y (m, into the room)", aspect="equal",
+           xlim=(-0.1, W + 0.1), ylim=(-0.1, D + 0.1),
+           title=f"{title}: {int(ok.sum())}/{len(track)} frames measured")
+    if has_pose.any():
+        ax.legend(loc="upper right", fontsize=8)
+
+    a1 = fig.add_subplot(grid[0, 1])
+    a1.step(frames, track.detected.sum(axis=1), where="mid", color="0.5", lw=0.8, label="detected")
+    a1.step(frames, track.markers, where="mid", color="tab:blue", lw=1, label="used")
+    a1.set(ylabel="markers", ylim=(-0.2, track.detected.shape[1] + 0.5))
+    a1.legend(fontsize=8, loc="lower right")
+    a2 = fig.add_subplot(grid[1, 1], sharex=a1)
+    a2.plot(frames, track.reproj_px, ".", ms=2, color="tab:orange")
+    a2.set(ylabel="reprojection (px)", yscale="log")
+    a3 = fig.add_subplot(grid[2, 1], sharex=a1)
+    for code, name in enumerate(REASONS):
+        if name and np.any(track.reason == code):
+            a3.plot(frames[track.reason == code], np.full(int(np.sum(track.reason == code)), code), "|", ms=10,
+                    label=name)
+    a3.plot(frames[ok], np.zeros(int(ok.sum())), "|", ms=10, color="tab:green", label="measured")
+    a3.set(xlabel="frame", yticks=[], ylabel="status")
+    a3.legend(fontsize=7, loc="upper right", ncol=3)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # savefig to a temporary name, then rename: a plot is never left half-written.
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    tmp.replace(path)

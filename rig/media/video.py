@@ -1,0 +1,263 @@
+"""Reading and writing videos through OpenCV's FFmpeg backend (and the raw ``.rawv`` container), with clear errors.
+
+Frames are ``(H, W, 3) uint8`` BGR, OpenCV's order. Writers write to a ``.partial`` name and
+rename on a clean close, so an interrupted write never leaves a file that looks complete.
+``.rawv`` files (:mod:`rig.media.rawvideo`, codec ``RAW``) are read wherever videos are read: :func:`open_video`
+returns a :class:`~rig.media.rawvideo.RawVideoReader` for them, which offers the ``cv2.VideoCapture`` methods used here.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from collections.abc import Generator, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+
+import cv2
+import numpy as np
+
+from nlos_core.errors import MediaError
+from rig.media.rawvideo import RawVideoReader, RawVideoWriter, is_raw_video
+
+log = logging.getLogger(__name__)
+
+#: Codec name (session.yaml ``codec``) -> (FourCC, container extension, lossless).
+CODECS: dict[str, tuple[str, str, bool]] = {
+    "FFV1": ("FFV1", ".mkv", True),
+    "MJPG": ("MJPG", ".avi", False),
+    "mp4v": ("mp4v", ".mp4", False),
+    "RAW": ("RAWV", ".rawv", True),
+}
+
+VideoCapture = cv2.VideoCapture | RawVideoReader
+"""What :func:`open_video` returns: both offer isOpened, read, grab, get, set and release."""
+
+
+def codec_extension(codec: str) -> str:
+    """The container extension used for ``codec`` (e.g. ``.mkv`` for FFV1)."""
+    try:
+        return CODECS[codec][1]
+    except KeyError:
+        raise MediaError(f"unknown video codec {codec!r} (expected one of {', '.join(CODECS)})") from None
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    """What a video file says about itself."""
+
+    path: Path
+    frames: int
+    fps: float
+    width: int
+    height: int
+    fourcc: str
+
+
+def open_video(path: Path) -> VideoCapture:
+    """A cv2.VideoCapture (FFmpeg backend) of ``path``, a RawVideoReader for ``.rawv``; MediaError when unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        raise MediaError(f"{path}: video file does not exist")
+    if is_raw_video(path):
+        return RawVideoReader(path)
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+    if not cap.isOpened():
+        raise MediaError(f"{path}: cannot be opened as a video (unknown container or codec, or a damaged file)")
+    return cap
+
+
+def probe_video(path: Path, *, count_frames: bool = False) -> VideoInfo:
+    """Open a video and read its header; with ``count_frames`` decode it all to count frames exactly.
+
+    Raises MediaError for a missing, unreadable or empty file.
+    """
+    cap = open_video(path)
+    try:
+        code = int(cap.get(cv2.CAP_PROP_FOURCC))
+        fourcc = "".join(chr((code >> (8 * i)) & 0xFF) for i in range(4)).strip("\x00")
+        fps = float(cap.get(cv2.CAP_PROP_FPS))
+        width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        if count_frames:
+            frames = 0
+            while cap.grab():
+                frames += 1
+    finally:
+        cap.release()
+    if frames <= 0 or width <= 0:
+        raise MediaError(f"{path}: video holds no frames")
+    return VideoInfo(Path(path), frames, fps, width, height, fourcc)
+
+
+def iter_frames(path: Path, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """Yield ``(index, (H, W, 3) uint8 BGR frame)`` for frames ``start <= index < stop``, decoding once."""
+    cap = open_video(path)
+    try:
+        index = 0
+        while stop is None or index < stop:
+            if index < start:
+                if not cap.grab():
+                    return
+            else:
+                ok, frame = cap.read()
+                if not ok:
+                    return
+                yield index, frame
+            index += 1
+    finally:
+        cap.release()
+
+
+def read_all_frames(path: Path) -> np.ndarray:
+    """-> (N, H, W, 3) uint8 BGR: every frame of a (short) video."""
+    if is_raw_video(Path(path)):
+        reader = RawVideoReader(Path(path))
+        try:
+            if reader.frames == 0:
+                raise MediaError(f"{path}: video holds no frames")
+            return np.array(reader.frames_array())
+        finally:
+            reader.release()
+    frames = [f for _, f in iter_frames(path)]
+    if not frames:
+        raise MediaError(f"{path}: video holds no frames")
+    return np.stack(frames)
+
+
+class VideoWriter:
+    """Write ``(H, W, 3) uint8`` BGR frames with a named codec; the file appears only on :meth:`close`.
+
+    Use as a context manager: on an exception the partial file is deleted. With ``threaded`` the
+    frames are encoded on a background thread through a bounded queue. Codec ``RAW`` writes a ``.rawv``
+    file (:class:`rig.media.rawvideo.RawVideoWriter`) under the same partial-then-rename rule; the recorder,
+    whose files must survive a crash, uses RawVideoWriter directly under the final name.
+    """
+
+    def __init__(self, path: Path, codec: str, fps: float, size: tuple[int, int], *, threaded: bool = False) -> None:
+        if codec not in CODECS:
+            raise MediaError(f"{path}: unknown video codec {codec!r} (expected one of {', '.join(CODECS)})")
+        fourcc, ext, _ = CODECS[codec]
+        self.path = Path(path)
+        if self.path.suffix != ext:
+            raise MediaError(f"{path}: codec {codec} is written in a {ext} container, not {self.path.suffix or 'none'}")
+        self.size = (int(size[0]), int(size[1]))
+        self.frames = 0
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._partial = self.path.with_name(f"{self.path.stem}.partial{ext}")
+        self._writer: cv2.VideoWriter | RawVideoWriter
+        if codec == "RAW":
+            self._writer = RawVideoWriter(self._partial, fps, self.size)
+        else:
+            self._writer = cv2.VideoWriter(str(self._partial), cv2.CAP_FFMPEG, cv2.VideoWriter.fourcc(*fourcc),
+                                           float(fps), self.size)
+            if not self._writer.isOpened():
+                raise MediaError(f"{path}: OpenCV cannot write {codec} video at {self.size[0]}x{self.size[1]}")
+        # Encoding releases the GIL: on its own thread it overlaps with producing the next frame.
+        self._queue: queue.Queue[np.ndarray | None] | None = queue.Queue(maxsize=8) if threaded else None
+        self._error: Exception | None = None
+        self._thread: threading.Thread | None = None
+        if self._queue is not None:
+            self._thread = threading.Thread(target=self._encode_loop, name=f"encode {self.path.name}", daemon=True)
+            self._thread.start()
+
+    def write(self, frame_bgr: np.ndarray) -> None:
+        """Append one ``(H, W, 3) uint8`` frame (encoded on the writer's thread when ``threaded``)."""
+        if frame_bgr.shape != (self.size[1], self.size[0], 3) or frame_bgr.dtype != np.uint8:
+            raise ValueError(f"frame must be ({self.size[1]}, {self.size[0]}, 3) uint8, "
+                             f"got {frame_bgr.shape} {frame_bgr.dtype}")
+        if self._queue is None:
+            self._writer.write(frame_bgr)
+        else:
+            self._raise_thread_error()
+            self._queue.put(frame_bgr)
+        self.frames += 1
+
+    def _encode_loop(self) -> None:
+        assert self._queue is not None
+        while (frame := self._queue.get()) is not None:
+            try:
+                self._writer.write(frame)
+            except (cv2.error, MediaError) as exc:  # keep draining so the producer never blocks forever
+                self._error = exc
+
+    def _raise_thread_error(self) -> None:
+        if self._error is not None:
+            raise MediaError(f"{self.path}: encoding failed ({self._error})") from self._error
+
+    def _stop_thread(self) -> None:
+        if self._thread is not None and self._queue is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
+
+    def close(self) -> None:
+        """Finish the file and move it to its final name."""
+        self._stop_thread()
+        self._release_writer()
+        self._raise_thread_error()
+        self._partial.replace(self.path)
+        log.debug("wrote %s (%d frames)", self.path, self.frames)
+
+    def _release_writer(self) -> None:
+        if isinstance(self._writer, RawVideoWriter):
+            self._writer.close()
+        else:
+            self._writer.release()
+
+    def abort(self) -> None:
+        self._stop_thread()
+        self._release_writer()
+        self._partial.unlink(missing_ok=True)
+
+    def __enter__(self) -> VideoWriter:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def decoded_frames(path: Path, buffer: int = 8) -> Generator[np.ndarray, None, None]:
+    """Yield a video's frames (BGR uint8), decoded in a background thread that stays ``buffer`` frames ahead.
+
+    OpenCV releases the GIL while decoding, so decoding overlaps the caller's work on the previous frames.
+    """
+    cap = open_video(path)
+    q: queue.Queue[np.ndarray | None] = queue.Queue(maxsize=buffer)
+    stop = threading.Event()
+
+    def run() -> None:
+        try:
+            while not stop.is_set():
+                ok, frame = cap.read()
+                if not ok:
+                    break
+                while not stop.is_set():
+                    try:
+                        q.put(frame, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+        finally:
+            cap.release()
+            q.put(None)
+
+    thread = threading.Thread(target=run, name=f"decode {Path(path).name}", daemon=True)
+    thread.start()
+    try:
+        while (frame := q.get()) is not None:
+            yield frame
+    finally:
+        stop.set()
+        while thread.is_alive():  # unblock a producer waiting on a full queue
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                thread.join(0.05)

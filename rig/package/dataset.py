@@ -1,0 +1,137 @@
+"""The packaged dataset (contract: the public NLOS-Track layout): its one writer and reader.
+
+```
+DATASET/
+  manifest.json                 every clip: source, frame ranges, checks, checksums; the configuration
+  real-shot/NNNN/
+    video_128.npy               uint8 (3, T, 128, 128): RGB, then time
+    video_128_f16.npy           optional float16 (3, T, 128, 128), grey levels 0..255 before rounding
+    route.mat                   route (T, 2) = (x / W, y / D); map_size (1, 2) = [W, D]; and more
+```
+A clip folder is written as ``NNNN.partial`` and renamed when every file in it is complete, so an
+interrupted run never leaves a clip that looks whole. manifest.json is rewritten (atomically) after
+every take; a clip folder not in it is not part of the dataset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.io
+
+from nlos_core.atomic import atomic_write
+from nlos_core.errors import ConfigError, MediaError
+
+SUBSET = "real-shot"
+MANIFEST = "manifest.json"
+
+
+@dataclass(frozen=True)
+class Clip:
+    """One clip's content. Axis order: video (channel, time, y, x); route (time, coordinate).
+
+    Attributes:
+        video: (3, T, S, S) uint8 RGB.
+        video_f16: (3, T, S, S) float16 or None.
+        route_m: (T, 2) room x, y in metres at each wall frame's mid-exposure.
+        z_m: (T,) head height.
+        interpolated: (T,) bool: the point rests on a filled-in ceiling frame.
+        t_s: (T,) seconds since the clip's first frame (wall clock, nominal rate).
+        map_size_m: (W, D).
+        source: session, take and frame ranges.
+    """
+
+    video: np.ndarray
+    video_f16: np.ndarray | None
+    route_m: np.ndarray
+    z_m: np.ndarray
+    interpolated: np.ndarray
+    t_s: np.ndarray
+    map_size_m: tuple[float, float]
+    source: dict[str, Any]
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with Path(path).open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def write_clip(folder: Path, clip: Clip) -> dict[str, str]:
+    """Write one clip folder (via ``<folder>.partial``) -> {file name: sha256}."""
+    T = clip.video.shape[1]
+    if clip.video.dtype != np.uint8 or clip.video.ndim != 4 or clip.video.shape[0] != 3:
+        raise ValueError(f"video must be uint8 (3, T, S, S), got {clip.video.dtype} {clip.video.shape}")
+    if clip.route_m.shape != (T, 2):
+        raise ValueError(f"route_m must be ({T}, 2), got {clip.route_m.shape}")
+    W, D = clip.map_size_m
+    tmp = folder.with_name(folder.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    np.save(tmp / "video_128.npy", clip.video)
+    if clip.video_f16 is not None:
+        np.save(tmp / "video_128_f16.npy", clip.video_f16)
+    route = np.column_stack([clip.route_m[:, 0] / W, clip.route_m[:, 1] / D])
+    scipy.io.savemat(tmp / "route.mat", {
+        "route": route, "map_size": np.array([[W, D]], dtype=np.float64), "route_m": clip.route_m,
+        "z_m": clip.z_m, "t_s": clip.t_s, "interpolated": clip.interpolated.astype(np.uint8),
+        "source": json.dumps(clip.source)}, do_compression=True)
+    sums = {p.name: sha256(p) for p in sorted(tmp.iterdir())}
+    if folder.exists():
+        shutil.rmtree(folder)
+    tmp.rename(folder)
+    return sums
+
+
+def read_clip(folder: Path) -> tuple[np.ndarray, dict[str, Any]]:
+    """Read a clip as the public NLOS-Track loader does -> (video (3, T, S, S) uint8, route.mat contents)."""
+    folder = Path(folder)
+    try:
+        video = np.load(folder / "video_128.npy")
+        mat = scipy.io.loadmat(folder / "route.mat")
+    except (OSError, ValueError) as exc:
+        raise MediaError(f"{folder}: not a readable clip ({exc})") from None
+    return video, mat
+
+
+def load_manifest(dataset: Path) -> dict[str, Any] | None:
+    """The dataset's manifest.json, or None when there is none yet."""
+    path = Path(dataset) / MANIFEST
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise ConfigError(path, "", f"not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("clips"), list):
+        raise ConfigError(path, "clips", "expected a manifest with a list of clips")
+    return data
+
+
+def write_manifest(dataset: Path, manifest: dict[str, Any]) -> None:
+    atomic_write(Path(dataset) / MANIFEST, json.dumps(manifest, indent=1) + "\n")
+
+
+def verify(dataset: Path) -> list[str]:
+    """Check every clip file against the manifest's checksums -> problems (empty when all verify)."""
+    manifest = load_manifest(dataset)
+    if manifest is None:
+        return [f"{dataset}: no {MANIFEST}"]
+    problems = []
+    for clip in manifest["clips"]:
+        folder = Path(dataset) / SUBSET / clip["id"]
+        for name, digest in clip["sha256"].items():
+            path = folder / name
+            if not path.is_file():
+                problems.append(f"{path}: missing")
+            elif sha256(path) != digest:
+                problems.append(f"{path}: checksum differs from the manifest")
+    return problems

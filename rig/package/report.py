@@ -1,0 +1,79 @@
+"""A quick-look page per packaged take: the route with gaps and fills, the clips, wall frames and differences."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+from matplotlib.figure import Figure  # a bare Figure renders to files without pyplot or a GUI backend
+
+from rig.media.video import open_video
+from rig.package.take import TakeResult
+from rig.session.manifest import Session
+
+
+def _wall_frames(video: Path, indices: list[int]) -> dict[int, np.ndarray]:
+    """Decode the wall video once -> the requested frames as (H, W) float32 grey."""
+    wanted: set[int] = set(indices)
+    out: dict[int, np.ndarray] = {}
+    cap = open_video(video)
+    try:
+        j = 0
+        while wanted - set(out):
+            ok, frame = cap.read()
+            if not ok:
+                break
+            if j in wanted:
+                out[j] = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY).astype(np.float32)
+            j += 1
+    finally:
+        cap.release()
+    return out
+
+
+def take_report(sess: Session, take: str, result: TakeResult, path: Path) -> None:
+    """Write a PNG: route in the room (measured, filled, missing), clips over time, wall frames and differences."""
+    W, D = sess.room_size_m
+    fig = Figure(figsize=(13, 8), layout="constrained")
+    grid = fig.add_gridspec(2, 4)
+    ax = fig.add_subplot(grid[:, :2])
+    ax.plot([0, W, W, 0, 0], [0, 0, D, D, 0], color="0.3", lw=1)
+    r = result.route
+    ok = r.usable & ~r.interpolated
+    ax.plot(r.xyz_m[:, 0], r.xyz_m[:, 1], color="0.75", lw=0.8)
+    ax.scatter(r.xyz_m[ok, 0], r.xyz_m[ok, 1], s=3, color="tab:blue", label="measured")
+    ax.scatter(r.xyz_m[r.interpolated, 0], r.xyz_m[r.interpolated, 1], s=10, color="tab:orange", label="filled")
+    for entry in result.clips:
+        a, b = entry["wall_frames"]
+        ax.plot(r.xyz_m[a:b, 0], r.xyz_m[a:b, 1], lw=2, alpha=0.4)
+    ax.set(aspect="equal", xlim=(-0.1, W + 0.1), ylim=(-0.1, D + 0.1), xlabel="x (m)", ylabel="y (m)",
+           title=f"{sess.name or sess.folder.name}/{take}: {len(result.clips)} clip(s), route at wall frames")
+    ax.legend(loc="upper right", fontsize=8)
+
+    t_ax = fig.add_subplot(grid[0, 2:])
+    frames = np.arange(result.wall_frames)
+    t_ax.fill_between(frames, 0, r.usable.astype(float), step="mid", color="tab:blue", alpha=0.3, label="usable")
+    t_ax.fill_between(frames, 0, r.interpolated.astype(float), step="mid", color="tab:orange", alpha=0.8,
+                      label="filled")
+    t_ax.axvspan(*result.window, color="tab:green", alpha=0.1, label="between the marks")
+    for entry in result.clips:
+        a, b = entry["wall_frames"]
+        t_ax.plot([a, b], [1.1, 1.1], lw=4)
+    t_ax.set(xlabel="wall frame", yticks=[], ylim=(0, 1.3), title="clips (bars), usable and filled frames")
+    t_ax.legend(fontsize=7, loc="lower right", ncol=3)
+
+    a0, a1 = result.window
+    picks = [a0 + (a1 - a0) * k // 3 for k in (1, 2)] if a1 > a0 + 4 else []
+    shown = _wall_frames(sess.path(sess.take(take).wall), picks + [p + 2 for p in picks])
+    for k, p in enumerate(picks):
+        if p in shown and p + 2 in shown:
+            img_ax = fig.add_subplot(grid[1, 2 + k])
+            diff = shown[p + 2] - shown[p]
+            lim = max(float(np.percentile(np.abs(diff), 99.5)), 0.5)
+            img_ax.imshow(diff, cmap="RdBu_r", vmin=-lim, vmax=lim)
+            img_ax.set(xticks=[], yticks=[], title=f"wall frame {p + 2} - {p} (±{lim:.1f} grey levels)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=90)
+    tmp.replace(path)

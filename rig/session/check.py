@@ -1,0 +1,531 @@
+"""Checking a session thoroughly (``rig check``).
+
+:func:`check_session` goes beyond :func:`rig.session.manifest.load_session`: it opens every
+referenced file and compares what the files say with what the manifest says, collecting every
+problem instead of stopping at the first.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+
+from calibration.boards import (
+    CharucoSpec,
+    MarkerBoard,
+    load_board,
+    load_charuco,
+)
+from calibration.camera import load_camera_info
+from calibration.room import load_room
+from nlos_core.config import read_yaml_mapping
+from nlos_core.errors import FormatError, UserError
+from rig.media.rawvideo import RawVideoReader, is_raw_video
+from rig.media.timestamps import FrameTimestamps, load_timestamps
+from rig.media.video import probe_video
+from rig.session.manifest import MANIFEST_NAME, CameraSpec, Session, Take, load_session, referenced_files
+
+log = logging.getLogger(__name__)
+
+Severity = Literal["error", "warning"]
+
+FPS_TOLERANCE = 0.01
+"""Largest relative difference between a video's frame rate and the manifest's ``fps``."""
+
+MEASURED_FPS_TOLERANCE = 0.02
+"""Largest relative difference between the frame rate the timestamps show and the manifest's ``fps``."""
+
+_MAX_GAPS_LISTED = 5
+
+# FourCCs OpenCV reports for the files each manifest codec writes (mp4v reads back as FMP4).
+_FOURCCS = {"FFV1": {"FFV1"}, "MJPG": {"MJPG"}, "mp4v": {"MP4V", "FMP4"}, "RAW": {"RAWV"}}
+_CODEC_KIND = {"FFV1": "lossless", "MJPG": "lossy", "mp4v": "lossy", "RAW": "lossless, raw frames"}
+
+
+# -------------------------------------------------------------------------------------------- report
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One finding of :func:`check_session`: severity, where (file and dotted key in it), message.
+
+    ``ref`` is the manifest key that names ``file`` where the problem lies inside another file.
+    """
+
+    severity: Severity
+    file: Path
+    key: str
+    message: str
+    ref: str = ""
+
+    @property
+    def where(self) -> str:
+        """``file: key`` (or just the file where the key is empty)."""
+        return f"{self.file}: {self.key}" if self.key else str(self.file)
+
+    def format(self, folder: Path | None = None) -> str:
+        """-> one line: severity, place (paths relative to ``folder`` where inside it), message."""
+        file = _short(self.file, folder)
+        where = f"{file}: {self.key}" if self.key else str(file)
+        ref = f" [{self.ref}]" if self.ref else ""
+        return f"{self.severity:<8}{where}: {self.message}{ref}"
+
+
+@dataclass(frozen=True)
+class StreamReport:
+    """What one take's wall or ceiling video and its timestamps turned out to hold (None: not read)."""
+
+    camera: str
+    video: Path
+    frames: int | None = None
+    fps: float | None = None
+    size: tuple[int, int] | None = None
+    timestamps: Path | None = None
+    timestamp_rows: int | None = None
+    dropped: int | None = None
+    measured_fps: float | None = None
+    video_found: bool = True
+    timestamps_found: bool = True
+
+    @property
+    def duration_s(self) -> float | None:
+        """Frames / fps of the video, seconds; None where it was not read."""
+        if self.frames is None or not self.fps:
+            return None
+        return self.frames / self.fps
+
+    def format(self) -> str:
+        """-> e.g. ``wall 250 frames (10.00 s, 64x48 @ 25.00 fps), timestamps 250 rows, 0 dropped``."""
+        if self.frames is None:
+            video = f"{self.camera} {'unreadable' if self.video_found else 'MISSING'}"
+        else:
+            size = f"{self.size[0]}x{self.size[1]}" if self.size else "?"
+            video = (f"{self.camera} {self.frames} frames "
+                     f"({self.duration_s or 0:.2f} s, {size} @ {self.fps or 0:.2f} fps)")
+        if self.timestamps is None:
+            return f"{video}, no timestamps"
+        if self.timestamp_rows is None:
+            return f"{video}, timestamps {'unreadable' if self.timestamps_found else 'MISSING'}"
+        measured = f", measured {self.measured_fps:.2f} fps" if self.measured_fps else ""
+        return f"{video}, timestamps {self.timestamp_rows} rows, {self.dropped} dropped{measured}"
+
+
+@dataclass(frozen=True)
+class TakeReport:
+    """Both streams of one take."""
+
+    name: str
+    wall: StreamReport
+    ceiling: StreamReport
+
+
+@dataclass(frozen=True)
+class SessionReport:
+    """The outcome of :func:`check_session`: the loaded session (None if it did not load) and all problems."""
+
+    folder: Path
+    problems: tuple[Problem, ...]
+    session: Session | None = None
+    takes: tuple[TakeReport, ...] = ()
+    calibration: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def ok(self) -> bool:
+        """True where no problem is an error (warnings allowed)."""
+        return not self.errors
+
+    @property
+    def errors(self) -> tuple[Problem, ...]:
+        """The problems of severity ``error``, in the order found."""
+        return tuple(p for p in self.problems if p.severity == "error")
+
+    @property
+    def warnings(self) -> tuple[Problem, ...]:
+        """The problems of severity ``warning``, in the order found."""
+        return tuple(p for p in self.problems if p.severity == "warning")
+
+    def format(self) -> str:
+        """-> a one-screen summary of the session, its calibration and takes, then every problem."""
+        if self.session is None:
+            lines = [f"Session {self.folder}: cannot be loaded", "", *_problem_lines(self, None)]
+        else:
+            lines = [*_summary_lines(self), "", *_problem_lines(self, self.folder)]
+        return "\n".join(lines)
+
+
+def _short(path: Path, folder: Path | None) -> Path:
+    if folder is None:
+        return path
+    try:
+        return path.relative_to(folder)
+    except ValueError:
+        return path
+
+
+def _summary_lines(report: SessionReport) -> list[str]:
+    sess = report.session
+    assert sess is not None
+    lines = [f"Session {sess.name or '(unnamed)'!r} in {report.folder}",
+             f"  room         {sess.room_size_m[0]:g} m x {sess.room_size_m[1]:g} m"]
+    for cam in ("wall", "ceiling"):
+        lines.append(f"  {cam:<12} {_camera_line(getattr(sess.cameras, cam))}")
+    boards = ", ".join(f"{f.name} {getattr(sess.boards, f.name)}" for f in dataclasses.fields(sess.boards)
+                       if getattr(sess.boards, f.name) is not None)
+    lines.append(f"  boards       {boards}")
+    lines.append("  calibration")
+    lines.extend(f"    {key:<20} {state}" for key, state in report.calibration)
+    lines.append(f"  takes        {len(sess.takes) or 'none yet'}")
+    for take in report.takes:
+        lines.append(f"    {take.name}")
+        lines.append(f"      {take.wall.format()}")
+        lines.append(f"      {take.ceiling.format()}")
+    return lines
+
+
+def _camera_line(spec: CameraSpec) -> str:
+    w, h = spec.resolution
+    exposure = f"exposure {spec.settings.exposure_ms:g} ms" if spec.settings.exposure_ms else "exposure not fixed"
+    auto = "auto exposure ON" if spec.settings.auto_exposure else "auto exposure off"
+    return (f"source {spec.source}, {w}x{h} @ {spec.fps:g} fps, {spec.codec} ({_CODEC_KIND[spec.codec]}), "
+            f"{exposure}, {auto}")
+
+
+def _problem_lines(report: SessionReport, folder: Path | None) -> list[str]:
+    n_err, n_warn = len(report.errors), len(report.warnings)
+    if not report.problems:
+        return ["No problems found."]
+    head = f"{n_err} error{'s' * (n_err != 1)}, {n_warn} warning{'s' * (n_warn != 1)}:"
+    return [head, *(f"  {p.format(folder)}" for p in report.problems)]
+
+
+# --------------------------------------------------------------------------------------------- check
+
+
+class _Findings:
+    """Collects problems for one check run; the check functions add to it and carry on."""
+
+    def __init__(self) -> None:
+        self.problems: list[Problem] = []
+
+    def error(self, file: Path, key: str, message: str, ref: str = "") -> None:
+        self.problems.append(Problem("error", Path(file), key, message, ref))
+
+    def warning(self, file: Path, key: str, message: str, ref: str = "") -> None:
+        self.problems.append(Problem("warning", Path(file), key, message, ref))
+
+    def from_exception(self, exc: Exception, file: Path, ref: str = "") -> None:
+        """Record a FormatError (its file and key) or a MediaError (its message, path prefix dropped)."""
+        if isinstance(exc, FormatError):
+            self.error(Path(exc.source), exc.key, exc.problem, ref)
+            return
+        text = str(exc)
+        prefix = f"{file}: "
+        self.error(file, "", text[len(prefix):] if text.startswith(prefix) else text, ref)
+
+
+# Errors a check turns into a problem; anything else is a bug and keeps its traceback.
+_CHECK_ERRORS = (FormatError, UserError, OSError)
+
+
+def check_session(folder: Path) -> SessionReport:
+    """Session folder (or its session.yaml) -> a report of every problem found in it and its files.
+
+    A manifest that does not load is one error and ends the check; past that, every check runs and
+    all problems are collected.
+    """
+    folder = Path(folder)
+    findings = _Findings()
+    try:
+        sess = load_session(folder, require_files=False)
+    except FormatError as exc:
+        findings.from_exception(exc, folder)
+        base = folder.parent if folder.suffix in (".yaml", ".yml") else folder
+        return SessionReport(base, tuple(findings.problems))
+    missing = _check_files_exist(sess, findings)
+    _check_cameras(sess, findings)
+    _check_boards(sess, missing, findings)
+    calibration = _check_calibration(sess, missing, findings)
+    takes = tuple(_check_take(sess, i, take, missing, findings) for i, take in enumerate(sess.takes))
+    _check_unfinished_recordings(sess, findings)
+    report = SessionReport(sess.folder, tuple(findings.problems), sess, takes, calibration)
+    log.debug("checked %s: %d errors, %d warnings", sess.manifest, len(report.errors), len(report.warnings))
+    return report
+
+
+def _check_unfinished_recordings(sess: Session, findings: _Findings) -> None:
+    from rig.session.take import TAKE_MANIFEST, unfinished_takes
+
+    for u in unfinished_takes(sess.folder):
+        findings.warning(u.folder / TAKE_MANIFEST, "state", u.message)
+
+
+def _check_files_exist(sess: Session, findings: _Findings) -> set[str]:
+    """-> the manifest keys whose file is missing (each reported as an error)."""
+    missing = set()
+    for key, rel in referenced_files(sess):
+        path = sess.path(rel)
+        if not path.is_file():
+            what = "is a folder, not a file" if path.is_dir() else "does not exist"
+            findings.error(sess.manifest, key, f"file {_short(path, sess.folder)} {what}")
+            missing.add(key)
+    return missing
+
+
+def _check_cameras(sess: Session, findings: _Findings) -> None:
+    for cam in ("wall", "ceiling"):
+        spec: CameraSpec = getattr(sess.cameras, cam)
+        _check_exposure(sess, cam, spec, findings)
+        _check_regions(sess, cam, spec, findings)
+
+
+def _check_exposure(sess: Session, cam: str, spec: CameraSpec, findings: _Findings) -> None:
+    key = f"cameras.{cam}"
+    if spec.settings.auto_exposure and not spec.allow_auto_exposure:
+        why = "it changes the wall's brightness mid-take and hides the signal" if cam == "wall" else \
+            "it changes the brightness the pulse detection sees"
+        report = findings.error if cam == "wall" else findings.warning
+        report(sess.manifest, f"{key}.settings.auto_exposure",
+               f"expected false ({why}); set {key}.allow_auto_exposure: true to record with it on purpose")
+    exposure = spec.settings.exposure_ms
+    if exposure is not None and exposure > 1000.0 / spec.fps:
+        findings.warning(sess.manifest, f"{key}.settings.exposure_ms",
+                         f"{exposure:g} ms is longer than the frame period {1000.0 / spec.fps:.1f} ms at "
+                         f"{spec.fps:g} fps: the camera will lower its frame rate")
+
+
+def _check_regions(sess: Session, cam: str, spec: CameraSpec, findings: _Findings) -> None:
+    W, H = spec.resolution
+    key = f"cameras.{cam}"
+    inside = f"inside the {W}x{H} image of {key}.resolution"
+    roi = spec.pulse_roi_px
+    if roi is not None and (roi[0] + roi[2] > W or roi[1] + roi[3] > H):
+        findings.error(sess.manifest, f"{key}.pulse_roi_px",
+                       f"expected a box {inside} (x + w <= {W}, y + h <= {H}), got {list(roi)}")
+    if spec.crop is None:
+        return
+    square, quad = spec.crop.square_px, spec.crop.quad_px
+    if square is not None and (square[0] + square[2] > W or square[1] + square[2] > H):
+        findings.error(sess.manifest, f"{key}.crop.square_px",
+                       f"expected a square {inside} (x + size <= {W}, y + size <= {H}), got {list(square)}")
+    if quad is not None and not all(0 <= x <= W and 0 <= y <= H for x, y in quad):
+        findings.error(sess.manifest, f"{key}.crop.quad_px",
+                       f"expected corners {inside} (0 <= x <= {W}, 0 <= y <= {H}), got {[list(p) for p in quad]}")
+
+
+def _check_boards(sess: Session, missing: set[str], findings: _Findings) -> None:
+    loaded: dict[str, Any] = {}
+    loaders: dict[str, Callable[[Path], Any]] = {"head": load_board, "floor": load_board, "charuco": load_charuco}
+    for name, loader in loaders.items():
+        rel = getattr(sess.boards, name)
+        key = f"boards.{name}"
+        if rel is None or key in missing:
+            continue
+        try:
+            loaded[name] = loader(sess.path(rel))
+        except _CHECK_ERRORS as exc:
+            findings.from_exception(exc, sess.path(rel), key)
+    head = loaded.get("head")
+    if head is not None:
+        for other in ("floor", "charuco"):
+            if other in loaded:
+                _check_id_clash(sess, head, other, loaded[other], findings)
+
+
+def _check_id_clash(sess: Session, head: MarkerBoard, other: str, board: MarkerBoard | CharucoSpec,
+                    findings: _Findings) -> None:
+    if board.dictionary != head.dictionary:
+        return
+    ids = board.ids if isinstance(board, MarkerBoard) else np.asarray(board.cv_board().getIds()).reshape(-1)
+    shared = sorted(set(head.ids.tolist()) & set(np.asarray(ids).tolist()))
+    if shared:
+        findings.warning(sess.manifest, f"boards.{other}",
+                         f"shares marker ids {shared} of {head.dictionary} with the head board: the tracker can "
+                         f"mistake one board for the other (use other ids or another dictionary)")
+
+
+def _check_calibration(sess: Session, missing: set[str], findings: _Findings) -> tuple[tuple[str, str], ...]:
+    """Check each calibration file; -> ``(key, state)`` for the summary."""
+    checks: dict[str, Callable[[Session, Path, str, _Findings], str]] = {
+        "ceiling_intrinsics": _check_intrinsics, "room": _check_room, "charuco_video": _check_charuco_video,
+        "floor_image": _check_floor_image, "floor_board_pose": _check_yaml_file,
+    }
+    states = []
+    for name, run_check in checks.items():
+        rel = getattr(sess.calibration, name)
+        key = f"calibration.{name}"
+        if rel is None:
+            states.append((name, "not set"))
+        elif key in missing:
+            states.append((name, f"{rel} MISSING"))
+        else:
+            before = len(findings.problems)
+            try:
+                detail = run_check(sess, sess.path(rel), key, findings)
+            except _CHECK_ERRORS as exc:
+                findings.from_exception(exc, sess.path(rel), key)
+                detail = ""
+            bad = any(p.severity == "error" for p in findings.problems[before:])
+            states.append((name, f"{rel} {'INVALID' if bad else 'ok'}{f' ({detail})' if detail else ''}"))
+    if sess.takes:
+        for name in ("ceiling_intrinsics", "room"):
+            if getattr(sess.calibration, name) is None:
+                findings.warning(sess.manifest, f"calibration.{name}",
+                                 "not set: the takes cannot be tracked in the room frame until it is calibrated")
+    return tuple(states)
+
+
+def _check_intrinsics(sess: Session, path: Path, key: str, findings: _Findings) -> str:
+    cam = load_camera_info(path)
+    expected = sess.cameras.ceiling.resolution
+    if cam.size != expected:
+        findings.error(path, "image_width, image_height",
+                       f"calibrated for {cam.width_px}x{cam.height_px}, but cameras.ceiling.resolution is "
+                       f"{expected[0]}x{expected[1]} (calibrate at the resolution you record)", key)
+    reproj = cam.extra.get("reprojection_error_px")
+    reproj_text = f", reprojection {reproj:.2f} px" if isinstance(reproj, (int, float)) else ""
+    return f"{cam.width_px}x{cam.height_px}{reproj_text}"
+
+
+def _check_room(sess: Session, path: Path, key: str, findings: _Findings) -> str:
+    room = load_room(path)
+    if not np.allclose(room.room_size_m, sess.room_size_m, rtol=0.0, atol=1e-6):
+        findings.error(path, "room_size_m", f"is {list(room.room_size_m)}, but {MANIFEST_NAME} room_size_m is "
+                                            f"{list(sess.room_size_m)}", key)
+    return f"{room.room_size_m[0]:g} m x {room.room_size_m[1]:g} m"
+
+
+def _check_charuco_video(sess: Session, path: Path, key: str, findings: _Findings) -> str:
+    info = probe_video(path)
+    expected = sess.cameras.ceiling.resolution
+    if (info.width, info.height) != expected:
+        findings.warning(path, "", f"is {info.width}x{info.height}, but cameras.ceiling.resolution is "
+                                   f"{expected[0]}x{expected[1]}", key)
+    return f"{info.width}x{info.height}, about {info.frames} frames"
+
+
+def _check_floor_image(sess: Session, path: Path, key: str, findings: _Findings) -> str:
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        findings.error(path, "", "cannot be read as an image (expected a PNG or JPEG from the ceiling camera)", key)
+        return ""
+    h, w = image.shape[:2]
+    expected = sess.cameras.ceiling.resolution
+    if (w, h) != expected:
+        findings.warning(path, "", f"is {w}x{h}, but cameras.ceiling.resolution is {expected[0]}x{expected[1]}", key)
+    return f"{w}x{h}"
+
+
+def _check_yaml_file(sess: Session, path: Path, key: str, findings: _Findings) -> str:
+    read_yaml_mapping(path)
+    return ""
+
+
+def _check_take(sess: Session, index: int, take: Take, missing: set[str], findings: _Findings) -> TakeReport:
+    wall = _check_stream(sess, index, take, "wall", missing, findings)
+    ceiling = _check_stream(sess, index, take, "ceiling", missing, findings)
+    return TakeReport(take.name, wall, ceiling)
+
+
+def _check_stream(sess: Session, index: int, take: Take, cam: str, missing: set[str],
+                  findings: _Findings) -> StreamReport:
+    """Check one take's video of ``cam`` and its timestamps against each other and the manifest."""
+    spec: CameraSpec = getattr(sess.cameras, cam)
+    key = f"takes[{index}].{cam}"
+    video = sess.path(getattr(take, cam))
+    ts_rel: Path | None = getattr(take, f"{cam}_timestamps")
+    ts_path = None if ts_rel is None else sess.path(ts_rel)
+    ts_key = f"{key}_timestamps"
+    report = StreamReport(cam, video, timestamps=ts_path, video_found=key not in missing,
+                          timestamps_found=ts_path is not None and ts_key not in missing)
+    if report.video_found:
+        report = _probe_stream(sess, key, spec, report, findings)
+    if ts_path is not None and report.timestamps_found:
+        report = _check_timestamps(sess, ts_key, spec, ts_path, report.frames, report, findings)
+    return report
+
+
+def _probe_stream(sess: Session, key: str, spec: CameraSpec, report: StreamReport,
+                  findings: _Findings) -> StreamReport:
+    path = report.video
+    shown = _short(path, sess.folder)
+    try:
+        info = probe_video(path, count_frames=True)
+    except _CHECK_ERRORS as exc:
+        findings.from_exception(exc, path, key)
+        return report
+    cam = key.rsplit(".", 1)[1]
+    W, H = spec.resolution
+    if (info.width, info.height) != (W, H):
+        findings.error(sess.manifest, key, f"{shown} is {info.width}x{info.height}, expected "
+                                           f"cameras.{cam}.resolution {W}x{H}")
+    if abs(info.fps - spec.fps) > FPS_TOLERANCE * spec.fps:
+        findings.error(sess.manifest, key, f"{shown} plays at {info.fps:g} fps, expected cameras.{cam}.fps "
+                                           f"{spec.fps:g} (within {FPS_TOLERANCE:.0%})")
+    if info.fourcc.upper() not in _FOURCCS.get(spec.codec, set()):
+        findings.warning(sess.manifest, key, f"{shown} is encoded as {info.fourcc!r}, expected "
+                                             f"cameras.{cam}.codec {spec.codec}")
+    if is_raw_video(path):
+        with RawVideoReader(path) as raw:
+            cut = raw.truncated_bytes
+        if cut:
+            findings.warning(sess.manifest, key, f"{shown} ends in a cut-off frame ({cut} bytes, a recording "
+                                                 f"stopped mid-frame): its {info.frames} complete frames are used")
+    return dataclasses.replace(report, frames=info.frames, fps=info.fps, size=(info.width, info.height))
+
+
+def _check_timestamps(sess: Session, key: str, spec: CameraSpec, path: Path, frames: int | None,
+                      report: StreamReport, findings: _Findings) -> StreamReport:
+    try:
+        ts = load_timestamps(path)
+    except _CHECK_ERRORS as exc:
+        findings.from_exception(exc, path, key)
+        return report
+    if frames is not None and len(ts) != frames:
+        findings.error(path, "", f"holds {len(ts)} rows, expected one per video frame: "
+                                 f"{_short(report.video, sess.folder)} holds {frames} frames", key)
+    dropped = ts.dropped_sensor_frames()
+    if len(dropped):
+        findings.warning(path, "sensor_frame", f"{len(dropped)} dropped frame{'s' * (len(dropped) != 1)}: "
+                                               f"{_describe_gaps(ts)}", key)
+    measured = _measured_fps(ts)
+    if measured is not None and abs(measured - spec.fps) > MEASURED_FPS_TOLERANCE * spec.fps:
+        findings.warning(path, "", f"frames arrived at {measured:.2f} fps (median interval), expected "
+                                   f"{spec.fps:g} fps: the camera may not run at the set rate", key)
+    return dataclasses.replace(report, timestamp_rows=len(ts), dropped=len(dropped), measured_fps=measured)
+
+
+def _describe_gaps(ts: FrameTimestamps) -> str:
+    """-> where sensor frames are missing, e.g. ``2 after video frame 4 (sensor frames 105-106)``."""
+    steps = np.diff(ts.sensor_frame)
+    gaps = np.flatnonzero(steps > 1)
+    parts = []
+    for k in gaps[:_MAX_GAPS_LISTED]:
+        first, last = int(ts.sensor_frame[k]) + 1, int(ts.sensor_frame[k + 1]) - 1
+        span = f"sensor frame {first}" if first == last else f"sensor frames {first}-{last}"
+        parts.append(f"{last - first + 1} after video frame {int(ts.frame[k])} ({span})")
+    if len(gaps) > _MAX_GAPS_LISTED:
+        parts.append(f"and {len(gaps) - _MAX_GAPS_LISTED} more gaps")
+    return ", ".join(parts)
+
+
+def _measured_fps(ts: FrameTimestamps) -> float | None:
+    """-> the frame rate from the median interval between frames (device clock where recorded), or None."""
+    if len(ts) < 3:
+        return None
+    device = ts.t_device_ns
+    use_device = device is not None and not np.any(device == np.iinfo(np.int64).min)
+    clock = device if use_device and device is not None else ts.t_host_after_ns
+    # Per sensor frame, so dropped frames do not halve the rate.
+    intervals = np.diff(clock.astype(np.float64)) / np.diff(ts.sensor_frame.astype(np.float64))
+    median = float(np.median(intervals))
+    return 1e9 / median if median > 0 else None
+
+
+__all__ = ["Problem", "SessionReport", "StreamReport", "TakeReport", "check_session"]

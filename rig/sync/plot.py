@@ -1,0 +1,74 @@
+"""A picture of a sync: both pulse signals on one time axis, and each pulse close up with its fit."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure  # a bare Figure renders to files without pyplot or a GUI backend
+
+from rig.sync.fit import StreamSync, SyncResult
+from rig.sync.pulses import overlap_fraction
+
+
+def _normalized(s: StreamSync) -> np.ndarray:
+    """(N,) per-frame signal minus its baseline, over the pulses' mean height (1 = fully lit)."""
+    det = s.detection
+    height = float(np.mean([p.amplitude for p in det.pulses])) if det.pulses else 1.0
+    return (s.data.signal.frame_mean - det.baseline) / max(height, 1e-6)
+
+
+def plot_sync(result: SyncResult, path: Path) -> None:
+    """Write a PNG: top, both signals against wall frames; below, each pulse pair close up."""
+    wall, ceil = result.wall, result.ceiling
+    n = len(wall.detection.pulses)
+    fig = Figure(figsize=(12, 3.2 + 2.6 * ((n + 1) // 2)), layout="constrained")
+    grid = fig.add_gridspec(1 + (n + 1) // 2, 2)
+    ax = fig.add_subplot(grid[0, :])
+    sw = wall.data.signal
+    # Ceiling frames shown at the wall frame of their mid-exposure.
+    c_mid = ceil.data.signal.sensor_frame + 0.5
+    c_on_wall = (c_mid - result.offset) / result.scale
+    ax.plot(sw.sensor_frame + 0.5, _normalized(wall), lw=1, color="tab:blue", label=f"wall ({wall.fps:g} fps)")
+    ax.plot(c_on_wall, _normalized(ceil), lw=1, color="tab:orange", label=f"ceiling ({ceil.fps:g} fps, mapped)")
+    for u in wall.onsets_sensor:
+        ax.axvline(u, color="tab:blue", lw=0.6, ls="--")
+    for v in ceil.onsets_sensor:
+        ax.axvline((v - result.offset) / result.scale, color="tab:orange", lw=0.6, ls=":")
+    ax.set(xlabel="wall frame", ylabel="brightness (pulse height = 1)",
+           title=f"ceiling = {result.scale:.6f} x wall + {result.offset:.3f}   "
+                 f"(drift {result.relative_drift_ppm:+.0f} ppm, residuals "
+                 + ", ".join(f"{r:+.3f}" for r in result.residuals) + " frames)")
+    ax.legend(loc="upper right", fontsize=8)
+    for i in range(n):
+        zoom = fig.add_subplot(grid[1 + i // 2, i % 2])
+        _zoom(zoom, result, i)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    tmp.replace(path)
+
+
+def _zoom(ax: object, result: SyncResult, i: int) -> None:
+    """One pulse pair: each frame's exposure as a bar at its level, the fitted edges, on wall frames."""
+    from matplotlib.axes import Axes
+
+    assert isinstance(ax, Axes)
+    u = result.wall.onsets_sensor[i]
+    for s, colour, to_wall in ((result.wall, "tab:blue", lambda f: f),
+                               (result.ceiling, "tab:orange", lambda f: (f - result.offset) / result.scale)):
+        p = s.detection.pulses[i]
+        sig = s.data.signal
+        y = _normalized(s)
+        near = np.abs(to_wall(sig.sensor_frame + 0.5) - u) < 12
+        start = sig.sensor_frame[near] + 0.5 - sig.shutter / 2
+        for w0, level in zip(start, y[near], strict=True):
+            ax.plot([to_wall(w0), to_wall(w0 + sig.shutter)], [level, level], color=colour, lw=2.5)
+        fine = np.linspace(p.onset - 3, p.end + 3, 400)
+        model = overlap_fraction(p.onset, p.end - p.onset, fine - sig.shutter / 2, sig.shutter)
+        ax.plot(to_wall(fine), model, color=colour, lw=0.8, alpha=0.6)
+        ax.axvspan(to_wall(p.onset - p.onset_uncertainty), to_wall(p.onset + p.onset_uncertainty), color=colour,
+                   alpha=0.15)
+    ax.set(title=f"pulse {i + 1}: wall onset {u:.3f}, ceiling "
+                 f"{result.ceiling.onsets_sensor[i]:.3f} (±{result.ceiling.detection.pulses[i].onset_uncertainty:.3f})",
+           xlabel="wall frame (bars: each frame's exposure and level)", xlim=(u - 4, u + 12))
