@@ -15,9 +15,11 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import shutil
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -25,13 +27,12 @@ import numpy as np
 import scipy.io
 from bench_common import decode_all
 
-from rig.groundtruth.track import session_track_path
-from rig.package.take import PackageConfig, package_take
+from nlos_core.digest import hash_bytes_of
+from rig.package.take import PackageConfig
 from rig.pipeline import process
 from rig.session.manifest import load_session
 from rig.sim.config import build_config
 from rig.sim.session import simulate_session
-from rig.sync.run import session_sync_path
 
 
 def main() -> int:
@@ -63,28 +64,35 @@ def main() -> int:
             e = np.concatenate(errs)
             print(f"seed {seed}: {len(errs)} clips of {args.clip_frames} frames; route vs truth RMS "
                   f"{np.sqrt(np.mean(e ** 2)):.2f} mm, max {e.max():.2f} mm, median {np.median(e):.2f} mm")
-    # Throughput of packaging alone, on the last session.
+    # Throughput of the whole run from scratch against decoding both videos once, on the last session.
     sess = load_session(session)
     take = sess.takes[0]
-    wall = sess.path(take.wall)
-    ratios = []
+    videos = [sess.path(take.wall), sess.path(take.ceiling)]
+    ratios, hash_shares = [], []
     for i in range(args.repeats):
         t0 = time.perf_counter()
-        n = decode_all(wall)
+        n = sum(decode_all(v) for v in videos)
         t_dec = time.perf_counter() - t0
-        stage = out / "stage"
-        shutil.rmtree(stage, ignore_errors=True)
         t0 = time.perf_counter()
-        result = package_take(sess, take.name, session_track_path(sess.folder, take.name),
-                              session_sync_path(sess.folder, take.name), stage, config)
-        t_pack = time.perf_counter() - t0
-        # Packaging decodes the wall video up to the end of its last clip: rates per frame decoded.
-        n_pack = max(c["wall_frames"][1] for c in result.clips)
-        ratios.append((n_pack / t_pack) / (n / t_dec))
-        print(f"run {i}: decode {n / t_dec:.0f} frames/s, packaging {n_pack / t_pack:.0f} frames/s "
-              f"({n_pack} frames decoded), ratio {ratios[-1]:.3f}")
-    print(f"packaging throughput over decoding alone: median ratio {statistics.median(ratios):.3f} "
-          f"({args.repeats} runs, {n} wall frames at {sess.cameras.wall.resolution})")
+        for v in videos:
+            hash_bytes_of(v)
+        t_hash = time.perf_counter() - t0
+        shutil.rmtree(session / "processed", ignore_errors=True)
+        dataset = out / "dataset-speed"
+        shutil.rmtree(dataset, ignore_errors=True)
+        with tempfile.TemporaryDirectory() as cache:  # a first run: no digest remembered
+            os.environ["NLOS_RIG_CACHE"] = cache
+            t0 = time.perf_counter()
+            process([session], dataset, config=config, report=False)
+            t_proc = time.perf_counter() - t0
+        ratios.append(t_dec / t_proc)
+        hash_shares.append(t_hash / t_dec)
+        print(f"run {i}: decode both videos {t_dec:.2f} s, rig process from scratch {t_proc:.2f} s "
+              f"(ratio {ratios[-1]:.3f}); hashing both videos {t_hash:.3f} s = {100 * hash_shares[-1]:.1f} % "
+              "of decoding them", flush=True)
+    print(f"rig process from scratch against decoding both videos once: median ratio {statistics.median(ratios):.3f}; "
+          f"first-run hashing {100 * statistics.median(hash_shares):.1f} % of decode time ({args.repeats} runs, "
+          f"{n} frames; wall {sess.cameras.wall.resolution}, ceiling {sess.cameras.ceiling.resolution})")
     return 0
 
 

@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from rig.pipeline import sync_session
 from rig.sim.config import build_config
 from rig.sim.session import simulate_session
 from rig.sync.fit import SyncError
 from rig.sync.io import load_sync
-from rig.sync.run import sync_session
 
 
 def one(out: Path, seed: int, wall_fps: float, ceiling_fps: float, pulse_frames: float | None, shutter: float,
@@ -41,14 +41,14 @@ def one(out: Path, seed: int, wall_fps: float, ceiling_fps: float, pulse_frames:
                    "pulses_per_mark": train}})
     session = out / f"s{seed}"
     simulate_session(session, cfg, overwrite=True)
-    (_, run), = sync_session(session, plot=False)
+    sync_session(session, plot=False)
     truth = json.loads((session / "truth" / "take01" / "truth.json").read_text())
-    data = json.loads(run.json_path.read_text())
+    data = json.loads((session / "processed" / "take01" / "sync.json").read_text())
     onset_err = {s: float(np.max(np.abs(np.array(data[s]["pulse_onsets"]) - truth[s]["pulse_onsets_video"])))
                  for s in ("wall", "ceiling")}
     beyond = float(np.max(np.abs(np.array(data["ceiling"]["pulse_onsets"]) - truth["ceiling"]["pulse_onsets_video"])
                           - np.array(data["ceiling"]["onset_uncertainty"])))
-    sync = load_sync(run.json_path)
+    sync = load_sync(session / "processed" / "take01" / "sync.json")
     f = np.arange(truth["wall"]["frames"]) + 0.5
     t = truth["ceiling_frame_of_wall_frame"]
     map_err = float(np.max(np.abs(sync.ceiling_sensor_of_wall_video(f) - (t["scale"] * sync.wall.to_sensor(f)

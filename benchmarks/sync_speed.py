@@ -19,8 +19,8 @@ from pathlib import Path
 
 from bench_common import decode_all, ensure_1080p_session
 
+from rig.pipeline import sync_session
 from rig.session.manifest import load_session
-from rig.sync.run import sync_session
 
 
 def main() -> int:
@@ -40,6 +40,7 @@ def main() -> int:
             t0 = time.perf_counter()
             n = sum(decode_all(v) for v in videos)
             decode_s.append(time.perf_counter() - t0)
+            shutil.rmtree(work / "processed", ignore_errors=True)  # every run from scratch
             t0 = time.perf_counter()
             sync_session(work, plot=False)
             sync_s.append(time.perf_counter() - t0)

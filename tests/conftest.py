@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,16 @@ from rig.sim.session import simulate_session
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "capture_sessions" / "example"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def digest_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """File digests are remembered in a folder of this run, not in the user's ~/.cache."""
+    folder = tmp_path_factory.mktemp("digest-cache")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("NLOS_RIG_CACHE", str(folder))
+    yield folder
+    mp.undo()
 
 
 @pytest.fixture

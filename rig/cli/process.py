@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
@@ -11,27 +12,35 @@ def cmd_process(args: argparse.Namespace) -> int:
     from rig.package.take import PackageConfig
     from rig.pipeline import process
 
-    options = {"clip_frames": args.clip_frames, "stride": args.stride, "max_fill": args.max_fill}
+    options: dict[str, object] = {k: v for k, v in (("clip_frames", args.clip_frames), ("stride", args.stride))
+                                  if v is not None}
+    if args.max_fill is not None:
+        options["clean"] = {"max_fill": args.max_fill}
     if args.high_precision:
         options["high_precision"] = True
-    config = load_dataclass(PackageConfig, {k: v for k, v in options.items() if v is not None}, "rig process options")
+    config = load_dataclass(PackageConfig, options, "rig process options")
     from rig.groundtruth.track import TrackConfig
 
     track = TrackConfig() if args.min_markers is None else load_dataclass(
         TrackConfig, {"min_markers": args.min_markers}, "rig process options")
     summary = process([Path(s) for s in args.sessions], Path(args.out), config=config, force=args.force,
-                      jobs=args.jobs, progress=not args.quiet, report=not args.no_report, track_config=track)
+                      jobs=args.jobs, progress=not args.quiet, report=not args.no_report, track_config=track,
+                      skip=args.skip or (), work=Path(args.work) if args.work else None)
     print(summary.format())
     print(f"dataset in {args.out} (manifest.json; quick-look pages in {Path(args.out) / 'reports'})")
+    if summary.failed:
+        print(f"rig process: {len(summary.failed)} take(s) failed (see the table above)", file=sys.stderr)
+        return 1
     return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "process", help="turn sessions into a dataset: track, sync, clean, package (NLOS-Track layout)",
-        description="For every take: tracks the head board and syncs the streams (reusing results newer than "
-                    "their inputs), fills short gaps of the trajectory, samples it at every wall frame between "
-                    "the start and stop marks and writes clips to OUT/real-shot/NNNN/{video_128.npy, route.mat} "
+        description="For every take: tracks the head board and syncs the streams (reusing a result only when "
+                    "its inputs' content, settings and code are those it was made from), fills short gaps of the "
+                    "trajectory, samples it at every wall frame between the start and stop marks and writes clips "
+                    "to OUT/real-shot/NNNN/{video_128.npy, route.mat} "
                     "with OUT/manifest.json and a quick-look page per take in OUT/reports/. Re-running resumes.")
     p.add_argument("sessions", nargs="+", help="session folder(s)")
     p.add_argument("--out", required=True, help="dataset folder")
@@ -44,6 +53,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="also write video_128_f16.npy, the area average before rounding to 8 bits")
     p.add_argument("--force", action="store_true", help="start afresh a dataset made with other settings")
     p.add_argument("--jobs", type=int, default=1, help="worker processes for tracking and sync of several sessions")
+    p.add_argument("--skip", action="append", metavar="SESSION/TAKE",
+                   help="leave this take out (repeatable; or `exclude: reason` on the take in session.yaml)")
+    p.add_argument("--work", help="per-take results in WORK/<session>/<take>/ instead of SESSION/processed/ "
+                                  "(default for a read-only session: OUT/.work/<session>/)")
     p.add_argument("--no-report", action="store_true", help="skip the quick-look pages")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_process)

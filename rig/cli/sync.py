@@ -8,7 +8,7 @@ from pathlib import Path
 
 def cmd_sync(args: argparse.Namespace) -> int:
     from nlos_core.errors import ConfigError
-    from rig.sync.run import run_sync, sync_session, with_overrides
+    from rig.sync.run import run_sync, with_overrides
     from rig.sync.signals import SignalSource
 
     common = {"max_drift_ppm": args.max_drift_ppm, "progress": not args.quiet, "plot": not args.no_plot}
@@ -17,9 +17,7 @@ def cmd_sync(args: argparse.Namespace) -> int:
         if args.ceiling is not None or args.out is not None:
             raise ConfigError("rig sync", "CEILING/--out", f"{wall_video} is a session folder: its session.yaml names "
                                                            "the videos; the results go to processed/<take>/sync.json")
-        for take, run in sync_session(wall_video, takes=args.take, **common):
-            print(f"{take}:\n{run.format()}")
-        return 0
+        return _sync_session(wall_video, args)
     if args.ceiling is None or args.out is None:
         raise ConfigError("rig sync", "CEILING/--out", "give WALL CEILING --out SYNC.json, or a session folder")
     wall = with_overrides(SignalSource(wall_video), args.wall_roi, args.wall_shutter, args.wall_readout,
@@ -28,6 +26,30 @@ def cmd_sync(args: argparse.Namespace) -> int:
                              args.ceiling_readout, args.ceiling_timestamps)
     run = run_sync(wall, ceiling, Path(args.out), pulse_s=_pulse_s(args.pulse_s), **common)
     print(run.format())
+    return 0
+
+
+def _sync_session(session: Path, args: argparse.Namespace) -> int:
+    import json
+
+    from rig.pipeline import session_takes, sync_session
+
+    work = Path(args.work) if args.work else None
+    outcomes = sync_session(session, takes=args.take, progress=not args.quiet, plot=not args.no_plot,
+                            max_drift_ppm=args.max_drift_ppm, work=work)
+    refs = {r.take.name: r for r in session_takes(session, takes=args.take, work=work)}
+    for o in outcomes:
+        path = refs[o.take].paths.sync_json
+        data = json.loads(path.read_text(encoding="utf-8"))
+        fit = data["ceiling_frame_of_wall_frame"]
+        what = "; ".join(o.notes) if o.notes else "up to date (inputs and settings unchanged)"
+        print(f"{o.take}: {what}")
+        for cam in ("wall", "ceiling"):
+            onsets = ", ".join(f"{f:.3f}" for f in data[cam]["pulse_onsets"])
+            print(f"  {cam:8s} {data[cam]['fps']:g} fps, {data[cam]['frames']} frames, pulses at frames {onsets}")
+        residuals = ", ".join(f"{r:+.4f}" for r in fit.get("residuals_frames", []))
+        print(f"  ceiling_frame = {fit['scale']:.6f} * wall_frame + {fit['offset']:.4f} (residuals {residuals} "
+              f"frames); {path}")
     return 0
 
 
@@ -69,6 +91,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "to measure it (needs a camera exposed for the whole frame)")
     p.add_argument("--max-drift-ppm", type=float, default=1000.0,
                    help="how far the two clocks may disagree about time (default 1000 ppm)")
+    p.add_argument("--work", help="with a session folder: put the results in WORK/<session>/<take>/ instead of "
+                                  "SESSION/processed/<take>/ (for a read-only session)")
     p.add_argument("--no-plot", action="store_true", help="do not write the PNG")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_sync)

@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rig.groundtruth.track import TrackConfig
 
 
 def cmd_track(args: argparse.Namespace) -> int:
     from nlos_core.config import load_dataclass
     from nlos_core.errors import ConfigError
-    from rig.groundtruth.track import TrackConfig, run_track, track_session
+    from rig.groundtruth.track import TrackConfig, run_track
 
     options = {"min_markers": args.min_markers, "max_reproj_px": args.max_reproj_px}
     if args.no_roi:
@@ -20,17 +24,33 @@ def cmd_track(args: argparse.Namespace) -> int:
     source = Path(args.video)
     if source.is_dir():
         given = [name for name in ("intrinsics", "room", "board", "out") if getattr(args, name)]
+        if args.allow_truncated:
+            given.append("allow-truncated")
         if given:
             raise ConfigError("rig track", f"--{given[0]}", f"{source} is a session folder: its session.yaml names "
                                                             "the intrinsics, room and head board (drop the option)")
-        for take, summary in track_session(source, takes=args.take, **common):
-            print(f"{take}: {summary.format()}")
-        return 0
+        return _track_session(source, args, config)
     needed = [name for name in ("intrinsics", "room", "board", "out") if not getattr(args, name)]
     if needed:
         raise ConfigError("rig track", f"--{needed[0]}", f"required when tracking one video ({source})")
     summary = run_track(source, Path(args.intrinsics), Path(args.room), Path(args.board), Path(args.out), **common)
     print(summary.format())
+    return 0
+
+
+def _track_session(source: Path, args: argparse.Namespace, config: TrackConfig) -> int:
+    from rig.groundtruth.io import load_track_csv
+    from rig.pipeline import session_takes, track_session
+
+    work = Path(args.work) if args.work else None
+    outcomes = track_session(source, takes=args.take, config=config, progress=not args.quiet,
+                             plot=not args.no_plot, work=work)
+    refs = {r.take.name: r for r in session_takes(source, takes=args.take, work=work)}
+    for o in outcomes:
+        csv = refs[o.take].paths.track_csv
+        t = load_track_csv(csv)
+        what = "; ".join(o.notes) if o.notes else "up to date (inputs and settings unchanged)"
+        print(f"{o.take}: {what}: {len(t.frame)} frames, {int(t.valid.sum())} measured; {csv}")
     return 0
 
 
@@ -55,6 +75,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-roi", action="store_true", help="search every whole frame (slower; for checking)")
     p.add_argument("--allow-truncated", action="store_true",
                    help="track a video that ends before its header's frame count, instead of refusing")
+    p.add_argument("--work", help="with a session folder: put the results in WORK/<session>/<take>/ instead of "
+                                  "SESSION/processed/<take>/ (for a read-only session)")
     p.add_argument("--no-plot", action="store_true", help="do not write the PNG")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_track)

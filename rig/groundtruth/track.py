@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
@@ -163,8 +163,11 @@ def record(track: TrackResult, i: int, m: FrameMeasurement) -> None:
 
 
 def track_frames(frames: Iterator[np.ndarray], tracker: BoardTracker, n_frames: int, *, progress: bool = False,
-                 desc: str = "track") -> TrackResult:
-    """Measure every frame of an iterator -> results for the frames it held (at most ``n_frames`` expected)."""
+                 desc: str = "track", also: Callable[[np.ndarray], None] | None = None) -> TrackResult:
+    """Measure every frame of an iterator -> results for the frames it held (at most ``n_frames`` expected).
+
+    ``also(frame)`` is called with every decoded frame: other work on the same video shares this decode.
+    """
     track = TrackResult.empty(n_frames, tracker.board.ids)
     i = 0
     with tqdm(total=n_frames, unit="frame", desc=desc, disable=not progress, leave=False) as bar:
@@ -172,6 +175,8 @@ def track_frames(frames: Iterator[np.ndarray], tracker: BoardTracker, n_frames: 
             if i >= len(track):  # the header under-counted: grow
                 track = _grow(track, len(track) + 256)
             record(track, i, tracker.measure(frame))
+            if also is not None:
+                also(frame)
             i += 1
             bar.update(1)
     return track.truncate(i)
@@ -234,12 +239,12 @@ def check_inputs(video: Path, cam: CameraIntrinsics, intrinsics_path: Path) -> i
 
 def run_track(video: Path, intrinsics_path: Path, room_path: Path, board_path: Path, out_csv: Path, *,
               config: TrackConfig | None = None, progress: bool = False, plot: bool = True,
-              allow_truncated: bool = False) -> TrackSummary:
+              allow_truncated: bool = False, also: Callable[[np.ndarray], None] | None = None) -> TrackSummary:
     """Track the head board through ``video`` and write the track CSV, its HDF5 detail file and a plot.
 
     A video that ends before the frame count its header gives is truncated: an error (nothing is
     written) unless ``allow_truncated``, when the frames it holds are tracked and the shortfall is
-    recorded in the detail file.
+    recorded in the detail file. ``also(frame)`` sees every decoded frame (see :func:`track_frames`).
     """
     config = config or TrackConfig()
     video, out_csv = Path(video), Path(out_csv)
@@ -249,7 +254,8 @@ def run_track(video: Path, intrinsics_path: Path, room_path: Path, board_path: P
     expected = check_inputs(video, cam, intrinsics_path)
     tracker = BoardTracker(board, cam, room, config)
     t0 = time.perf_counter()
-    track = track_frames(decoded_frames(video), tracker, expected, progress=progress, desc=video.name)
+    track = track_frames(decoded_frames(video), tracker, expected, progress=progress, desc=video.name,
+                         also=also)
     seconds = time.perf_counter() - t0
     if len(track) == 0:
         raise MediaError(f"{video}: no frame could be decoded")
@@ -300,36 +306,3 @@ def write_outputs(track: TrackResult, out_csv: Path, attrs: dict[str, Any], room
     finally:
         for p in tmp.values():
             p.unlink(missing_ok=True)
-
-
-def session_track_path(session_folder: Path, take: str) -> Path:
-    """Where ``rig track SESSION`` writes a take's track: ``SESSION/processed/<take>/track.csv``."""
-    return Path(session_folder) / "processed" / take / "track.csv"
-
-
-def track_session(session: Path, *, takes: list[str] | None = None, config: TrackConfig | None = None,
-                  progress: bool = False, plot: bool = True, allow_truncated: bool = False
-                  ) -> list[tuple[str, TrackSummary]]:
-    """Track every take of a session (or those named) with the session's intrinsics, room and head board."""
-    from rig.session.manifest import load_session
-
-    sess = load_session(Path(session))
-    cal = sess.calibration
-    missing = [key for key, value in (("calibration.ceiling_intrinsics", cal.ceiling_intrinsics),
-                                      ("calibration.room", cal.room)) if value is None]
-    if missing:
-        raise ConfigError(sess.manifest, missing[0],
-                          "needed for tracking: run `rig calibrate intrinsics` / `rig calibrate room` and add it")
-    assert cal.ceiling_intrinsics is not None and cal.room is not None
-    chosen = list(sess.takes) if not takes else [t for t in sess.takes if t.name in takes]
-    unknown = sorted(set(takes or []) - {t.name for t in sess.takes})
-    if unknown:
-        raise ConfigError(sess.manifest, "takes",
-                          f"no take called {unknown[0]!r} (takes: {', '.join(t.name for t in sess.takes)})")
-    results = []
-    for take in chosen:
-        summary = run_track(sess.path(take.ceiling), sess.path(cal.ceiling_intrinsics), sess.path(cal.room),
-                            sess.path(sess.boards.head), session_track_path(sess.folder, take.name), config=config,
-                            progress=progress, plot=plot, allow_truncated=allow_truncated)
-        results.append((take.name, summary))
-    return results

@@ -16,6 +16,7 @@ every take; a clip folder not in it is not part of the dataset.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import shutil
 from dataclasses import dataclass
@@ -80,15 +81,31 @@ def write_clip(folder: Path, clip: Clip) -> dict[str, str]:
     if clip.video_f16 is not None:
         np.save(tmp / "video_128_f16.npy", clip.video_f16)
     route = np.column_stack([clip.route_m[:, 0] / W, clip.route_m[:, 1] / D])
-    scipy.io.savemat(tmp / "route.mat", {
+    (tmp / "route.mat").write_bytes(mat_bytes({
         "route": route, "map_size": np.array([[W, D]], dtype=np.float64), "route_m": clip.route_m,
         "z_m": clip.z_m, "t_s": clip.t_s, "interpolated": clip.interpolated.astype(np.uint8),
-        "source": json.dumps(clip.source)}, do_compression=True)
+        "source": json.dumps(clip.source)}))
     sums = {p.name: sha256(p) for p in sorted(tmp.iterdir())}
     if folder.exists():
         shutil.rmtree(folder)
     tmp.rename(folder)
     return sums
+
+
+MAT_HEADER = b"MATLAB 5.0 MAT-file, written by nlos-rig (NLOS-Track real-shot clip)"
+
+
+def mat_bytes(variables: dict[str, Any]) -> bytes:
+    """MATLAB v5 file content (scipy.io.savemat, compressed) with a fixed header text.
+
+    savemat writes its creation time into the 116-byte header text; the same clip must give the same bytes
+    (datasets are compared by their checksums), so that text is replaced by a fixed one of the same length.
+    """
+    buf = io.BytesIO()
+    scipy.io.savemat(buf, variables, do_compression=True)
+    data = bytearray(buf.getvalue())
+    data[:116] = MAT_HEADER.ljust(116, b" ")
+    return bytes(data)
 
 
 def read_clip(folder: Path) -> tuple[np.ndarray, dict[str, Any]]:

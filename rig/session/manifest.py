@@ -122,6 +122,8 @@ class Take:
     subject: str | None = None
     outfit: str | None = None
     notes: str = ""
+    exclude: str | None = field(default=None, metadata=check(lambda v: bool(v.strip()),
+                                                             "the reason the take is left out of datasets"))
 
 
 @dataclass(frozen=True)
@@ -154,6 +156,11 @@ class Session:
     @property
     def manifest(self) -> Path:
         return self.folder / MANIFEST_NAME
+
+    @property
+    def label(self) -> str:
+        """The name clips and work folders are filed under: ``name``, or the folder's name when it is empty."""
+        return self.name or self.folder.resolve().name
 
     def take(self, name: str) -> Take:
         for t in self.takes:

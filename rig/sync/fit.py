@@ -229,11 +229,19 @@ def sync_streams(wall_src: SignalSource, ceiling_src: SignalSource, *, pulse_s: 
                  config: PulseConfig | None = None, max_drift_ppm: float = 1000.0, progress: bool = False
                  ) -> SyncResult:
     """Read both videos (decoded in parallel), find their pulses, pair them and fit the clock model."""
-    cfg = config or PulseConfig()
     with ThreadPoolExecutor(max_workers=2) as pool:
         futures = [pool.submit(read_signal, src, progress=progress, desc=name, pulse_s=pulse_s)
                    for name, src in (("wall", wall_src), ("ceiling", ceiling_src))]
         wall_data, ceil_data = (f.result() for f in futures)
+    return sync_signals(wall_src, wall_data, ceiling_src, ceil_data, pulse_s=pulse_s, config=config,
+                        max_drift_ppm=max_drift_ppm)
+
+
+def sync_signals(wall_src: SignalSource, wall_data: StreamData, ceiling_src: SignalSource, ceil_data: StreamData,
+                 *, pulse_s: float | None = None, config: PulseConfig | None = None, max_drift_ppm: float = 1000.0
+                 ) -> SyncResult:
+    """Both streams' signals -> their pulses, paired, and the clock model fitted to them (no decoding)."""
+    cfg = config or PulseConfig()
     streams = []
     for src, data in ((wall_src, wall_data), (ceiling_src, ceil_data)):
         frames = None if pulse_s is None else pulse_s * data.signal.fps

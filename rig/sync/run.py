@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from nlos_core.errors import ConfigError
-from rig.session.manifest import CameraSpec, Session, load_session
+from rig.session.manifest import CameraSpec
 from rig.sync.fit import SyncResult, sync_streams, sync_summary
 from rig.sync.io import write_sync_json
 from rig.sync.pulses import PulseConfig
@@ -46,9 +46,13 @@ def run_sync(wall: SignalSource, ceiling: SignalSource, out_json: Path, *, pulse
              config: PulseConfig | None = None, max_drift_ppm: float = 1000.0, progress: bool = False,
              plot: bool = True) -> SyncRun:
     """Sync one take and write its sync JSON (and ``<stem>_sync.png``); nothing is written on failure."""
-    out_json = Path(out_json)
     result = sync_streams(wall, ceiling, pulse_s=pulse_s, config=config, max_drift_ppm=max_drift_ppm,
                           progress=progress)
+    return write_sync_outputs(result, Path(out_json), plot=plot)
+
+
+def write_sync_outputs(result: SyncResult, out_json: Path, *, plot: bool = True) -> SyncRun:
+    """Write a sync's JSON (the contract's file) and, when asked, its plot ``<stem>_sync.png``."""
     plot_path = out_json.with_name(out_json.stem + "_sync.png") if plot else None
     if plot_path is not None:
         from rig.sync.plot import plot_sync  # matplotlib only when asked for
@@ -65,37 +69,6 @@ def camera_source(spec: CameraSpec, video: Path, timestamps: Path | None) -> Sig
         shutter = min(1.0, spec.settings.exposure_ms * spec.fps / 1000.0)
     return SignalSource(video, spec.pulse_roi_px, shutter=shutter, readout=spec.rolling_shutter_readout,
                         timestamps=timestamps)
-
-
-def session_sync_path(session_folder: Path, take: str) -> Path:
-    """Where ``rig sync SESSION`` writes a take's sync: ``SESSION/processed/<take>/sync.json``."""
-    return Path(session_folder) / "processed" / take / "sync.json"
-
-
-def take_sources(sess: Session, take_name: str) -> tuple[SignalSource, SignalSource]:
-    take = sess.take(take_name)
-    wall = camera_source(sess.cameras.wall, sess.path(take.wall),
-                         sess.path(take.wall_timestamps) if take.wall_timestamps else None)
-    ceiling = camera_source(sess.cameras.ceiling, sess.path(take.ceiling),
-                            sess.path(take.ceiling_timestamps) if take.ceiling_timestamps else None)
-    return wall, ceiling
-
-
-def sync_session(session: Path, *, takes: list[str] | None = None, config: PulseConfig | None = None,
-                 max_drift_ppm: float = 1000.0, progress: bool = False, plot: bool = True) -> list[tuple[str, SyncRun]]:
-    """Sync every take of a session (or those named) with its cameras' settings and the pulse light's length."""
-    sess = load_session(Path(session))
-    names = [t.name for t in sess.takes]
-    unknown = sorted(set(takes or []) - set(names))
-    if unknown:
-        raise ConfigError(sess.manifest, "takes", f"no take called {unknown[0]!r} (takes: {', '.join(names)})")
-    runs = []
-    for name in takes or names:
-        wall, ceiling = take_sources(sess, name)
-        runs.append((name, run_sync(wall, ceiling, session_sync_path(sess.folder, name),
-                                    pulse_s=sess.pulse_light.pulse_s, config=config, max_drift_ppm=max_drift_ppm,
-                                    progress=progress, plot=plot)))
-    return runs
 
 
 def with_overrides(src: SignalSource, roi: list[int] | None, shutter: float | None, readout: float | None,

@@ -18,6 +18,7 @@ import numpy as np
 from scipy.ndimage import median_filter
 from tqdm import tqdm
 
+from nlos_core.atomic import atomic_path
 from nlos_core.errors import ConfigError, MediaError
 from rig.media.timestamps import load_timestamps
 from rig.media.video import open_video, probe_video
@@ -69,21 +70,62 @@ def _band_rows(y0: int, h: int, bands: int) -> list[tuple[int, int]]:
     return [(y0 + int(a), y0 + int(b)) for a, b in itertools.pairwise(edges) if b > a]
 
 
-def read_signal(src: SignalSource, *, progress: bool = False, desc: str = "", pulse_s: float | None = None
-                ) -> StreamData:
-    """Decode ``src.video`` once -> its pulse-region signal, numbered by sensor frame.
-
-    ``pulse_s`` (the pulse length, when known) helps find the light when no region is given.
-    """
-    info = probe_video(src.video)
-    width, height = info.width, info.height
+def check_roi(src: SignalSource, width: int, height: int) -> None:
+    """The region, where one is given, lies inside a ``width`` x ``height`` frame."""
     if src.roi_px is not None:
         x, y, w, h = src.roi_px
         if w <= 0 or h <= 0 or x < 0 or y < 0 or x + w > width or y + h > height:
             raise ConfigError(src.video, "pulse_roi_px",
                               f"region {list(src.roi_px)} is not inside the {width}x{height} frame")
+
+
+class SignalReducer:
+    """Collects one stream's per-frame reductions while its video is decoded for something else too.
+
+    ``add(frame)`` per decoded BGR frame; ``rows()`` -> ``(N, h, w) uint8`` region crops, or ``(N, cells)``
+    float32 grid means when no region is given. :func:`stream_data` turns them into the signal.
+    """
+
+    def __init__(self, src: SignalSource) -> None:
+        self.src = src
+        self._rows: list[np.ndarray] = []
+
+    def add(self, frame: np.ndarray) -> None:
+        self._rows.append(_reduce(frame, self.src))
+
+    def rows(self) -> np.ndarray:
+        if not self._rows:
+            raise MediaError(f"{self.src.video}: no frame could be decoded")
+        return np.stack(self._rows)
+
+
+def stream_data(src: SignalSource, data: np.ndarray, fps: float, size_px: tuple[int, int],
+                pulse_s: float | None = None) -> StreamData:
+    """Per-frame reductions ``(N, ...)`` of a whole video -> its pulse-region signal, numbered by sensor frame.
+
+    ``pulse_s`` (the pulse length, when known) helps find the light when no region is given.
+    """
+    width, height = size_px
+    n = len(data)
+    sensor = _sensor_frames(src, n)
+    if src.roi_px is None:
+        frames = None if pulse_s is None else pulse_s * fps
+        values, roi, centres = _find_light(data, fps, width, height, sensor, src.shutter, frames)
+        found = True
+    else:
+        (values, centres), roi = region_signal(data, src, fps), src.roi_px
+        found = False
+    offset = src.readout * (centres + 0.5) / height
+    return StreamData(StreamSignal(values, sensor, offset, fps, src.shutter), roi, n, (width, height), found)
+
+
+def read_signal(src: SignalSource, *, progress: bool = False, desc: str = "", pulse_s: float | None = None
+                ) -> StreamData:
+    """Decode ``src.video`` once -> its pulse-region signal, numbered by sensor frame."""
+    info = probe_video(src.video)
+    check_roi(src, info.width, info.height)
+    reducer = SignalReducer(src)
     cap = open_video(src.video)
-    rows: list[np.ndarray] = []
     try:
         with tqdm(total=info.frames, unit="frame", desc=desc or src.video.name, disable=not progress,
                   leave=False) as bar:
@@ -91,27 +133,15 @@ def read_signal(src: SignalSource, *, progress: bool = False, desc: str = "", pu
                 ok, frame = cap.read()
                 if not ok:
                     break
-                rows.append(_reduce(frame, src))
+                reducer.add(frame)
                 bar.update(1)
     finally:
         cap.release()
-    if not rows:
-        raise MediaError(f"{src.video}: no frame could be decoded")
-    data = np.stack(rows)
-    n = len(data)
-    if n < info.frames:
-        raise MediaError(f"{src.video}: truncated or damaged: its header says {info.frames} frames but only {n} "
-                         "could be decoded")
-    sensor = _sensor_frames(src, n)
-    if src.roi_px is None:
-        frames = None if pulse_s is None else pulse_s * info.fps
-        values, roi, centres = _find_light(data, info.fps, width, height, sensor, src.shutter, frames)
-        found = True
-    else:
-        (values, centres), roi = region_signal(data, src, info.fps), src.roi_px
-        found = False
-    offset = src.readout * (centres + 0.5) / height
-    return StreamData(StreamSignal(values, sensor, offset, info.fps, src.shutter), roi, n, (width, height), found)
+    data = reducer.rows()
+    if len(data) < info.frames:
+        raise MediaError(f"{src.video}: truncated or damaged: its header says {info.frames} frames but only "
+                         f"{len(data)} could be decoded")
+    return stream_data(src, data, info.fps, (info.width, info.height), pulse_s)
 
 
 def _reduce(frame: np.ndarray, src: SignalSource) -> np.ndarray:
@@ -233,3 +263,21 @@ def _find_light(grid: np.ndarray, fps: float, width: int, height: int, sensor: n
     x0, y0 = int(cx.min() * cw), int(cy.min() * ch)
     roi = (x0, y0, int(np.ceil((cx.max() + 1) * cw)) - x0, int(np.ceil((cy.max() + 1) * ch)) - y0)
     return values, roi, (np.array(rows, dtype=np.float64) + 0.5) * ch - 0.5
+
+
+def save_signal(path: Path, rows: np.ndarray, fps: float, size_px: tuple[int, int]) -> None:
+    """Write a pass's per-frame reductions ``(N, ...)`` with the video's rate and size (read by :func:`load_signal`)."""
+    with atomic_path(path) as tmp, tmp.open("wb") as fh:
+        np.save(fh, rows)
+        np.save(fh, np.array([fps, size_px[0], size_px[1]], dtype=np.float64))
+
+
+def load_signal(path: Path) -> tuple[np.ndarray, float, tuple[int, int]]:
+    """A saved pass's pulse-light reductions -> (rows (N, ...), fps, (width, height))."""
+    try:
+        with Path(path).open("rb") as fh:
+            rows = np.load(fh)
+            fps, w, h = np.load(fh)
+    except (OSError, ValueError) as exc:
+        raise MediaError(f"{path}: not a readable signal file ({exc})") from exc
+    return rows, float(fps), (int(w), int(h))

@@ -84,4 +84,5 @@ pulse_light:                       # the serial-driven light that flashes in bot
 #     subject: alice                                     # overrides the session's subject; omit to keep it
 #     outfit: dark coat                                  # overrides the session's outfit; omit to keep it
 #     notes: ""
+#     exclude: "walker hid the pulse light"              # leave the take out of datasets (rig process says why)
 takes: []                          # none recorded yet
