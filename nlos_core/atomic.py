@@ -45,25 +45,45 @@ def _why(exc: OSError) -> str:
     return exc.strerror or str(exc)
 
 
+def commit_partial(tmp: Path, path: Path) -> None:
+    """Move the finished file ``tmp`` (written by the caller, e.g. a streaming writer) to ``path`` durably.
+
+    For writers that stream into :func:`partial_path` themselves and cannot use :func:`atomic_path`. On a
+    failure ``tmp`` is removed and MediaError names ``path``.
+    """
+    path = Path(path)
+    try:
+        _fsync_file(tmp)
+        os.replace(tmp, path)
+    except OSError as exc:
+        discard_partial(tmp)
+        raise MediaError(f"{path}: cannot be written ({_why(exc)})") from exc
+    fsync_folder(path.parent)
+
+
+def discard_partial(tmp: Path) -> None:
+    """Remove an unfinished temporary file, if there is one (errors ignored: this runs while handling another)."""
+    with contextlib.suppress(OSError):
+        Path(tmp).unlink(missing_ok=True)
+
+
 @contextlib.contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
     """Yield a temporary path to write ``path``'s content to; on success it replaces ``path`` durably.
 
-    On any exception the temporary file is removed and ``path`` is left as it was.
+    The temporary path is :func:`partial_path` (same folder, same suffix). On any exception the temporary
+    file is removed and ``path`` is left as it was; an OSError (full disk, no permission) becomes MediaError.
     """
     path = Path(path)
     tmp = partial_path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         yield tmp
-        _fsync_file(tmp)
-        os.replace(tmp, path)
-        fsync_folder(path.parent)
+        commit_partial(tmp, path)
     except OSError as exc:
         raise MediaError(f"{path}: cannot be written ({_why(exc)})") from exc
     finally:
-        with contextlib.suppress(OSError):
-            tmp.unlink(missing_ok=True)
+        discard_partial(tmp)
 
 
 def atomic_write(path: Path, data: str | bytes) -> None:

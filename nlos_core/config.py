@@ -10,6 +10,7 @@ mapping before it is loaded, so an override is checked exactly like the file.
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from collections.abc import Callable, Iterable, Mapping
@@ -222,10 +223,14 @@ def describe(value: Any) -> str:
     return type(value).__name__
 
 
+_EXPONENT_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")  # 1e-3, 2.5E+4: see parse_assignments
+
+
 def parse_assignments(items: Iterable[str], source: str = "--set") -> dict[str, Any]:
     """``["wall.codec=MJPG", "timing.walk_s=5"]`` -> ``{"wall.codec": "MJPG", "timing.walk_s": 5}``.
 
-    Values are parsed as YAML scalars or flow collections (``3``, ``true``, ``null``, ``[1, 2]``).
+    Values are parsed as YAML scalars or flow collections (``3``, ``true``, ``null``, ``[1, 2]``); ``1e-3``
+    is the number (PyYAML alone would read it as a string).
     """
     out: dict[str, Any] = {}
     for item in items:
@@ -234,9 +239,12 @@ def parse_assignments(items: Iterable[str], source: str = "--set") -> dict[str, 
         if not sep or not key or any(not part for part in key.split(".")):
             raise ConfigError(source, item, "expected KEY=VALUE with a dotted key, e.g. tracking.min_markers=3")
         try:
-            out[key] = yaml.safe_load(raw)
+            value = yaml.safe_load(raw)
         except yaml.YAMLError as exc:
             raise ConfigError(source, key, f"the value {raw!r} is not valid YAML ({exc})") from None
+        # YAML 1.1 (PyYAML) reads ``1e-3`` as a string: it wants a dot (``1.0e-3``). On a command line
+        # nobody means that string (a quoted "1e-3" still is one), so it is taken as the number.
+        out[key] = float(raw) if _EXPONENT_FLOAT.fullmatch(raw.strip()) else value
     return out
 
 
@@ -275,12 +283,23 @@ def _deep_copy(data: Mapping[str, Any]) -> dict[str, Any]:
     return {k: _deep_copy(v) if isinstance(v, Mapping) else v for k, v in data.items()}
 
 
+_UNSET = "(unset)"
+
+
+def differing_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Two configurations (dataclasses or plain mappings) -> the sorted dotted keys whose values differ.
+
+    Mappings are compared key by key: ``{}`` against ``{warmup: 8}`` is ``options.warmup``, not also ``options``.
+    """
+    fa, fb = _flat(to_plain(a), prefix), _flat(to_plain(b), prefix)
+    keys = [k for k in sorted(set(fa) | set(fb)) if fa.get(k, _UNSET) != fb.get(k, _UNSET)]
+    return [k for k in keys if not any(other.startswith(f"{k}.") for other in keys)]
+
+
 def differences(a: Any, b: Any, prefix: str = "") -> list[str]:
     """Two configurations (dataclasses or plain mappings) -> ``["tracking.min_markers: 0 -> 3", ...]``."""
     fa, fb = _flat(to_plain(a), prefix), _flat(to_plain(b), prefix)
-    missing = "(unset)"
-    return [f"{k}: {fa.get(k, missing)} -> {fb.get(k, missing)}" for k in sorted(set(fa) | set(fb))
-            if fa.get(k, missing) != fb.get(k, missing)]
+    return [f"{k}: {fa.get(k, _UNSET)} -> {fb.get(k, _UNSET)}" for k in differing_keys(a, b, prefix)]
 
 
 def _flat(data: Any, prefix: str) -> dict[str, Any]:
@@ -295,5 +314,6 @@ def _flat(data: Any, prefix: str) -> dict[str, Any]:
     return out
 
 
-__all__ = ["apply_overrides", "check", "describe", "differences", "load_dataclass", "merge", "non_negative",
-           "parse_assignments", "positive", "read_yaml", "read_yaml_mapping", "to_plain", "write_yaml", "yaml_text"]
+__all__ = ["apply_overrides", "check", "describe", "differences", "differing_keys", "load_dataclass", "merge",
+           "non_negative", "parse_assignments", "positive", "read_yaml", "read_yaml_mapping", "to_plain", "write_yaml",
+           "yaml_text"]
