@@ -30,6 +30,8 @@ import torch
 from torch import nn
 
 from model.errors import ModelFileNotFoundError, ModelInputError
+from nlos_core.atomic import atomic_path
+from nlos_core.version import package_version
 
 log = logging.getLogger(__name__)
 
@@ -37,13 +39,7 @@ FORMAT = "nlos-rig-checkpoint/1"
 
 
 def _software() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        rig_version = version("nlos-rig")
-    except PackageNotFoundError:
-        rig_version = "unknown"
-    return {"nlos-rig": rig_version, "torch": str(torch.__version__), "python": platform.python_version()}
+    return {"nlos-rig": package_version(), "torch": str(torch.__version__), "python": platform.python_version()}
 
 
 def rng_state() -> dict[str, Any]:
@@ -94,7 +90,7 @@ def save_checkpoint(path: Path, *, model: nn.Module, optimizer: torch.optim.Opti
                     scheduler: Any, epoch: int, step: int, config: Mapping[str, Any],
                     metrics: Mapping[str, Any], best: Mapping[str, Any],
                     dataset: Mapping[str, Any] | None = None, rng: Mapping[str, Any] | None = None) -> Path:
-    """Write a checkpoint to ``path`` atomically (a partial file renamed when complete) -> ``path``.
+    """Write a checkpoint to ``path`` atomically and durably (MediaError naming it on a full disk) -> ``path``.
 
     ``rng`` defaults to the generators' current states.
     """
@@ -114,10 +110,8 @@ def save_checkpoint(path: Path, *, model: nn.Module, optimizer: torch.optim.Opti
         "software": _software(),
         "rng": dict(rng) if rng is not None else rng_state(),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    torch.save(ckpt, tmp)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        torch.save(ckpt, tmp)
     return path
 
 
@@ -126,13 +120,13 @@ def place_copy(source: Path, path: Path) -> Path:
     import shutil
 
     source, path = Path(source), Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.unlink(missing_ok=True)
-    try:
-        os.link(source, tmp)
-    except OSError:
-        shutil.copyfile(source, tmp)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        # A partial file a killed run left may be a link to another checkpoint: never copy into it.
+        tmp.unlink(missing_ok=True)
+        try:
+            os.link(source, tmp)
+        except OSError:
+            shutil.copyfile(source, tmp)
     return path
 
 

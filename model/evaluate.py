@@ -28,6 +28,7 @@ from torch import nn
 
 from model.errors import ModelFileNotFoundError, ModelInputError
 from model.metrics import METRIC_KEYS, aggregate, clip_metrics, format_table
+from nlos_core.atomic import atomic_path, atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -223,12 +224,6 @@ def evaluate(checkpoint: Path, dataset: Path, *, split: str = "test", batch_size
 # -- outputs ---------------------------------------------------------------------------------------------------
 
 
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
-
-
 def metrics_csv(result: EvaluationResult) -> str:
     """-> CSV text: ``clip,frames,rms_x,rms_v,area,dtw,pcm`` per clip, then a ``mean`` row (metres)."""
     buf = io.StringIO()
@@ -308,10 +303,11 @@ def plot_trajectories(result: EvaluationResult, path: Path, clips: Sequence[Clip
                loc="lower center", ncol=4, fontsize=8, frameon=False)
     fig.suptitle(f"{result.label}, {result.split} split: predicted vs true trajectories", fontsize=10)
     fig.tight_layout(rect=(0, 0.05, 1, 0.96))
-    tmp = path.with_name(path.stem + ".partial.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+    finally:
+        plt.close(fig)
 
 
 def write_outputs(result: EvaluationResult, out_dir: Path) -> dict[str, Path]:
@@ -320,20 +316,19 @@ def write_outputs(result: EvaluationResult, out_dir: Path) -> dict[str, Path]:
     out.mkdir(parents=True, exist_ok=True)
     paths: dict[str, Path] = {}
     paths["csv"] = out / "metrics.csv"
-    _write_text(paths["csv"], metrics_csv(result))
+    atomic_write(paths["csv"], metrics_csv(result))
     paths["json"] = out / "metrics.json"
-    _write_text(paths["json"], json.dumps(metrics_json(result), indent=2) + "\n")
+    atomic_write(paths["json"], json.dumps(metrics_json(result), indent=2) + "\n")
     paths["table"] = out / "table.txt"
-    _write_text(paths["table"], result.table() + "\n")
+    atomic_write(paths["table"], result.table() + "\n")
     paths["predictions"] = out / "predictions.npz"
-    tmp = out / "predictions.partial.npz"
     arrays: dict[str, Any] = {}
     for r in result.clips:
         arrays[f"pred_{r.clip_id}"] = r.pred
         arrays[f"true_{r.clip_id}"] = r.true
         arrays[f"map_size_{r.clip_id}"] = r.map_size_m
-    np.savez(tmp, **arrays)
-    tmp.replace(paths["predictions"])
+    with atomic_path(paths["predictions"]) as tmp:  # the partial name keeps .npz, which np.savez would add
+        np.savez(tmp, **arrays)
     groups = [result.clips[i:i + CLIPS_PER_FIGURE] for i in range(0, len(result.clips), CLIPS_PER_FIGURE)]
     if len(groups) > MAX_FIGURES:
         log.warning("plotting the first %d of %d clips (%d figures of %d)", MAX_FIGURES * CLIPS_PER_FIGURE,

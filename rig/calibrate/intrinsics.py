@@ -9,7 +9,6 @@ calibration succeeded, and every file is written through a temporary name and a 
 from __future__ import annotations
 
 import logging
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from datetime import datetime, timezone
@@ -32,6 +31,7 @@ from calibration.intrinsics import (
     diagnose_detection,
     select_views,
 )
+from nlos_core.atomic import atomic_path
 from nlos_core.errors import MediaError, UserError
 from rig.media.video import iter_frames, probe_video
 
@@ -247,14 +247,8 @@ def write_coverage_plot(path: Path, result: IntrinsicsResult, views: tuple[Charu
     ax_err.set_title("per-view error")
     if title:
         fig.suptitle(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    try:
+    with atomic_path(Path(path)) as tmp:
         fig.savefig(tmp, format="png")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def format_report(run: IntrinsicsRun) -> str:

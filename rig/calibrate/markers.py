@@ -11,7 +11,6 @@ which keeps one raster pixel per printed dot).
 from __future__ import annotations
 
 import logging
-import os
 import textwrap
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,8 +20,9 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from calibration.boards import CharucoSpec, MarkerBoard, aruco_dictionary, load_board, load_charuco
+from nlos_core.atomic import atomic_path
 from nlos_core.config import read_yaml_mapping
-from nlos_core.errors import MediaError, UserError
+from nlos_core.errors import UserError
 
 log = logging.getLogger(__name__)
 
@@ -228,19 +228,12 @@ def save_sheet(path: Path, sheet: Sheet) -> None:
     if fmt not in FORMATS:
         raise SheetError(f"{path}: unknown sheet format {fmt!r} (expected {', '.join(FORMATS)})")
     img = Image.fromarray(sheet.image)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    try:
+    with atomic_path(path) as tmp:
         if fmt == "png":
             img.save(tmp, format="PNG", dpi=(sheet.dpi, sheet.dpi), optimize=False)
         else:
             # PIL sizes the PDF page as pixels / resolution inches: exactly the sheet's paper.
             img.save(tmp, format="PDF", resolution=sheet.dpi, title=path.stem)
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise MediaError(f"{path}: cannot be written ({exc})") from exc
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 @dataclass(frozen=True)

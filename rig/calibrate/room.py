@@ -57,6 +57,7 @@ from calibration.room_pose import (
     pose_from_floor_points,
     project_room_points,
 )
+from nlos_core.atomic import atomic_write
 from nlos_core.config import describe, read_yaml_mapping
 from nlos_core.errors import FormatError, MediaError, UserError
 from rig.media.video import iter_frames, probe_video
@@ -207,7 +208,7 @@ def calibrate_room(source: Path, intrinsics_path: Path, *, board_path: Path | No
         check_path = out_path.with_name(f"{out_path.stem}_check.png")
     save_room(out_path, room)
     if png is not None and check_path is not None:
-        _atomic_write_bytes(check_path, png)
+        atomic_write(check_path, png)
     log.info("room calibration written to %s (%s, residual %.3f px)", out_path, method, pose.residual_rms_px)
     return RoomCalibReport(room, pose, method, out_path, check_path, frames_used)
 
@@ -499,13 +500,6 @@ def draw_check_image(image: np.ndarray, cam: CameraIntrinsics, pose: RoomPoseRes
     for k, text in enumerate(lines):
         cv2.putText(canvas, text, (8, 20 + 20 * k), font, size, (255, 255, 255), 1, cv2.LINE_AA)
     return canvas
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
 
 
 __all__ = ["FloorPoints", "RoomCalibReport", "board_pose_at", "calibrate_room", "draw_check_image",

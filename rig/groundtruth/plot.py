@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure  # a bare Figure renders to files without pyplot or a GUI backend
 
+from nlos_core.atomic import atomic_path
 from rig.groundtruth.io import REASONS, TrackResult
 
 
@@ -48,8 +49,5 @@ def plot_track(track: TrackResult, room_size_m: tuple[float, float], path: Path,
     a3.plot(frames[ok], np.zeros(int(ok.sum())), "|", ms=10, color="tab:green", label="measured")
     a3.set(xlabel="frame", yticks=[], ylabel="status")
     a3.legend(fontsize=7, loc="upper right", ncol=3)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # savefig to a temporary name, then rename: a plot is never left half-written.
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")

@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from nlos_core.atomic import atomic_path, commit_partial, discard_partial, partial_path
+from nlos_core.errors import MediaError
 from rig.live.frames import LiveFrame
 
 log = logging.getLogger(__name__)
@@ -38,24 +40,40 @@ class LiveResult:
 
 
 class TrackCsv:
-    """Streams track rows to ``path`` under a partial name, renamed to ``path`` by :meth:`close`."""
+    """Streams track rows to ``path`` under its partial name, moved to ``path`` (durably) by :meth:`close`.
+
+    Rows are visible in the partial file as they arrive; only a closed track appears under the final name.
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.path.with_name(self.path.name + ".partial")
-        self._f = open(self._tmp, "w", encoding="utf-8", newline="\n")  # noqa: SIM115 (closed in close())
-        self._f.write(CSV_HEADER + "\n")
+        self._tmp = partial_path(self.path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(self._tmp, "w", encoding="utf-8", newline="\n")  # noqa: SIM115 (closed in close())
+            self._f.write(CSV_HEADER + "\n")
+        except OSError as exc:
+            discard_partial(self._tmp)
+            raise MediaError(f"{self.path}: cannot be written ({exc.strerror or exc})") from exc
 
     def write(self, row: np.ndarray) -> None:
         frame, t_s, x_m, y_m, xr, yr = row
         metres = "," if np.isnan(x_m) else f"{x_m:.4f},{y_m:.4f}"
-        self._f.write(f"{int(frame)},{t_s:.4f},{metres},{xr:.6f},{yr:.6f}\n")
+        try:
+            self._f.write(f"{int(frame)},{t_s:.4f},{metres},{xr:.6f},{yr:.6f}\n")
+        except OSError as exc:
+            raise MediaError(f"{self.path}: cannot be written ({exc.strerror or exc})") from exc
 
     def close(self) -> None:
-        if not self._f.closed:
+        """Complete the file (also after an interrupt: the rows so far are a valid track)."""
+        if self._f.closed:
+            return
+        try:
             self._f.close()
-            self._tmp.replace(self.path)
+        except OSError as exc:
+            discard_partial(self._tmp)
+            raise MediaError(f"{self.path}: cannot be written ({exc.strerror or exc})") from exc
+        commit_partial(self._tmp, self.path)
 
 
 def run_live(tracker: Any, frames: Iterator[LiveFrame], *, room_size_m: tuple[float, float] | None = None,
@@ -163,7 +181,8 @@ def plot_track(track: np.ndarray, path: Path, room_size_m: tuple[float, float] |
     ax.set_ylabel(f"y ({unit})")
     ax.set_title(title or f"live track: {len(track)} positions", fontsize=10)
     fig.tight_layout()
-    tmp = path.with_name(path.stem + ".partial.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
+    finally:
+        plt.close(fig)

@@ -25,7 +25,9 @@ from typing import Any, cast
 import cv2
 import numpy as np
 
+from nlos_core.atomic import fsync_folder
 from nlos_core.errors import MediaError
+from nlos_core.version import package_version
 
 log = logging.getLogger(__name__)
 
@@ -38,29 +40,6 @@ _FOURCC_CODE = float(cv2.VideoWriter.fourcc(*FOURCC))
 # frame is None at runtime; callers check the flag first. Typed as an array so the two readers are interchangeable.
 _NO_FRAME = cast(np.ndarray, None)
 _WARNED: set[tuple[str, int]] = set()  # (path, size) of cut-off files already warned about, to warn once
-
-
-def _software_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return f"nlos-rig {version('nlos-rig')}"
-    except PackageNotFoundError:
-        return "nlos-rig (not installed)"
-
-
-def _fsync_dir(folder: Path) -> None:
-    """Make a new file's directory entry durable (POSIX; a no-op where directories cannot be opened)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def encode_header(width: int, height: int, fps: float) -> bytes:
@@ -76,7 +55,7 @@ def encode_header(width: int, height: int, fps: float) -> bytes:
         "header_bytes": HEADER_BYTES,
         "frame_bytes": int(width) * int(height) * 3,
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds"),
-        "software": _software_version(),
+        "software": f"nlos-rig {package_version()}",
     }
     body = MAGIC + json.dumps(meta).encode("utf-8")
     if len(body) >= HEADER_BYTES:
@@ -153,7 +132,7 @@ class RawVideoWriter:
         except (OSError, MediaError) as exc:
             self._fh.close()
             raise MediaError(f"{self.path}: cannot write the raw video header ({exc})") from exc
-        _fsync_dir(self.path.parent)
+        fsync_folder(self.path.parent)  # the new name itself must survive a power loss
         self._synced_bytes = self.bytes_written
         self._last_sync = time.monotonic()
 

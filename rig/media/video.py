@@ -1,7 +1,8 @@
 """Reading and writing videos through OpenCV's FFmpeg backend (and the raw ``.rawv`` container), with clear errors.
 
-Frames are ``(H, W, 3) uint8`` BGR, OpenCV's order. Writers write to a ``.partial`` name and
-rename on a clean close, so an interrupted write never leaves a file that looks complete.
+Frames are ``(H, W, 3) uint8`` BGR, OpenCV's order. Writers write to a partial name
+(:func:`nlos_core.atomic.partial_path`) and rename on a clean close, so an interrupted write never leaves a
+file that looks complete.
 ``.rawv`` files (:mod:`rig.media.rawvideo`, codec ``RAW``) are read wherever videos are read: :func:`open_video`
 returns a :class:`~rig.media.rawvideo.RawVideoReader` for them, which offers the ``cv2.VideoCapture`` methods used here.
 """
@@ -19,6 +20,7 @@ from types import TracebackType
 import cv2
 import numpy as np
 
+from nlos_core.atomic import commit_partial, discard_partial, partial_path
 from nlos_core.errors import MediaError
 from rig.media.rawvideo import RawVideoReader, RawVideoWriter, is_raw_video
 
@@ -147,7 +149,7 @@ class VideoWriter:
         self.size = (int(size[0]), int(size[1]))
         self.frames = 0
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._partial = self.path.with_name(f"{self.path.stem}.partial{ext}")
+        self._partial = partial_path(self.path)
         self._writer: cv2.VideoWriter | RawVideoWriter
         if codec == "RAW":
             self._writer = RawVideoWriter(self._partial, fps, self.size)
@@ -155,6 +157,7 @@ class VideoWriter:
             self._writer = cv2.VideoWriter(str(self._partial), cv2.CAP_FFMPEG, cv2.VideoWriter.fourcc(*fourcc),
                                            float(fps), self.size)
             if not self._writer.isOpened():
+                discard_partial(self._partial)  # in case the backend created the file before giving up
                 raise MediaError(f"{path}: OpenCV cannot write {codec} video at {self.size[0]}x{self.size[1]}")
         # Encoding releases the GIL: on its own thread it overlaps with producing the next frame.
         self._queue: queue.Queue[np.ndarray | None] | None = queue.Queue(maxsize=8) if threaded else None
@@ -195,11 +198,15 @@ class VideoWriter:
             self._thread = None
 
     def close(self) -> None:
-        """Finish the file and move it to its final name."""
-        self._stop_thread()
-        self._release_writer()
-        self._raise_thread_error()
-        self._partial.replace(self.path)
+        """Finish the file and move it to its final name durably (the partial file is removed on an error)."""
+        try:
+            self._stop_thread()
+            self._release_writer()
+            self._raise_thread_error()
+        except BaseException:
+            discard_partial(self._partial)
+            raise
+        commit_partial(self._partial, self.path)
         log.debug("wrote %s (%d frames)", self.path, self.frames)
 
     def _release_writer(self) -> None:
@@ -211,7 +218,7 @@ class VideoWriter:
     def abort(self) -> None:
         self._stop_thread()
         self._release_writer()
-        self._partial.unlink(missing_ok=True)
+        discard_partial(self._partial)
 
     def __enter__(self) -> VideoWriter:
         return self

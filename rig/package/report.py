@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 from matplotlib.figure import Figure  # a bare Figure renders to files without pyplot or a GUI backend
 
+from nlos_core.atomic import atomic_path
 from rig.media.video import open_video
 from rig.package.take import TakeResult
 from rig.session.manifest import Session
@@ -73,7 +74,5 @@ def take_report(sess: Session, take: str, result: TakeResult, path: Path) -> Non
             lim = max(float(np.percentile(np.abs(diff), 99.5)), 0.5)
             img_ax.imshow(diff, cmap="RdBu_r", vmin=-lim, vmax=lim)
             img_ax.set(xticks=[], yticks=[], title=f"wall frame {p + 2} - {p} (±{lim:.1f} grey levels)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")

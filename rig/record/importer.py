@@ -21,6 +21,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from nlos_core.atomic import atomic_path, fsync_folder
 from nlos_core.errors import MediaError, UserError
 from rig.media.timestamps import load_timestamps
 from rig.media.video import open_video
@@ -161,6 +162,10 @@ def _check_against(sess: Session, cam: str, check: VideoCheck) -> list[str]:
 
 
 def _bring(src: Path, dst: Path, mode: Mode) -> None:
+    """Put ``src`` at ``dst`` by a hard link, a move (a rename, else copy and remove) or a copy.
+
+    A copy goes through a partial name, so ``dst`` never exists half-copied.
+    """
     dst.parent.mkdir(parents=True, exist_ok=True)
     if mode == "link":
         try:
@@ -168,15 +173,15 @@ def _bring(src: Path, dst: Path, mode: Mode) -> None:
         except OSError as exc:
             raise UserError(f"--link: cannot hard-link {src} into {dst.parent} ({exc.strerror}); use --copy") from exc
         return
-    partial = dst.with_name(f"{dst.stem}.partial{dst.suffix}")
     if mode == "move":
         try:
             os.replace(src, dst)
+            fsync_folder(dst.parent)
             return
         except OSError:
             pass  # another disk: copy, then remove the source
-    shutil.copy2(src, partial)
-    os.replace(partial, dst)
+    with atomic_path(dst) as partial:
+        shutil.copy2(src, partial)
     if mode == "move":
         src.unlink()
 
@@ -229,7 +234,7 @@ def import_take(session: Path, take: str, wall: Path, ceiling: Path | None = Non
         ts_name = None
         if ts is not None:
             ts_name = f"{cam}_timestamps.csv" if ceiling is not None else f"{cam}_imported_timestamps.csv"
-            shutil.copy2(ts, folder / ts_name)
+            _bring(ts, folder / ts_name, "copy")  # copied under a partial name, like the video
         entry_paths[cam] = rel / name
         entry_paths[f"{cam}_timestamps"] = None if ts_name is None else rel / ts_name
         streams[cam] = {"video": name, "timestamps": ts_name, "source": str(src.resolve()) if mode != "move"

@@ -26,6 +26,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, TextIO
 
+from nlos_core.atomic import atomic_write
 from nlos_core.config import to_plain
 from nlos_core.errors import ConfigError, MediaError, UserError
 from rig.record.config import LIVE_CODECS, RecordConfig
@@ -267,7 +268,7 @@ class _Recorder:
         self.manifest.update(state="failed", error=f"cannot start writing: {exc}")
         try:
             write_manifest(self.folder, self.manifest)
-        except OSError:
+        except MediaError:
             log.error("%s: cannot write take.json either", self.folder)
 
     def _is_fast_file(self, spec: CameraSpec) -> bool:
@@ -409,7 +410,7 @@ class _Recorder:
         self.manifest["pulses"] = [_pulse_dict(m, r) for m, r in self.pulse_records]
         try:
             write_manifest(self.folder, self.manifest)
-        except OSError as exc:  # a full disk: the streams notice too
+        except MediaError as exc:  # a full disk: the streams notice too
             log.error("%s: cannot update take.json (%s)", self.take, exc)
 
     def finish(self, *, replace: bool, subject: str | None, outfit: str | None, notes: str) -> dict[str, Any]:
@@ -436,7 +437,7 @@ class _Recorder:
         write_manifest(self.folder, m)
         if m["state"] == "complete":
             self._register(m, replace=replace, subject=subject, outfit=outfit, notes=notes)
-        (self.folder / SUMMARY_NAME).write_text(format_summary(m) + "\n", encoding="utf-8")
+        atomic_write(self.folder / SUMMARY_NAME, format_summary(m) + "\n")
         return m
 
     def _register(self, m: dict[str, Any], *, replace: bool, subject: str | None, outfit: str | None,

@@ -17,6 +17,7 @@ from typing import Any
 
 import cv2
 
+from nlos_core.atomic import atomic_path, atomic_write
 from nlos_core.errors import ConfigError, MediaError, UserError
 from rig.media.rawvideo import HEADER_BYTES, RawVideoReader
 from rig.media.timestamps import FrameTimestamps, load_timestamps, save_timestamps
@@ -65,12 +66,21 @@ def _remux_prefix(path: Path, frames: int) -> None:
         raise MediaError(f"{path}: cannot be opened to repair it")
     fps = cap.get(cv2.CAP_PROP_FPS)
     size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
-    partial = path.with_name(f"{path.stem}.partial{path.suffix}")
-    out = cv2.VideoWriter(str(partial), cv2.CAP_FFMPEG, cv2.VideoWriter.fourcc(*"MJPG"), fps, size,
+    try:
+        with atomic_path(path) as partial:
+            n = _copy_packets(cap, partial, fps, size, frames)
+            if n != frames or count_frames(partial, "MJPG") != frames:
+                raise MediaError(f"{path}: repairing kept {n} packets, expected {frames}")
+    finally:
+        cap.release()
+
+
+def _copy_packets(cap: cv2.VideoCapture, out_path: Path, fps: float, size: tuple[int, int], frames: int) -> int:
+    """Write up to ``frames`` next packets of ``cap`` into a new MJPG AVI at ``out_path`` -> packets written."""
+    out = cv2.VideoWriter(str(out_path), cv2.CAP_FFMPEG, cv2.VideoWriter.fourcc(*"MJPG"), fps, size,
                           [cv2.VIDEOWRITER_PROP_RAW_VIDEO, 1])
     if not out.isOpened():
-        cap.release()
-        raise MediaError(f"{partial}: OpenCV cannot write a repaired MJPG copy")
+        raise MediaError(f"{out_path}: OpenCV cannot write a repaired MJPG copy")
     n = 0
     try:
         while n < frames:
@@ -80,12 +90,8 @@ def _remux_prefix(path: Path, frames: int) -> None:
             out.write(packet)
             n += 1
     finally:
-        cap.release()
         out.release()
-    if n != frames or count_frames(partial, "MJPG") != frames:
-        partial.unlink(missing_ok=True)
-        raise MediaError(f"{path}: repairing kept {n} packets, expected {frames}")
-    os.replace(partial, path)
+    return n
 
 
 def _trim_timestamps(path: Path, ts: FrameTimestamps, n: int) -> None:
@@ -153,7 +159,7 @@ def recover_take(session: Path, take: str) -> dict[str, Any]:
         append_take(sess.folder, entry)
     m["registered"] = True
     write_manifest(folder, m)
-    (folder / SUMMARY_NAME).write_text(format_summary(m) + "\n", encoding="utf-8")
+    atomic_write(folder / SUMMARY_NAME, format_summary(m) + "\n")
     return m
 
 

@@ -10,14 +10,13 @@ refused before session.yaml changes) and only then moved over session.yaml.
 from __future__ import annotations
 
 import logging
-import os
 import re
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from nlos_core.atomic import atomic_write
+from nlos_core.atomic import atomic_path, partial_path
 from nlos_core.errors import ConfigError
 from rig.session.manifest import Session, load_session, manifest_path
 
@@ -138,18 +137,15 @@ def _rewrite_takes(text: str, takes: list[dict[str, Any]]) -> str:
 
 
 def _validate_and_replace(path: Path, new_text: str) -> Session:
-    partial = path.with_name(f"{path.stem}.partial{path.suffix}")
-    atomic_write(partial, new_text)
+    """Replace session.yaml by ``new_text`` only if that loads as a session (checked under the temporary name)."""
+    partial = partial_path(path)
     try:
-        sess = load_session(partial)
-    except ConfigError as exc:  # name the real manifest, not the partial file
-        partial.unlink(missing_ok=True)
+        with atomic_path(path) as tmp:
+            tmp.write_text(new_text, encoding="utf-8")
+            sess = load_session(tmp)
+    except ConfigError as exc:  # name the real manifest, not the temporary file
         source = path if exc.source == str(partial) else exc.source
         raise ConfigError(source, exc.key, f"{exc.problem} (session.yaml left unchanged)") from None
-    except BaseException:
-        partial.unlink(missing_ok=True)
-        raise
-    os.replace(partial, path)
     object.__setattr__(sess, "folder", path.parent)
     log.info("registered take %s in %s", sess.takes[-1].name if sess.takes else "?", path)
     return sess

@@ -27,7 +27,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from nlos_core.atomic import atomic_write
 from nlos_core.errors import ConfigError, UserError
+from nlos_core.version import package_version
 
 log = logging.getLogger(__name__)
 
@@ -48,15 +50,6 @@ def utc_now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
-def software_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("nlos-rig")
-    except PackageNotFoundError:
-        return "unknown"
-
-
 def new_manifest(take: str, session_folder: Path, **fields: Any) -> dict[str, Any]:
     """-> a fresh take manifest in state ``recording``, owned by this process."""
     now = utc_now()
@@ -64,7 +57,7 @@ def new_manifest(take: str, session_folder: Path, **fields: Any) -> dict[str, An
         "format": FORMAT, "version": VERSION, "take": take, "session": str(Path(session_folder).resolve()),
         "state": "recording", "started_utc": now, "updated_utc": now, "finished_utc": None,
         "stop_reason": None, "error": None, "pid": os.getpid(), "host": socket.gethostname(),
-        "software": software_version(), "registered": False, "recovered": False,
+        "software": package_version(), "registered": False, "recovered": False,
         "streams": {}, "pulses": [], "preflight": None,
     }
     data.update(fields)
@@ -72,31 +65,9 @@ def new_manifest(take: str, session_folder: Path, **fields: Any) -> dict[str, An
 
 
 def write_manifest(folder: Path, data: dict[str, Any]) -> None:
-    """Write ``take.json`` atomically and durably (temporary file, fsync, rename, fsync of the folder)."""
+    """Write ``take.json`` atomically and durably; MediaError (naming the file) where it cannot be written."""
     data["updated_utc"] = utc_now()
-    path = Path(folder) / TAKE_MANIFEST
-    tmp = path.with_name(f".{path.name}.tmp")
-    text = json.dumps(data, indent=2, default=str) + "\n"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    fsync_folder(path.parent)
-
-
-def fsync_folder(folder: Path) -> None:
-    """Make new names in ``folder`` durable (a no-op where a folder cannot be opened)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+    atomic_write(Path(folder) / TAKE_MANIFEST, json.dumps(data, indent=2, default=str) + "\n")
 
 
 def read_manifest(folder: Path) -> dict[str, Any]:

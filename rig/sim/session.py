@@ -28,8 +28,9 @@ from tqdm import tqdm
 from calibration.boards import MarkerBoard, save_board, save_charuco, square_board
 from calibration.camera import CameraIntrinsics, save_camera_info
 from calibration.room import RigidTransform, RoomCalibration, rotation_from_rpy, save_room, save_transform
+from nlos_core.atomic import atomic_path, atomic_write, replace_folder
 from nlos_core.config import to_plain, write_yaml
-from nlos_core.errors import UserError
+from nlos_core.errors import MediaError, UserError
 from rig.media.timestamps import FrameTimestamps, save_timestamps
 from rig.media.video import VideoWriter, codec_extension
 from rig.session.init import default_charuco, default_floor_board
@@ -84,8 +85,24 @@ def simulate_session(out_dir: Path, cfg: SimConfig, *, overwrite: bool = False, 
     if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
         raise UserError(f"{out_dir} already exists and is not empty (pass --overwrite to replace it)")
     tmp = out_dir.with_name(out_dir.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    shutil.rmtree(tmp, ignore_errors=True)  # what a killed earlier run left
+    try:
+        tmp.mkdir(parents=True)
+        result = _simulate_into(tmp, cfg, progress)
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        replace_folder(tmp, out_dir)
+    except BaseException:
+        # An error or Ctrl-C leaves neither a half session nor the temporary folder (a SIGKILL leaves the latter).
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    log.info("simulated session written to %s", out_dir)
+    return SimResult(out_dir, *result)
+
+
+def _simulate_into(tmp: Path, cfg: SimConfig, progress: bool
+                   ) -> tuple[tuple[str, ...], tuple[int, ...], tuple[int, ...]]:
+    """Write the whole session into the folder ``tmp`` -> (take names, wall frames, ceiling frames)."""
     seeds = np.random.SeedSequence(cfg.seed).spawn(2 + cfg.takes)
     scene = _build_scene(cfg, np.random.default_rng(seeds[0]))
     calib = _write_calibration(tmp, scene, np.random.default_rng(seeds[1]), progress)
@@ -98,11 +115,7 @@ def simulate_session(out_dir: Path, cfg: SimConfig, *, overwrite: bool = False, 
         ceil_n.append(nc)
     _write_manifest(tmp, scene, calib, takes)
     write_yaml(tmp / "truth" / "sim_config.yaml", cfg, header="Simulator configuration that wrote this session.")
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    tmp.rename(out_dir)
-    log.info("simulated session written to %s", out_dir)
-    return SimResult(out_dir, tuple(t["name"] for t in takes), tuple(wall_n), tuple(ceil_n))
+    return tuple(t["name"] for t in takes), tuple(wall_n), tuple(ceil_n)
 
 
 def _build_scene(cfg: SimConfig, rng: np.random.Generator) -> _Scene:
@@ -151,8 +164,7 @@ def _write_calibration(root: Path, scene: _Scene, rng: np.random.Generator, prog
     T_cam_from_board = scene.ceiling.T_cam_from_room.compose(T_room_from_floor_board)
     image = render_floor_board_image(scene.ceiling.caster, scene.ceiling.background, floor_board, T_cam_from_board,
                                      rng, noise_sigma=cfg.ceiling.noise_sigma)
-    if not cv2.imwrite(str(cal / "floor_board.png"), image):
-        raise UserError(f"{cal / 'floor_board.png'}: cannot write the floor-board image")
+    _write_png(cal / "floor_board.png", image)
     entries.update(floor_image="calibration/floor_board.png", floor_board_pose="calibration/floor_board_pose.yaml")
 
     if cfg.charuco_frames > 0:
@@ -160,10 +172,17 @@ def _write_calibration(root: Path, scene: _Scene, rng: np.random.Generator, prog
         name = "charuco" + codec_extension(cfg.ceiling.codec)
         write_charuco_video(cal / name, scene.ceiling.caster, CHARUCO, poses, rng, codec=cfg.ceiling.codec,
                             noise_sigma=cfg.ceiling.noise_sigma)
-        (truth / "charuco_poses.json").write_text(json.dumps(
-            {"T_cam_from_board": [p.matrix().tolist() for p in poses]}, indent=1) + "\n", encoding="utf-8")
+        atomic_write(truth / "charuco_poses.json", json.dumps(
+            {"T_cam_from_board": [p.matrix().tolist() for p in poses]}, indent=1) + "\n")
         entries["charuco_video"] = f"calibration/{name}"
     return entries
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    """Write an image as PNG atomically; OpenCV reports a failed write only by returning False."""
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), image):
+            raise MediaError(f"{path}: cannot write the image")
 
 
 def _clock(rng: np.random.Generator, fps: float, start_s: float, end_s: float, max_ppm: float,

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure  # a bare Figure renders to files without pyplot or a GUI backend
 
+from nlos_core.atomic import atomic_path
 from rig.sync.fit import StreamSync, SyncResult
 from rig.sync.pulses import overlap_fraction
 
@@ -43,10 +44,8 @@ def plot_sync(result: SyncResult, path: Path) -> None:
     for i in range(n):
         zoom = fig.add_subplot(grid[1 + i // 2, i % 2])
         _zoom(zoom, result, i)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=100)
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
 
 
 def _zoom(ax: object, result: SyncResult, i: int) -> None:

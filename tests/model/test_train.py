@@ -153,7 +153,7 @@ def test_resume_continues_at_the_next_epoch_like_an_uninterrupted_run(synthetic_
     assert [r["train_loss"] for r in rows(straight)] == [r["train_loss"] for r in rows(stopped)]
     assert [r["epoch"] for r in rows(stopped)] == ["1", "2"]
     assert sorted(p.name for p in (stopped / "checkpoints").iterdir()) == ["epoch_0001.pt", "epoch_0002.pt"]
-    assert not list(stopped.rglob("*.partial"))
+    assert not list(stopped.rglob("*partial*"))
     # The checkpoint format: keys, splits, model rebuilt strictly, per-clip validation metrics.
     assert a["format"] == FORMAT and a["model"]["name"] == "pacnet" and a["model"]["options"]["warmup"] == 0
     assert a["model"]["options"]["backbone_width"] == 8 and (straight / "last.pt").stat().st_size < 1e7  # not 270 MB

@@ -18,6 +18,7 @@ import torch
 
 from model import build_model
 from model.checkpoint import save_checkpoint
+from nlos_core.atomic import partial_path
 from rig.cli import main
 from rig.live.frames import video_frames
 from rig.session.manifest import load_session
@@ -116,7 +117,7 @@ def test_user_errors(checkpoint: Path, example_session: Path, tmp_path: Path,
     assert main(["live", str(checkpoint), "--video", str(bad), "--out", str(out), "-q"]) == 2
     err = capsys.readouterr().err
     assert "v.mkv" in err and "Traceback" not in err
-    assert not out.exists() and not list(tmp_path.glob("*.partial"))  # no track from a source that never opened
+    assert not out.exists() and not list(tmp_path.glob("*partial*"))  # no track from a source that never opened
 
 
 def test_camera_session_stops_cleanly_on_ctrl_c(checkpoint: Path, example_session: Path, tmp_path: Path) -> None:
@@ -130,7 +131,7 @@ def test_camera_session_stops_cleanly_on_ctrl_c(checkpoint: Path, example_sessio
     proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "live", str(checkpoint), "--session", str(session),
                              "--size", str(SIZE), "--out", str(out), "-q"], cwd=tmp_path, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    partial = out.with_name(out.name + ".partial")
+    partial = partial_path(out)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and proc.poll() is None:
         if partial.is_file() and partial.read_text().count("\n") > 8:

@@ -255,8 +255,8 @@ def test_video_writer_writes_raw_under_a_partial_name(tmp_path: Path, rng: np.ra
     with VideoWriter(path, "RAW", 25.0, (W, H), threaded=threaded) as writer:
         for f in frames:
             writer.write(f)
-        assert not path.exists() and (tmp_path / "out" / "wall.partial.rawv").exists()
-    assert path.exists() and not (tmp_path / "out" / "wall.partial.rawv").exists()
+        assert not path.exists() and (tmp_path / "out" / ".wall.partial.rawv").exists()
+    assert path.exists() and not (tmp_path / "out" / ".wall.partial.rawv").exists()
     np.testing.assert_array_equal(read_all_frames(path), frames)
     with pytest.raises(RuntimeError), VideoWriter(tmp_path / "aborted.rawv", "RAW", 25.0, (W, H)) as writer:
         writer.write(frames[0])
