@@ -1,7 +1,8 @@
 """Training configuration: the paper's recipe as defaults, one YAML file, command-line overrides on top.
 
-Precedence, lowest first: the defaults below < the YAML file (``--config``) < options given on the command
-line (an option left out never overrides the file). Unknown keys are rejected with the file and dotted key
+Precedence, lowest first: the defaults below < the YAML file (``--config``) < ``--set KEY=VALUE`` (any
+dotted key, e.g. ``--set optim.lr=1e-3``) < options given on the command line (an option left out never
+overrides the file). Unknown keys are rejected with the file and dotted key
 named. The final configuration is saved as RUN/config.yaml and inside every checkpoint.
 
 YAML layout (every key optional)::
@@ -18,18 +19,24 @@ YAML layout (every key optional)::
 from __future__ import annotations
 
 import dataclasses
-import types
-import typing
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
-import yaml
+from model.errors import ModelConfigError, ModelFileNotFoundError
+from nlos_core import config as core
+from nlos_core.config import check, non_negative, positive
+from nlos_core.errors import FormatError
 
-from model.errors import ModelFileNotFoundError, ModelInputError
 
-T = TypeVar("T")
+def _is_device(device: str) -> bool:
+    return device in ("auto", "cpu", "cuda") or (device.startswith("cuda:") and device[5:].isdigit())
+
+
+def _at_least(n: int, null: bool = False) -> dict[str, Any]:
+    """Field metadata: an integer >= n (``null`` too where the field may be left unset)."""
+    return check(lambda v: v >= n, f"an integer >= {n}" + (" or null" if null else ""))
 
 
 @dataclass(frozen=True)
@@ -49,24 +56,14 @@ class DataConfig:
         windows_per_clip: random windows drawn from each training clip per epoch (1 in the paper).
     """
 
-    window: int = 128
-    image_size: int | None = None
-    workers: int = 4
+    window: int = field(default=128, metadata=_at_least(2))
+    image_size: int | None = field(default=None, metadata=_at_least(8, null=True))
+    workers: int = field(default=4, metadata=_at_least(0))
     subset: str = "real-shot"
     video_file: str = "video_128.npy"
     split_file: str | None = None
-    val_window: int | None = None
-    windows_per_clip: int = 1
-
-    def __post_init__(self) -> None:
-        _require(self.window >= 2, "data.window", f"expected an integer >= 2, got {self.window}")
-        _require(self.image_size is None or self.image_size >= 8, "data.image_size",
-                 f"expected an integer >= 8 or null, got {self.image_size}")
-        _require(self.workers >= 0, "data.workers", f"expected an integer >= 0, got {self.workers}")
-        _require(self.val_window is None or self.val_window >= 2, "data.val_window",
-                 f"expected an integer >= 2 or null, got {self.val_window}")
-        _require(self.windows_per_clip >= 1, "data.windows_per_clip",
-                 f"expected an integer >= 1, got {self.windows_per_clip}")
+    val_window: int | None = field(default=None, metadata=_at_least(2, null=True))
+    windows_per_clip: int = field(default=1, metadata=_at_least(1))
 
 
 @dataclass(frozen=True)
@@ -82,23 +79,18 @@ class ModelConfig:
 class OptimConfig:
     """The paper's recipe (supplement Sec. 2.2): AdamW, cosine annealing per epoch, loss x + alpha_v * v."""
 
-    epochs: int = 70
-    batch_size: int = 32
-    lr: float = 3e-4
-    weight_decay: float = 2e-3
-    alpha_v: float = 500.0
-    min_lr: float = 0.0
-    grad_clip: float | None = None
+    epochs: int = field(default=70, metadata=_at_least(1))
+    batch_size: int = field(default=32, metadata=_at_least(1))
+    lr: float = field(default=3e-4, metadata=positive())
+    weight_decay: float = field(default=2e-3, metadata=non_negative())
+    alpha_v: float = field(default=500.0, metadata=non_negative())
+    min_lr: float = field(default=0.0, metadata=non_negative())
+    grad_clip: float | None = field(default=None, metadata=positive("a number > 0 or null"))
 
     def __post_init__(self) -> None:
-        _require(self.epochs >= 1, "optim.epochs", f"expected an integer >= 1, got {self.epochs}")
-        _require(self.batch_size >= 1, "optim.batch_size", f"expected an integer >= 1, got {self.batch_size}")
-        _require(self.lr > 0, "optim.lr", f"expected a number > 0, got {self.lr}")
-        _require(self.weight_decay >= 0, "optim.weight_decay", f"expected a number >= 0, got {self.weight_decay}")
-        _require(self.alpha_v >= 0, "optim.alpha_v", f"expected a number >= 0, got {self.alpha_v}")
-        _require(0 <= self.min_lr <= self.lr, "optim.min_lr", f"expected a number in [0, lr], got {self.min_lr}")
-        _require(self.grad_clip is None or self.grad_clip > 0, "optim.grad_clip",
-                 f"expected a number > 0 or null, got {self.grad_clip}")
+        # A check across two fields: the loader reports the ValueError under the section's key (optim).
+        if self.min_lr > self.lr:
+            raise ValueError(f"min_lr: expected a number in [0, lr = {self.lr:g}], got {self.min_lr:g}")
 
 
 @dataclass(frozen=True)
@@ -116,22 +108,12 @@ class RunConfig:
     """
 
     seed: int = 0
-    device: str = "auto"
-    val_every: int = 1
-    checkpoint_every: int = 1
-    keep_checkpoints: int | None = None
-    val_batch_size: int = 8
+    device: str = field(default="auto", metadata=check(_is_device, "auto, cpu, cuda or cuda:N"))
+    val_every: int = field(default=1, metadata=_at_least(1))
+    checkpoint_every: int = field(default=1, metadata=_at_least(1))
+    keep_checkpoints: int | None = field(default=None, metadata=_at_least(1, null=True))
+    val_batch_size: int = field(default=8, metadata=_at_least(1))
     amp: bool = False
-
-    def __post_init__(self) -> None:
-        ok = self.device in ("auto", "cpu", "cuda") or (self.device.startswith("cuda:") and self.device[5:].isdigit())
-        _require(ok, "run.device", f"expected auto, cpu, cuda or cuda:N, got {self.device!r}")
-        _require(self.val_every >= 1, "run.val_every", f"expected an integer >= 1, got {self.val_every}")
-        _require(self.checkpoint_every >= 1, "run.checkpoint_every",
-                 f"expected an integer >= 1, got {self.checkpoint_every}")
-        _require(self.keep_checkpoints is None or self.keep_checkpoints >= 1, "run.keep_checkpoints",
-                 f"expected an integer >= 1 or null, got {self.keep_checkpoints}")
-        _require(self.val_batch_size >= 1, "run.val_batch_size", f"expected an integer >= 1, got {self.val_batch_size}")
 
 
 @dataclass(frozen=True)
@@ -148,87 +130,32 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
 
-class _KeyError(ModelInputError):
-    def __init__(self, key: str, problem: str) -> None:
-        super().__init__(f"{key}: {problem}")
-        self.key, self.problem = key, problem
-
-
-def _require(ok: bool, key: str, problem: str) -> None:
-    if not ok:
-        raise _KeyError(key, problem)
-
-
-def _describe(value: Any) -> str:
-    return f"{type(value).__name__} {value!r}"
-
-
-def _convert(tp: Any, value: Any, key: str) -> Any:
-    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
-        if not isinstance(value, Mapping):
-            raise _KeyError(key, f"expected a mapping, got {_describe(value)}")
-        hints = typing.get_type_hints(tp)
-        fields = {f.name for f in dataclasses.fields(tp)}
-        unknown = sorted(set(map(str, value)) - fields)
-        if unknown:
-            where = f"{key}.{unknown[0]}" if key else unknown[0]
-            raise _KeyError(where, f"unknown key (known keys here: {', '.join(sorted(fields))})")
-        kwargs = {k: _convert(hints[k], v, f"{key}.{k}" if key else k) for k, v in value.items()}
-        return tp(**kwargs)
-    origin, args = typing.get_origin(tp), typing.get_args(tp)
-    if origin is typing.Union or origin is types.UnionType:
-        if value is None and type(None) in args:
-            return None
-        (inner,) = [a for a in args if a is not type(None)]
-        try:
-            return _convert(inner, value, key)
-        except _KeyError as exc:
-            raise _KeyError(key, exc.problem + " or null") from None
-    if origin is dict:
-        if not isinstance(value, Mapping) or not all(isinstance(k, str) for k in value):
-            raise _KeyError(key, f"expected a mapping of names to values, got {_describe(value)}")
-        return dict(value)
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        raise _KeyError(key, f"expected true or false, got {_describe(value)}")
-    if tp is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        raise _KeyError(key, f"expected a whole number, got {_describe(value)}")
-    if tp is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-        raise _KeyError(key, f"expected a number, got {_describe(value)}")
-    if tp is str:
-        if isinstance(value, str):
-            return value
-        raise _KeyError(key, f"expected a string, got {_describe(value)}")
-    raise TypeError(f"model.config cannot load type {tp!r} (field {key})")
+def _model_error(exc: FormatError) -> ModelConfigError:
+    """The shared loader's error as the model package's (the same file, dotted key and problem)."""
+    return ModelConfigError(exc.source, exc.key, exc.problem)
 
 
 def config_from_dict(data: Any, source: str | Path = "configuration") -> TrainConfig:
     """Plain data (missing keys take the defaults) -> TrainConfig; a bad or unknown key raises
-    :class:`ModelInputError` naming ``source`` and the dotted key."""
-    if data is None:
-        data = {}
+    :class:`ModelConfigError` (a ModelInputError) naming ``source`` and the dotted key.
+
+    ``model.options`` is a free mapping of names to values: the model checks it when it is built.
+    """
     try:
-        return typing.cast(TrainConfig, _convert(TrainConfig, data, ""))
-    except _KeyError as exc:
-        raise ModelInputError(f"{source}: {exc.key}: {exc.problem}") from None
+        return core.load_dataclass(TrainConfig, {} if data is None else data, source)
+    except FormatError as exc:
+        raise _model_error(exc) from None
 
 
 def read_config_file(path: Path) -> TrainConfig:
-    """A YAML config file -> TrainConfig (defaults for what it leaves out)."""
+    """A YAML config file -> TrainConfig (defaults for what it leaves out; an empty file is all defaults)."""
     path = Path(path)
     if not path.is_file():
         raise ModelFileNotFoundError(f"{path}: config file not found")
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        raise ModelInputError(f"{path}: not valid YAML: {exc}") from None
-    if data is not None and not isinstance(data, Mapping):
-        raise ModelInputError(f"{path}: expected a mapping with data, model, optim, run, got {_describe(data)}")
+        data = core.read_yaml(path)  # not read_yaml_mapping: a file of comments only (None) means the defaults
+    except FormatError as exc:
+        raise _model_error(exc) from None
     return config_from_dict(data, path)
 
 
@@ -236,48 +163,39 @@ def apply_overrides(config: TrainConfig, overrides: Mapping[str, Any],
                     source: str = "command line") -> TrainConfig:
     """``{"optim.lr": 1e-3, "model.options.warmup": 8, ...}`` -> a new config with those values.
 
-    Keys are dotted paths of existing fields (anything under ``model.options`` is free, the model checks it).
+    Keys are dotted paths of existing fields (anything under ``model.options`` is free, the model checks it);
+    an unknown one raises ModelConfigError naming ``source`` and the key.
     """
-    data = config.to_dict()
-    for dotted, value in overrides.items():
-        parts = dotted.split(".")
-        node: Any = data
-        for i, part in enumerate(parts[:-1]):
-            if not isinstance(node, dict) or part not in node:
-                raise ModelInputError(f"{source}: {'.'.join(parts[:i + 1])}: unknown key")
-            node = node[part]
-        free = parts[:-1] == ["model", "options"]
-        if not isinstance(node, dict) or (parts[-1] not in node and not free):
-            raise ModelInputError(f"{source}: {dotted}: unknown key")
-        node[parts[-1]] = value
+    try:
+        data = core.apply_overrides(config.to_dict(), overrides, source)
+    except FormatError as exc:
+        raise _model_error(exc) from None
     return config_from_dict(data, source)
 
 
-def load_config(path: Path | None = None, overrides: Mapping[str, Any] | None = None) -> TrainConfig:
-    """Defaults < YAML file ``path`` < ``overrides`` (dotted keys, only the options actually given)."""
+def parse_set(assignments: Sequence[str]) -> dict[str, Any]:
+    """``["optim.lr=1e-3", "model.options.warmup=8"]`` (``--set KEY=VALUE``) -> ``{"optim.lr": 0.001, ...}``."""
+    try:
+        return core.parse_assignments(assignments, "--set")
+    except FormatError as exc:
+        raise _model_error(exc) from None
+
+
+def load_config(path: Path | None = None, overrides: Mapping[str, Any] | None = None, *,
+                assignments: Sequence[str] = ()) -> TrainConfig:
+    """Defaults < YAML file ``path`` < ``assignments`` (``--set KEY=VALUE``) < ``overrides`` (dotted keys,
+    only the options actually given)."""
     config = read_config_file(path) if path is not None else TrainConfig()
-    return apply_overrides(config, overrides or {}) if overrides else config
+    if assignments:
+        config = apply_overrides(config, parse_set(assignments), "--set")
+    return apply_overrides(config, overrides) if overrides else config
 
 
 def write_config(config: TrainConfig, path: Path) -> None:
-    """Save ``config`` as YAML (atomically: written under a partial name, then renamed)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(yaml.safe_dump(config.to_dict(), sort_keys=False), encoding="utf-8")
-    tmp.replace(path)
+    """Save ``config`` as YAML, atomically and durably (MediaError naming the file where it cannot be)."""
+    core.write_yaml(Path(path), config)
 
 
 def config_differences(a: TrainConfig, b: TrainConfig) -> list[str]:
     """Dotted keys whose values differ between two configs (``model.options`` compared key by key)."""
-
-    def flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for k, v in d.items():
-            if isinstance(v, Mapping):
-                out.update(flat(v, f"{prefix}{k}."))
-            else:
-                out[f"{prefix}{k}"] = v
-        return out
-
-    fa, fb = flat(a.to_dict()), flat(b.to_dict())
-    return sorted(k for k in set(fa) | set(fb) if fa.get(k, "<unset>") != fb.get(k, "<unset>"))
+    return core.differing_keys(a, b)

@@ -7,7 +7,7 @@ other exception keeps its traceback.
 
 from __future__ import annotations
 
-from nlos_core.errors import UserError
+from nlos_core.errors import ConfigError, UserError
 
 
 class ModelInputError(UserError, ValueError):
@@ -16,3 +16,11 @@ class ModelInputError(UserError, ValueError):
 
 class ModelFileNotFoundError(ModelInputError, FileNotFoundError):
     """A file the user named (dataset clip, config, checkpoint, weights) does not exist."""
+
+
+class ModelConfigError(ConfigError, ModelInputError):
+    """A training configuration (file or option) with an unknown, missing or ill-typed key.
+
+    A :class:`~nlos_core.errors.ConfigError` (with ``source``, ``key`` and ``problem``) raised by the shared
+    strict loader, that is also a :class:`ModelInputError` for callers of the model package.
+    """
