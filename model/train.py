@@ -496,12 +496,15 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", help="auto, cpu, cuda or cuda:N (default auto)")
     p.add_argument("--backbone-weights", help="torchvision ImageNet ResNet state dict for every encoder")
     p.add_argument("--split-file", help="JSON/YAML {train: [...], val: [...], test: [...]} of clip ids or ranges")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="any setting by its dotted key, e.g. --set optim.lr=1e-3 --set model.options.warmup=8 "
+                        "(over --config, under the options above)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out at its next epoch")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """Defaults < --config file (or, when resuming without one, RUN/config.yaml) < the options given."""
+    """Defaults < --config file (or, when resuming without one, RUN/config.yaml) < --set < the options given."""
     given = {"model.name": args.model, "optim.epochs": args.epochs, "optim.batch_size": args.batch_size,
              "optim.lr": args.lr, "data.window": args.window, "data.image_size": args.image_size,
              "model.options.warmup": args.warmup, "data.workers": args.workers, "run.seed": args.seed,
@@ -511,7 +514,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     path = Path(args.config) if args.config else None
     if path is None and args.resume and (Path(args.out) / CONFIG_NAME).is_file():
         path = Path(args.out) / CONFIG_NAME
-    return load_config(path, overrides)
+    return load_config(path, overrides, assignments=args.set or [])
 
 
 def summary(result: TrainResult) -> str:

@@ -10,10 +10,10 @@ import logging
 import os
 import sys
 from collections.abc import Callable, Sequence
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 from nlos_core.errors import UserError
+from nlos_core.version import package_version
 from rig.cli import calibrate, cameras, evaluate, live, markers, process, pulse, record, sync, track, train, verify
 
 log = logging.getLogger("rig")
@@ -21,13 +21,6 @@ log = logging.getLogger("rig")
 
 # Each module adds its subcommand(s) with ``register(subparsers)``; their work is imported lazily.
 _COMMAND_MODULES = (calibrate, markers, track, sync, process, verify, train, pulse, cameras, record, evaluate, live)
-
-
-def _version() -> str:
-    try:
-        return version("nlos-rig")
-    except PackageNotFoundError:
-        return "unknown (not installed)"
 
 
 def cmd_init(args: argparse.Namespace) -> int:
@@ -47,19 +40,18 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from rig.sim.config import build_config, parse_set
+    from nlos_core.config import parse_assignments
+    from rig.sim.config import build_config
     from rig.sim.session import simulate_session
 
-    overrides = parse_set(args.set or [])
-    for key, value in (("seed", args.seed), ("takes", args.takes)):
-        if value is not None:
-            overrides[key] = value
-    if args.walk_s is not None:
-        overrides.setdefault("timing", {})["walk_s"] = args.walk_s
+    # --set KEY=VALUE first, then the explicit options: an option given wins over a --set of the same key.
+    overrides = parse_assignments(args.set or [], "--set")
+    given = {"seed": args.seed, "takes": args.takes, "timing.walk_s": args.walk_s}
+    overrides.update({key: value for key, value in given.items() if value is not None})
     if args.lossy:
-        for cam in ("wall", "ceiling"):
-            overrides.setdefault(cam, {})["codec"] = "MJPG"
-    cfg = build_config(args.preset, Path(args.config) if args.config else None, overrides)
+        overrides.update({"wall.codec": "MJPG", "ceiling.codec": "MJPG"})
+    cfg = build_config(args.preset, Path(args.config) if args.config else None, assignments=overrides,
+                       assignments_source="rig simulate --set")
     result = simulate_session(Path(args.out_dir), cfg, overwrite=args.overwrite, progress=not args.quiet)
     for name, nw, nc in zip(result.takes, result.wall_frames, result.ceiling_frames, strict=True):
         print(f"{name}: {nw} wall frames, {nc} ceiling frames")
@@ -70,7 +62,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rig", description="Capture, calibrate, sync and package passive NLOS tracking sessions.")
-    parser.add_argument("--version", action="version", version=f"rig {_version()}")
+    parser.add_argument("--version", action="version", version=f"rig {package_version()}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -102,16 +94,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _configure_logging(verbose: int) -> None:
+    """WARNING, INFO with -v, DEBUG with -vv."""
+    level = logging.WARNING - 10 * min(verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    if not verbose:
+        # OpenCV's own warnings (e.g. "can't open camera by index") repeat what our errors say, naming the
+        # device. OpenCV reads this variable when first imported (after this line); a user's own value stays.
+        os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``rig`` console script; returns the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    level = logging.WARNING - 10 * min(args.verbose, 2)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
-    if not args.verbose:
-        # OpenCV's own warnings (e.g. "can't open camera by index") repeat what our errors say, naming the
-        # device. OpenCV reads this variable when first imported (after this line); a user's own value stays.
-        os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+    _configure_logging(args.verbose)
     func: Callable[[argparse.Namespace], int] | None = getattr(args, "func", None)
     if func is None:
         parser.print_help()

@@ -11,23 +11,17 @@ _CHECKS = ("rate", "write", "disk", "board", "pulse")
 
 
 def _config(args: argparse.Namespace) -> Any:
-    import yaml
-
-    from nlos_core.config import load_dataclass, to_plain
-    from nlos_core.errors import ConfigError
+    """The defaults < ``--set KEY=VALUE`` < the explicit options given -> a checked RecordConfig."""
+    from nlos_core.config import apply_overrides, load_dataclass, parse_assignments, to_plain
     from rig.record.config import RecordConfig
 
-    data: dict[str, Any] = {}
-    for item in args.set or []:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ConfigError("--set", item, "expected KEY=VALUE, e.g. --set queue_frames=96")
-        data[key.strip()] = yaml.safe_load(value)
+    overrides = parse_assignments(args.set or [], "--set")
     for key in ("lead_s", "trail_s", "stall_timeout_s", "disk_reserve_mb", "queue_frames", "replay"):
         value = getattr(args, key)
         if value is not None:
-            data[key] = value
-    return load_dataclass(RecordConfig, {**to_plain(RecordConfig()), **data}, "rig record --set")
+            overrides[key] = value
+    source = "rig record --set"
+    return load_dataclass(RecordConfig, apply_overrides(to_plain(RecordConfig()), overrides, source), source)
 
 
 def cmd_record(args: argparse.Namespace) -> int:

@@ -35,6 +35,9 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", help="auto, cpu, cuda or cuda:N (default auto)")
     p.add_argument("--backbone-weights", help="torchvision ImageNet ResNet state dict for every encoder")
     p.add_argument("--split-file", help="JSON/YAML {train: [...], val: [...], test: [...]} of clip ids or ranges")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="any setting by its dotted key, e.g. --set optim.lr=1e-3 --set model.options.warmup=8 "
+                        "(over --config, under the options above)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out at its next epoch")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
@@ -45,8 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Trains on the train split of DATASET (manifest.json splits, per take), validates on its "
                     "val split every epoch (RMS_x, mean per clip) and writes RUN/config.yaml, RUN/metrics.csv, "
                     "RUN/last.pt, RUN/best.pt and RUN/checkpoints/epoch_NNNN.pt. Settings: defaults < --config "
-                    "FILE < the options given. Several GPUs: torchrun --nproc_per_node N -m model.train "
-                    "--dataset DATASET --out RUN ...")
+                    "FILE < --set KEY=VALUE < the options given. Several GPUs: torchrun --nproc_per_node N "
+                    "-m model.train --dataset DATASET --out RUN ...")
     p.add_argument("dataset", help="dataset folder written by `rig process` (or the public NLOS-Track layout)")
     add_train_arguments(p)
     p.set_defaults(func=cmd_train)

@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
-from nlos_core.config import check, load_dataclass, non_negative, positive, read_yaml_mapping
+from nlos_core.config import (
+    apply_overrides,
+    check,
+    load_dataclass,
+    merge,
+    non_negative,
+    positive,
+    read_yaml_mapping,
+)
 from nlos_core.errors import ConfigError
 from rig.sim.ceiling import CeilingConfig
 from rig.sim.walker import WalkerConfig
@@ -91,20 +98,13 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
-    """Nested dict update: mappings merge key by key, everything else replaces."""
-    out = dict(base)
-    for key, value in override.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = merge(out[key], value)
-        else:
-            out[key] = value
-    return out
+def build_config(preset: str = "default", file: Path | None = None, overrides: dict[str, Any] | None = None, *,
+                 assignments: Mapping[str, Any] | None = None, assignments_source: str = "--set") -> SimConfig:
+    """Preset < a YAML file < ``overrides`` (a nested mapping, from code) < ``assignments`` (dotted keys, e.g.
+    ``--set`` from the command line), validated strictly.
 
-
-def build_config(preset: str = "default", file: Path | None = None, overrides: dict[str, Any] | None = None
-                 ) -> SimConfig:
-    """Preset, then a YAML file, then explicit overrides (e.g. from the command line), validated once."""
+    A mistake in the file names the file; one in ``assignments`` names ``assignments_source`` and the key.
+    """
     if preset not in PRESETS:
         raise ConfigError("--preset", "", f"unknown preset {preset!r} (expected one of {', '.join(PRESETS)})")
     data = merge({}, PRESETS[preset])
@@ -114,19 +114,8 @@ def build_config(preset: str = "default", file: Path | None = None, overrides: d
         source = file
     if overrides:
         data = merge(data, overrides)
-    return load_dataclass(SimConfig, data, source)
+    if not assignments:
+        return load_dataclass(SimConfig, data, source)
+    load_dataclass(SimConfig, data, source)  # checked first on its own, so that its mistakes name the file
+    return load_dataclass(SimConfig, apply_overrides(data, assignments, assignments_source), assignments_source)
 
-
-def parse_set(assignments: list[str]) -> dict[str, Any]:
-    """``["wall.codec=MJPG", "timing.walk_s=5"]`` -> nested overrides, values parsed as YAML scalars."""
-    out: dict[str, Any] = {}
-    for item in assignments:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ConfigError("--set", item, "expected KEY=VALUE, e.g. wall.codec=MJPG")
-        node = out
-        parts = key.split(".")
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-        node[parts[-1]] = yaml.safe_load(raw)
-    return out
