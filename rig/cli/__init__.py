@@ -11,6 +11,7 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from nlos_core.errors import UserError
 from nlos_core.version import package_version
@@ -21,6 +22,47 @@ log = logging.getLogger("rig")
 
 # Each module adds its subcommand(s) with ``register(subparsers)``; their work is imported lazily.
 _COMMAND_MODULES = (calibrate, markers, track, sync, process, verify, train, pulse, cameras, record, evaluate, live)
+
+
+def _verbose_option() -> argparse.ArgumentParser:
+    """The ``-v`` option every subcommand takes too (``rig process ... -v``), as an argparse parent.
+
+    No default: a subcommand's ``-v`` counts are added to those given before it (:class:`_SubCommands`).
+    """
+    parent = argparse.ArgumentParser(add_help=False)
+    parent.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                        help="more log output (-vv for debug)")
+    return parent
+
+
+_VERBOSE = _verbose_option()
+
+
+class _SubCommands(argparse._SubParsersAction):
+    """Subcommands that take ``-v`` after their name too, counted together with a ``-v`` before it."""
+
+    def add_parser(self, name: str, **kwargs: Any) -> argparse.ArgumentParser:
+        kwargs["parents"] = [*kwargs.get("parents", ()), _VERBOSE]
+        parser: argparse.ArgumentParser = super().add_parser(name, **kwargs)
+        return parser
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: str | Sequence[Any] | None, option_string: str | None = None) -> None:
+        # argparse copies the subcommand's results over the namespace: a "-v" after the name would replace,
+        # not add to, the count of those before it.
+        before = getattr(namespace, "verbose", 0)
+        if hasattr(namespace, "verbose"):
+            delattr(namespace, "verbose")
+        super().__call__(parser, namespace, values, option_string)
+        namespace.verbose = before + getattr(namespace, "verbose", 0)
+
+
+class _RigParser(argparse.ArgumentParser):
+    """An ArgumentParser whose subcommands (nested ones too, e.g. ``calibrate room``) take ``-v``."""
+
+    def add_subparsers(self, **kwargs: Any) -> Any:
+        kwargs.setdefault("action", _SubCommands)
+        return super().add_subparsers(**kwargs)
 
 
 def cmd_init(args: argparse.Namespace) -> int:
@@ -60,7 +102,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _RigParser(
         prog="rig", description="Capture, calibrate, sync and package passive NLOS tracking sessions.")
     parser.add_argument("--version", action="version", version=f"rig {package_version()}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
@@ -95,9 +137,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _configure_logging(verbose: int) -> None:
-    """WARNING, INFO with -v, DEBUG with -vv."""
+    """WARNING, INFO with -v, DEBUG with -vv; the level is set even where logging had handlers already."""
     level = logging.WARNING - 10 * min(verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger().setLevel(level)  # basicConfig does nothing when a handler exists (e.g. under pytest)
     if not verbose:
         # OpenCV's own warnings (e.g. "can't open camera by index") repeat what our errors say, naming the
         # device. OpenCV reads this variable when first imported (after this line); a user's own value stays.

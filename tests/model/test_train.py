@@ -79,7 +79,7 @@ def test_rig_train_and_model_train_take_the_same_options() -> None:
     rig_train = build_parser()._subparsers._group_actions[0].choices["train"]  # type: ignore[union-attr,index]
     def options(p: argparse.ArgumentParser) -> set[str]:
         return {s for a in p._actions for s in a.option_strings}
-    assert options(ours) == options(rig_train)
+    assert options(ours) | {"-v", "--verbose"} == options(rig_train)  # every rig subcommand takes -v
 
 
 def test_bad_input_exits_2_with_a_message(synthetic_dataset: Path, tmp_path: Path,
