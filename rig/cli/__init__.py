@@ -10,10 +10,11 @@ import logging
 import os
 import sys
 from collections.abc import Callable, Sequence
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
+from typing import Any
 
 from nlos_core.errors import UserError
+from nlos_core.version import package_version
 from rig.cli import calibrate, cameras, evaluate, live, markers, process, pulse, record, sync, track, train, verify
 
 log = logging.getLogger("rig")
@@ -23,11 +24,45 @@ log = logging.getLogger("rig")
 _COMMAND_MODULES = (calibrate, markers, track, sync, process, verify, train, pulse, cameras, record, evaluate, live)
 
 
-def _version() -> str:
-    try:
-        return version("nlos-rig")
-    except PackageNotFoundError:
-        return "unknown (not installed)"
+def _verbose_option() -> argparse.ArgumentParser:
+    """The ``-v`` option every subcommand takes too (``rig process ... -v``), as an argparse parent.
+
+    No default: a subcommand's ``-v`` counts are added to those given before it (:class:`_SubCommands`).
+    """
+    parent = argparse.ArgumentParser(add_help=False)
+    parent.add_argument("-v", "--verbose", action="count", default=argparse.SUPPRESS,
+                        help="more log output (-vv for debug)")
+    return parent
+
+
+_VERBOSE = _verbose_option()
+
+
+class _SubCommands(argparse._SubParsersAction):
+    """Subcommands that take ``-v`` after their name too, counted together with a ``-v`` before it."""
+
+    def add_parser(self, name: str, **kwargs: Any) -> argparse.ArgumentParser:
+        kwargs["parents"] = [*kwargs.get("parents", ()), _VERBOSE]
+        parser: argparse.ArgumentParser = super().add_parser(name, **kwargs)
+        return parser
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                 values: str | Sequence[Any] | None, option_string: str | None = None) -> None:
+        # argparse copies the subcommand's results over the namespace: a "-v" after the name would replace,
+        # not add to, the count of those before it.
+        before = getattr(namespace, "verbose", 0)
+        if hasattr(namespace, "verbose"):
+            delattr(namespace, "verbose")
+        super().__call__(parser, namespace, values, option_string)
+        namespace.verbose = before + getattr(namespace, "verbose", 0)
+
+
+class _RigParser(argparse.ArgumentParser):
+    """An ArgumentParser whose subcommands (nested ones too, e.g. ``calibrate room``) take ``-v``."""
+
+    def add_subparsers(self, **kwargs: Any) -> Any:
+        kwargs.setdefault("action", _SubCommands)
+        return super().add_subparsers(**kwargs)
 
 
 def cmd_init(args: argparse.Namespace) -> int:
@@ -47,19 +82,18 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from rig.sim.config import build_config, parse_set
+    from nlos_core.config import parse_assignments
+    from rig.sim.config import build_config
     from rig.sim.session import simulate_session
 
-    overrides = parse_set(args.set or [])
-    for key, value in (("seed", args.seed), ("takes", args.takes)):
-        if value is not None:
-            overrides[key] = value
-    if args.walk_s is not None:
-        overrides.setdefault("timing", {})["walk_s"] = args.walk_s
+    # --set KEY=VALUE first, then the explicit options: an option given wins over a --set of the same key.
+    overrides = parse_assignments(args.set or [], "--set")
+    given = {"seed": args.seed, "takes": args.takes, "timing.walk_s": args.walk_s}
+    overrides.update({key: value for key, value in given.items() if value is not None})
     if args.lossy:
-        for cam in ("wall", "ceiling"):
-            overrides.setdefault(cam, {})["codec"] = "MJPG"
-    cfg = build_config(args.preset, Path(args.config) if args.config else None, overrides)
+        overrides.update({"wall.codec": "MJPG", "ceiling.codec": "MJPG"})
+    cfg = build_config(args.preset, Path(args.config) if args.config else None, assignments=overrides,
+                       assignments_source="rig simulate --set")
     result = simulate_session(Path(args.out_dir), cfg, overwrite=args.overwrite, progress=not args.quiet)
     for name, nw, nc in zip(result.takes, result.wall_frames, result.ceiling_frames, strict=True):
         print(f"{name}: {nw} wall frames, {nc} ceiling frames")
@@ -68,9 +102,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _RigParser(
         prog="rig", description="Capture, calibrate, sync and package passive NLOS tracking sessions.")
-    parser.add_argument("--version", action="version", version=f"rig {_version()}")
+    parser.add_argument("--version", action="version", version=f"rig {package_version()}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -102,16 +136,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _configure_logging(verbose: int) -> None:
+    """WARNING, INFO with -v, DEBUG with -vv; the level is set even where logging had handlers already."""
+    level = logging.WARNING - 10 * min(verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger().setLevel(level)  # basicConfig does nothing when a handler exists (e.g. under pytest)
+    if not verbose:
+        # OpenCV's own warnings (e.g. "can't open camera by index") repeat what our errors say, naming the
+        # device. OpenCV reads this variable when first imported (after this line); a user's own value stays.
+        os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``rig`` console script; returns the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    level = logging.WARNING - 10 * min(args.verbose, 2)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
-    if not args.verbose:
-        # OpenCV's own warnings (e.g. "can't open camera by index") repeat what our errors say, naming the
-        # device. OpenCV reads this variable when first imported (after this line); a user's own value stays.
-        os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+    _configure_logging(args.verbose)
     func: Callable[[argparse.Namespace], int] | None = getattr(args, "func", None)
     if func is None:
         parser.print_help()

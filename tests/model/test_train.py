@@ -79,7 +79,7 @@ def test_rig_train_and_model_train_take_the_same_options() -> None:
     rig_train = build_parser()._subparsers._group_actions[0].choices["train"]  # type: ignore[union-attr,index]
     def options(p: argparse.ArgumentParser) -> set[str]:
         return {s for a in p._actions for s in a.option_strings}
-    assert options(ours) == options(rig_train)
+    assert options(ours) | {"-v", "--verbose"} == options(rig_train)  # every rig subcommand takes -v
 
 
 def test_bad_input_exits_2_with_a_message(synthetic_dataset: Path, tmp_path: Path,
@@ -153,7 +153,7 @@ def test_resume_continues_at_the_next_epoch_like_an_uninterrupted_run(synthetic_
     assert [r["train_loss"] for r in rows(straight)] == [r["train_loss"] for r in rows(stopped)]
     assert [r["epoch"] for r in rows(stopped)] == ["1", "2"]
     assert sorted(p.name for p in (stopped / "checkpoints").iterdir()) == ["epoch_0001.pt", "epoch_0002.pt"]
-    assert not list(stopped.rglob("*.partial"))
+    assert not list(stopped.rglob("*partial*"))
     # The checkpoint format: keys, splits, model rebuilt strictly, per-clip validation metrics.
     assert a["format"] == FORMAT and a["model"]["name"] == "pacnet" and a["model"]["options"]["warmup"] == 0
     assert a["model"]["options"]["backbone_width"] == 8 and (straight / "last.pt").stat().st_size < 1e7  # not 270 MB
