@@ -17,7 +17,6 @@ it is recomputed and the log says why. A take that fails is reported and the loo
 
 from __future__ import annotations
 
-import json
 import logging
 import shutil
 from collections.abc import Callable, Sequence
@@ -29,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from nlos_core.atomic import atomic_path, atomic_write
+from nlos_core.atomic import atomic_path
 from nlos_core.config import differences, read_yaml_mapping, to_plain
 from nlos_core.digest import data_digest, file_digest, source_digest
 from nlos_core.errors import ConfigError, MediaError, UserError
@@ -313,13 +312,14 @@ def _diagnostic(ref: TakeRef, stage: str) -> Path | None:
 
 def prepare_take(ref: TakeRef, *, track_config: TrackConfig, size_px: int, progress: bool = False,
                  stages: Sequence[str] = ("ceiling", "wall", "sync"), plot: bool = True,
-                 max_drift_ppm: float = 1000.0, raise_errors: bool = False) -> TakeOutcome:
+                 max_drift_ppm: float = 1000.0, raise_errors: bool = False, allow_truncated: bool = False
+                 ) -> TakeOutcome:
     """Bring a take's cached stages up to date -> its outcome (a failure is caught and described, not raised)."""
     out = TakeOutcome(str(ref.layout.session), ref.take.name)
     context = f"{ref.label}: "
     builders: dict[str, Callable[[], Stage]] = {
         "ceiling": lambda: ceiling_stage(ref.session, ref.take, ref.paths, track_config, progress=progress,
-                                         plot=plot),
+                                         plot=plot, allow_truncated=allow_truncated),
         "ceiling_signal": lambda: ceiling_signal_stage(ref.session, ref.take, ref.paths, progress=progress),
         "wall": lambda: wall_stage(ref.session, ref.take, ref.paths, size_px, progress=progress),
         "sync": lambda: sync_stage(ref.session, ref.take, ref.paths, max_drift_ppm=max_drift_ppm, plot=plot),
@@ -502,13 +502,18 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
     manifest = _open_manifest(dataset, plain, force)  # refuse other settings before any heavy work
     refs_by_session: list[list[TakeRef]] = []
     names: dict[str, Path] = {}
+    broken: list[TakeOutcome] = []  # sessions that cannot be read: reported, the others go on
     for folder in sessions:
-        refs = session_takes(Path(folder), work=work, dataset=dataset)
-        sess_name = refs[0].session.label if refs else load_session(Path(folder)).label
-        if sess_name in names:
+        try:
+            refs = session_takes(Path(folder), work=work, dataset=dataset)
+            sess_name = refs[0].session.label if refs else load_session(Path(folder)).label
+        except UserError as exc:
+            broken.append(TakeOutcome(str(folder), "*", "failed", f"session: {exc}"))
+            continue
+        if sess_name in names:  # a mistake on the command line: refused before any work
             raise ConfigError(Path(folder) / "session.yaml", "name",
-                              f"{sess_name!r} is also the name of {names[sess_name]}: clips are filed by session "
-                              "name, so each session needs its own")
+                              f"{sess_name!r} is also the name of {names[sess_name]}: clips are filed by "
+                              "session name, so each session needs its own")
         names[sess_name] = Path(folder)
         refs_by_session.append(refs)
     outcomes: dict[tuple[str, str], TakeOutcome] = {}
@@ -550,7 +555,7 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
         o.notes.append("already in the dataset")
     shutil.rmtree(staging, ignore_errors=True)
     ordered = [outcomes[(r.session.label, r.take.name)] for refs in refs_by_session for r in refs]
-    return ProcessSummary(len(sessions), ordered, written, kept)
+    return ProcessSummary(len(sessions), broken + ordered, written, kept)
 
 
 def _skipped(ref: TakeRef, skip: Sequence[str]) -> str:
@@ -631,7 +636,7 @@ def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: P
     if report:
         from rig.package.report import take_report  # matplotlib only when asked for
 
-        take_report(sess, ref.take.name, result, dataset / "reports" / f"{name}_{ref.take.name}.png")
+        take_report(sess, ref.take.name, result, dataset / "reports" / f"{name}_{ref.take.name}.png", frames)
     return result
 
 
@@ -654,7 +659,8 @@ def _no_clip_advice(result: TakeResult, config: PackageConfig, track_config: Tra
 
 
 def track_session(session: Path, *, takes: list[str] | None = None, config: TrackConfig | None = None,
-                  progress: bool = False, plot: bool = True, work: Path | None = None) -> list[TakeOutcome]:
+                  progress: bool = False, plot: bool = True, allow_truncated: bool = False, work: Path | None = None
+                  ) -> list[TakeOutcome]:
     """``rig track SESSION``: the ceiling pass of every take (or those named), reused where current.
 
     The first failing take raises: a person tracking one session wants its error, not a table.
@@ -662,7 +668,7 @@ def track_session(session: Path, *, takes: list[str] | None = None, config: Trac
     refs = session_takes(Path(session), takes=takes, work=work)
     cfg = config or TrackConfig()
     return [prepare_take(r, track_config=cfg, size_px=PackageConfig().size_px, progress=progress, plot=plot,
-                         stages=("ceiling",), raise_errors=True) for r in refs]
+                         stages=("ceiling",), raise_errors=True, allow_truncated=allow_truncated) for r in refs]
 
 
 def sync_session(session: Path, *, takes: list[str] | None = None, progress: bool = False, plot: bool = True,
@@ -672,7 +678,3 @@ def sync_session(session: Path, *, takes: list[str] | None = None, progress: boo
     return [prepare_take(r, track_config=TrackConfig(), size_px=PackageConfig().size_px, progress=progress,
                          plot=plot, max_drift_ppm=max_drift_ppm, stages=("ceiling_signal", "wall", "sync"),
                          raise_errors=True) for r in refs]
-
-
-def write_json(path: Path, data: Any) -> None:
-    atomic_write(path, json.dumps(data, indent=1) + "\n")

@@ -24,8 +24,6 @@ def cmd_track(args: argparse.Namespace) -> int:
     source = Path(args.video)
     if source.is_dir():
         given = [name for name in ("intrinsics", "room", "board", "out") if getattr(args, name)]
-        if args.allow_truncated:
-            given.append("allow-truncated")
         if given:
             raise ConfigError("rig track", f"--{given[0]}", f"{source} is a session folder: its session.yaml names "
                                                             "the intrinsics, room and head board (drop the option)")
@@ -44,7 +42,7 @@ def _track_session(source: Path, args: argparse.Namespace, config: TrackConfig) 
 
     work = Path(args.work) if args.work else None
     outcomes = track_session(source, takes=args.take, config=config, progress=not args.quiet,
-                             plot=not args.no_plot, work=work)
+                             plot=not args.no_plot, allow_truncated=args.allow_truncated, work=work)
     refs = {r.take.name: r for r in session_takes(source, takes=args.take, work=work)}
     for o in outcomes:
         csv = refs[o.take].paths.track_csv

@@ -4,37 +4,21 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 from matplotlib.figure import Figure  # a bare Figure renders to files without pyplot or a GUI backend
 
 from nlos_core.atomic import atomic_path
-from rig.media.video import open_video
 from rig.package.take import TakeResult
 from rig.session.manifest import Session
 
 
-def _wall_frames(video: Path, indices: list[int]) -> dict[int, np.ndarray]:
-    """Decode the wall video once -> the requested frames as (H, W) float32 grey."""
-    wanted: set[int] = set(indices)
-    out: dict[int, np.ndarray] = {}
-    cap = open_video(video)
-    try:
-        j = 0
-        while wanted - set(out):
-            ok, frame = cap.read()
-            if not ok:
-                break
-            if j in wanted:
-                out[j] = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY).astype(np.float32)
-            j += 1
-    finally:
-        cap.release()
-    return out
+def take_report(sess: Session, take: str, result: TakeResult, path: Path, clip_frames: np.ndarray
+                ) -> None:
+    """Write a PNG: route in the room (measured, filled, missing), clips over time, and differences of clip frames.
 
-
-def take_report(sess: Session, take: str, result: TakeResult, path: Path) -> None:
-    """Write a PNG: route in the room (measured, filled, missing), clips over time, wall frames and differences."""
+    ``clip_frames``: the take's wall frames as clips store them, ``(N, S, S, 3)`` float RGB (the wall pass's output,
+    so the report decodes nothing).
+    """
     W, D = sess.room_size_m
     fig = Figure(figsize=(13, 8), layout="constrained")
     grid = fig.add_gridspec(2, 4)
@@ -49,7 +33,7 @@ def take_report(sess: Session, take: str, result: TakeResult, path: Path) -> Non
         a, b = entry["wall_frames"]
         ax.plot(r.xyz_m[a:b, 0], r.xyz_m[a:b, 1], lw=2, alpha=0.4)
     ax.set(aspect="equal", xlim=(-0.1, W + 0.1), ylim=(-0.1, D + 0.1), xlabel="x (m)", ylabel="y (m)",
-           title=f"{sess.name or sess.folder.name}/{take}: {len(result.clips)} clip(s), route at wall frames")
+           title=f"{sess.label}/{take}: {len(result.clips)} clip(s), route at wall frames")
     ax.legend(loc="upper right", fontsize=8)
 
     t_ax = fig.add_subplot(grid[0, 2:])
@@ -66,13 +50,13 @@ def take_report(sess: Session, take: str, result: TakeResult, path: Path) -> Non
 
     a0, a1 = result.window
     picks = [a0 + (a1 - a0) * k // 3 for k in (1, 2)] if a1 > a0 + 4 else []
-    shown = _wall_frames(sess.path(sess.take(take).wall), picks + [p + 2 for p in picks])
     for k, p in enumerate(picks):
-        if p in shown and p + 2 in shown:
+        if p + 2 < len(clip_frames):
             img_ax = fig.add_subplot(grid[1, 2 + k])
-            diff = shown[p + 2] - shown[p]
-            lim = max(float(np.percentile(np.abs(diff), 99.5)), 0.5)
+            diff = (np.asarray(clip_frames[p + 2], np.float32).mean(axis=2)
+                    - np.asarray(clip_frames[p], np.float32).mean(axis=2))
+            lim = max(float(np.percentile(np.abs(diff), 99.5)), 0.05)
             img_ax.imshow(diff, cmap="RdBu_r", vmin=-lim, vmax=lim)
-            img_ax.set(xticks=[], yticks=[], title=f"wall frame {p + 2} - {p} (±{lim:.1f} grey levels)")
+            img_ax.set(xticks=[], yticks=[], title=f"clip frame {p + 2} - {p}\n(±{lim:.2f} grey levels)", fontsize=9)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=90, format="png")

@@ -135,6 +135,7 @@ class SessionReport:
     session: Session | None = None
     takes: tuple[TakeReport, ...] = ()
     calibration: tuple[tuple[str, str], ...] = ()
+    todo: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -156,7 +157,7 @@ class SessionReport:
         if self.session is None:
             lines = [f"Session {self.folder}: cannot be loaded", "", *_problem_lines(self, None)]
         else:
-            lines = [*_summary_lines(self), "", *_problem_lines(self, self.folder)]
+            lines = [*_summary_lines(self), "", *_todo_lines(self), *_problem_lines(self, self.folder)]
         return "\n".join(lines)
 
 
@@ -197,10 +198,39 @@ def _camera_line(spec: CameraSpec) -> str:
             f"{exposure}, {auto}")
 
 
+def _todo_lines(report: SessionReport) -> list[str]:
+    if not report.todo:
+        return []
+    return [f"Still to do before a dataset can be made ({len(report.todo)}):", *(f"  - {t}" for t in report.todo), ""]
+
+
+def todo_list(sess: Session) -> tuple[str, ...]:
+    """What a session still lacks before ``rig process`` can make clips of it (not errors: a fresh template)."""
+    todo = []
+    cal = sess.calibration
+    if cal.ceiling_intrinsics is None:
+        todo.append("calibration.ceiling_intrinsics: film the ChArUco board with the ceiling camera and run "
+                    "`rig calibrate intrinsics VIDEO --board calibration/charuco_board.yaml --out ...`")
+    if cal.room is None:
+        todo.append("calibration.room: photograph the floor board and run `rig calibrate room IMAGE --intrinsics ... "
+                    "--board calibration/floor_board.yaml ... --out calibration/room.yaml`")
+    for cam in ("wall", "ceiling"):
+        if getattr(sess.cameras, cam).pulse_roi_px is None:
+            todo.append(f"cameras.{cam}.pulse_roi_px: flash the light (`rig pulse SESSION --fire`) and put the box "
+                        f"round the LED in the {cam} image (else it is searched for in every take)")
+    if sess.cameras.wall.crop is None:
+        todo.append("cameras.wall.crop: the square (or quadrilateral) of blank wall to package (else the centred "
+                    "square of the frame)")
+    if not sess.takes:
+        todo.append("takes: record one with `rig record SESSION --take NAME`, or bring one in with `rig import`")
+    return tuple(todo)
+
+
 def _problem_lines(report: SessionReport, folder: Path | None) -> list[str]:
     n_err, n_warn = len(report.errors), len(report.warnings)
     if not report.problems:
-        return ["No problems found."]
+        left = f" {len(report.todo)} thing(s) still to do (listed above)." if report.todo else ""
+        return ["No problems found." + left]
     head = f"{n_err} error{'s' * (n_err != 1)}, {n_warn} warning{'s' * (n_warn != 1)}:"
     return [head, *(f"  {p.format(folder)}" for p in report.problems)]
 
@@ -254,7 +284,7 @@ def check_session(folder: Path) -> SessionReport:
     calibration = _check_calibration(sess, missing, findings)
     takes = tuple(_check_take(sess, i, take, missing, findings) for i, take in enumerate(sess.takes))
     _check_unfinished_recordings(sess, findings)
-    report = SessionReport(sess.folder, tuple(findings.problems), sess, takes, calibration)
+    report = SessionReport(sess.folder, tuple(findings.problems), sess, takes, calibration, todo_list(sess))
     log.debug("checked %s: %d errors, %d warnings", sess.manifest, len(report.errors), len(report.warnings))
     return report
 
@@ -528,4 +558,4 @@ def _measured_fps(ts: FrameTimestamps) -> float | None:
     return 1e9 / median if median > 0 else None
 
 
-__all__ = ["Problem", "SessionReport", "StreamReport", "TakeReport", "check_session"]
+__all__ = ["Problem", "SessionReport", "StreamReport", "TakeReport", "check_session", "todo_list"]

@@ -61,6 +61,12 @@ def test_init_then_check_is_clean(tmp_path: Path) -> None:
     report = check_session(tmp_path / "fresh")
     assert report.ok and report.problems == (), report.format()
     assert "takes        none yet" in report.format()
+    # ...but it says what is still to do instead of looking finished.
+    todo = " ".join(report.todo)
+    for key in ("calibration.ceiling_intrinsics", "calibration.room", "cameras.wall.pulse_roi_px",
+                "cameras.ceiling.pulse_roi_px", "cameras.wall.crop", "takes:"):
+        assert key in todo, todo
+    assert "Still to do" in report.format() and "6 thing(s) still to do" in report.format()
 
 
 def test_init_takes_an_explicit_name_that_yaml_would_misread(tmp_path: Path) -> None:

@@ -149,3 +149,25 @@ def test_current_results_are_reused_without_decoding(processed: tuple[Path, Path
     assert main(["process", str(session), "--out", str(tmp_path / "ds-new"), *CLIP]) == 0
     assert {p.name: p.stat().st_mtime_ns for p in folder.iterdir()} == stamps  # nothing recomputed
     assert _content(tmp_path / "ds-new") == _content(processed[1])
+
+
+def test_a_take_without_clips_says_why_and_what_would_change_it(processed: tuple[Path, Path], tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    session, _ = _copy(processed, tmp_path)
+    assert main(["process", str(session), "--out", str(tmp_path / "long"), "--clip-frames", "5000", "--no-report",
+                 "-q"]) == 0
+    row = next(line for line in capsys.readouterr().out.splitlines() if "take01" in line)
+    assert "0 clip(s)" in row and "no clip:" in row and "--clip-frames" in row
+
+
+def test_an_unreadable_session_is_reported_and_the_others_go_on(processed: tuple[Path, Path], tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    session, _ = _copy(processed, tmp_path)
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "session.yaml").write_text("room_size_m: [3, 2]\ncameras: 5\n")
+    assert main(["process", str(bad), str(session), "--out", str(tmp_path / "d"), *CLIP]) == 1
+    out = capsys.readouterr().out
+    row = next(line for line in out.splitlines() if line.startswith(f"{bad}/*"))
+    assert "failed" in row and "cameras" in row
+    assert json.loads((tmp_path / "d" / "manifest.json").read_text())["clips"]
