@@ -57,6 +57,7 @@ def take_report(sess: Session, take: str, result: TakeResult, path: Path, clip_f
                     - np.asarray(clip_frames[p], np.float32).mean(axis=2))
             lim = max(float(np.percentile(np.abs(diff), 99.5)), 0.05)
             img_ax.imshow(diff, cmap="RdBu_r", vmin=-lim, vmax=lim)
-            img_ax.set(xticks=[], yticks=[], title=f"clip frame {p + 2} - {p}\n(±{lim:.2f} grey levels)", fontsize=9)
+            img_ax.set(xticks=[], yticks=[])
+            img_ax.set_title(f"clip frame {p + 2} - {p}\n(±{lim:.2f} grey levels)", fontsize=9)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=90, format="png")
