@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import shutil
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -32,7 +32,7 @@ from nlos_core.atomic import atomic_path
 from nlos_core.config import differences, read_yaml_mapping, to_plain
 from nlos_core.digest import data_digest, file_digest, source_digest
 from nlos_core.errors import ConfigError, MediaError, UserError
-from nlos_core.provenance import digests, read_record, why_stale, write_record
+from nlos_core.provenance import digests, read_record, record_path, why_stale, write_record
 from nlos_core.version import package_version
 from rig.groundtruth.io import load_track_csv
 from rig.groundtruth.track import TrackConfig, run_track
@@ -86,12 +86,20 @@ class Stage:
 def ensure(stage: Stage, *, context: str = "") -> str | None:
     """Run ``stage`` unless its cached result is provably current -> why it was (re)computed, or None."""
     code = source_digest(CODE[stage.name])
+    if read_record(stage.folder, stage.name) is None and not record_path(stage.folder, stage.name).exists():
+        # A first run: nothing to compare with, so the inputs are hashed while the stage decodes them (a thread
+        # of its own; hashlib lets go of the GIL), not before it.
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            hashing = pool.submit(digests, stage.inputs)
+            stage.run()
+            inputs = hashing.result()
+        write_record(stage.folder, stage.name, code, inputs, stage.settings, stage.outputs)
+        return "no earlier result"
     inputs = digests(stage.inputs)
     why = why_stale(stage.folder, stage.name, code, inputs, stage.settings, stage.outputs)
     if why is None:
         return None
-    if why != "no earlier result":
-        log.warning("%s%s: recomputing (%s)", context, stage.name, why)
+    log.warning("%s%s: recomputing (%s)", context, stage.name, why)
     stage.run()
     write_record(stage.folder, stage.name, code, inputs, stage.settings, stage.outputs)
     return why
