@@ -17,6 +17,7 @@ it is recomputed and the log says why. A take that fails is reported and the loo
 
 from __future__ import annotations
 
+import json
 import logging
 import shutil
 from collections.abc import Callable, Sequence
@@ -38,10 +39,19 @@ from rig.groundtruth.io import load_track_csv
 from rig.groundtruth.track import TrackConfig, run_track
 from rig.package.dataset import MANIFEST, SUBSET, load_manifest, write_manifest
 from rig.package.frames import wall_transform
-from rig.package.take import PackageConfig, TakeResult, normalize_config, package_take, split_of
+from rig.package.take import (
+    PackageConfig,
+    TakeInfo,
+    TakeResult,
+    normalize_config,
+    package_take,
+    split_of,
+    write_take_clips,
+)
 from rig.session.layout import SessionLayout, TakePaths, session_layout
 from rig.session.manifest import _TAKE_NAME, Session, Take, load_session
 from rig.sync.fit import sync_signals
+from rig.sync.io import load_sync
 from rig.sync.pulses import PulseConfig
 from rig.sync.run import camera_source, write_sync_outputs
 from rig.sync.signals import SignalReducer, SignalSource, check_roi, load_signal, save_signal, stream_data
@@ -618,12 +628,14 @@ def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: P
     name = sess.label
     stage = staging / f"{name}-{ref.take.name}"
     frames = load_wall_frames(p.wall_frames, config.size_px)
-    result = package_take(sess, ref.take.name, p.track_csv, p.sync_json, frames, stage, config)
+    result = package_take(frames, load_track_csv(p.track_csv), load_sync(p.sync_json),
+                          json.loads(p.sync_json.read_text(encoding="utf-8")), TakeInfo.of(sess, ref.take.name), config)
+    written = write_take_clips(result, stage)
     stats = _tracking_stats(p.track_csv)
     calib = _calibration_errors(sess)
     split = split_of(name, ref.take.name, config)
     moves = []
-    for k, entry in enumerate(result.clips):
+    for k, entry in enumerate(written):
         clip_id = f"{_next_id(manifest):04d}"
         moves.append((stage / str(k), dataset / SUBSET / clip_id))
         manifest["clips"].append({"id": clip_id, "split": split, **entry, "tracking": stats, "calibration": calib})

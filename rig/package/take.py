@@ -1,13 +1,13 @@
-"""Packaging one synced, tracked take into clips of the dataset (the edge: videos and files).
+"""Packaging one synced, tracked take into clips of the dataset.
 
 Per take: clean the track (rig.groundtruth.clean), sample it at every wall frame (rig.package.clips), keep the
-wall frames strictly between the start and stop marks, cut clips of ``clip_frames`` usable frames, and write each
-clip's wall frames cropped to the wall region and area-averaged to ``size_px`` square, RGB.
+wall frames strictly between the start and stop marks and cut clips of ``clip_frames`` usable frames, from the
+wall frames as the wall pass reduced them (rig.package.frames). :func:`package_take` takes data and gives
+data; :func:`write_take_clips` is the file edge.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,12 +18,12 @@ import numpy as np
 from nlos_core.config import check, non_negative
 from nlos_core.errors import ConfigError
 from rig.groundtruth.clean import CleanConfig, CleanTrack, clean_track
-from rig.groundtruth.io import load_track_csv
+from rig.groundtruth.io import TrackTable
 from rig.package.clips import WallRoute, clip_ranges, on_sensor_axis, route_at_wall_frames, walk_window
 from rig.package.dataset import Clip, write_clip
 from rig.package.frames import quantize_frames
 from rig.session.manifest import Session
-from rig.sync.io import load_sync
+from rig.sync.io import SyncMap
 
 log = logging.getLogger(__name__)
 
@@ -86,47 +86,86 @@ def split_of(session: str, take: str, config: PackageConfig) -> str:
     return "train"
 
 
+_SOURCE_KEYS = ("session", "take", "wall_frames", "ceiling_frames")
+"""The clip entry's keys that route.mat's ``source`` holds."""
+
+
+@dataclass(frozen=True)
+class TakeInfo:
+    """What packaging needs to know of a take's session, besides its track, sync and frames."""
+
+    session: str
+    take: str
+    room_size_m: tuple[float, float]
+    ceiling_fps: float
+    pulses_per_mark: int
+
+    @staticmethod
+    def of(sess: Session, take: str) -> TakeInfo:
+        return TakeInfo(sess.label, take, sess.room_size_m, sess.cameras.ceiling.fps, sess.pulse_light.pulses)
+
+
 @dataclass(frozen=True)
 class TakeResult:
-    """What packaging one take produced."""
+    """What packaging one take produced: its clips (data, not yet written) and how they were cut.
+
+    ``clip(i)`` makes the ``i``-th :class:`~rig.package.dataset.Clip` on demand; ``entries`` (also ``clips``)
+    are their manifest entries, without the dataset-wide id and the checksums.
+    """
 
     take: str
-    clips: list[dict[str, Any]]  # manifest entries (without the dataset-wide id)
+    ranges: list[tuple[int, int]]
     clean: CleanTrack
     route: WallRoute
     window: tuple[int, int]
     wall_frames: int
     summary: dict[str, Any]
+    entries: list[dict[str, Any]]
+    frames: np.ndarray = field(repr=False)
+    fps: float = 25.0
+    info: TakeInfo | None = None
+    high_precision: bool = False
+
+    @property
+    def clips(self) -> list[dict[str, Any]]:
+        return self.entries
+
+    def clip(self, i: int) -> Clip:
+        """The ``i``-th clip's content (its frames rounded as video_128.npy stores them)."""
+        assert self.info is not None
+        a, b = self.ranges[i]
+        video_f = np.transpose(np.asarray(self.frames[a:b], np.float32), (3, 0, 1, 2))  # (T, S, S, 3) -> (3, T, S, S)
+        r = self.route
+        return Clip(quantize_frames(video_f), video_f.astype(np.float16) if self.high_precision else None,
+                    r.xyz_m[a:b, :2], r.xyz_m[a:b, 2], r.interpolated[a:b], np.arange(b - a) / self.fps,
+                    self.info.room_size_m, {k: self.entries[i][k] for k in _SOURCE_KEYS})
 
 
-def package_take(sess: Session, take_name: str, track_csv: Path, sync_json: Path, frames: np.ndarray,
-                 staging: Path, config: PackageConfig) -> TakeResult:
-    """A take's wall frames ``(N, S, S, 3) float32`` RGB as clips store them (before rounding), its track and
-    sync -> its clips written into ``staging/<k>/`` (k = 0, 1, ...) and their manifest entries."""
-    track = load_track_csv(track_csv)
-    sync = load_sync(sync_json)
-    sync_data = json.loads(Path(sync_json).read_text(encoding="utf-8"))
+def package_take(frames: np.ndarray, track: TrackTable, sync: SyncMap, sync_data: dict[str, Any], info: TakeInfo,
+                 config: PackageConfig) -> TakeResult:
+    """``(N, S, S, 3) float32`` RGB wall frames as clips store them (before rounding), the track, the sync (and the
+    sync JSON's content) -> the take's clips, cut where the track is usable between the start and stop marks."""
     n_wall = len(frames)
     if len(sync.wall.sensor_of_video) != n_wall:
-        raise ConfigError(sync_json, "wall.frames", f"says {len(sync.wall.sensor_of_video)} frames but the wall "
-                                                    f"video holds {n_wall}: a sync of another video?")
+        raise ConfigError("sync.json", "wall.frames", f"says {len(sync.wall.sensor_of_video)} frames but the wall "
+                                                      f"video holds {n_wall}: a sync of another video?")
     if frames.shape[1:] != (config.size_px, config.size_px, 3):
         raise ValueError(f"frames must be (N, {config.size_px}, {config.size_px}, 3), got {frames.shape}")
     xyz_s, valid_s = on_sensor_axis(track.position_room_m, track.valid, sync.ceiling.sensor_of_video)
-    cleaned = clean_track(xyz_s, valid_s, sess.cameras.ceiling.fps, config.clean)
+    cleaned = clean_track(xyz_s, valid_s, info.ceiling_fps, config.clean)
     route = route_at_wall_frames(cleaned, sync, n_wall)
     window = walk_window(np.array(sync_data["wall"]["pulse_onsets"]), np.array(sync_data["wall"]["pulse_ends"]),
-                         sess.pulse_light.pulses, n_wall, config.guard_frames)
+                         info.pulses_per_mark, n_wall, config.guard_frames)
     ranges = clip_ranges(route.usable, window, config.clip_frames, config.stride)
-    fps = float(sync_data["wall"]["fps"])
-    entries = [_write(staging / str(i), np.asarray(frames[a:b]), route, (a, b), sess, take_name, sync_data, fps,
-                      sess.room_size_m, config) for i, (a, b) in enumerate(ranges)]
+    residuals = sync_data["ceiling_frame_of_wall_frame"].get("residuals_frames")
+    entries = [_entry(route, rng, info, residuals) for rng in ranges]
     usable = route.usable[window[0]:window[1]]
     summary = {"wall_frames": n_wall, "walk_window": list(window), "window_frames": window[1] - window[0],
                "usable_in_window": int(usable.sum()), "longest_usable_run": _longest_run(usable),
                "clips": len(entries), "frames_in_clips": len(entries) * config.clip_frames,
                "clean": cleaned.summary()}
-    return TakeResult(take_name, entries, cleaned, route, window, n_wall, summary)
+    return TakeResult(info.take, list(ranges), cleaned, route, window, n_wall, summary, entries, frames,
+                      float(sync_data["wall"]["fps"]), info, config.high_precision)
 
 
 def _longest_run(mask: np.ndarray) -> int:
@@ -137,18 +176,19 @@ def _longest_run(mask: np.ndarray) -> int:
     return best
 
 
-def _write(folder: Path, frames: np.ndarray, route: WallRoute, rng: tuple[int, int], sess: Session, take: str,
-           sync_data: dict[str, Any], fps: float, map_size: tuple[float, float], config: PackageConfig
-           ) -> dict[str, Any]:
+def _entry(route: WallRoute, rng: tuple[int, int], info: TakeInfo, residuals: Any) -> dict[str, Any]:
     a, b = rng
-    video_f = np.transpose(frames, (3, 0, 1, 2))  # (T, S, S, 3) -> (3, T, S, S)
-    video = quantize_frames(video_f)
     c = route.ceiling_sensor[a:b]
-    source = {"session": sess.label, "take": take, "wall_frames": [a, b],
+    source = {"session": info.session, "take": info.take, "wall_frames": [a, b],
               "ceiling_frames": [float(c[0]), float(c[-1])]}
-    clip = Clip(video, video_f.astype(np.float16) if config.high_precision else None, route.xyz_m[a:b, :2],
-                route.xyz_m[a:b, 2], route.interpolated[a:b], (np.arange(b - a)) / fps, map_size, source)
-    sums = write_clip(folder, clip)
     return {**source, "frames": b - a, "interpolated_frames": int(route.interpolated[a:b].sum()),
-            "sync_residuals_frames": sync_data["ceiling_frame_of_wall_frame"].get("residuals_frames"),
-            "sha256": sums}
+            "sync_residuals_frames": residuals}
+
+
+def write_take_clips(result: TakeResult, staging: Path) -> list[dict[str, Any]]:
+    """Write each clip of ``result`` into ``staging/<k>/`` -> their manifest entries, checksums included."""
+    out = []
+    for i, entry in enumerate(result.entries):
+        sums = write_clip(staging / str(i), result.clip(i))
+        out.append({**entry, "sha256": sums})
+    return out
