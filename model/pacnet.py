@@ -194,9 +194,3 @@ class OnlinePACNet:
         self.count += 1
         return None if self.count <= W else self.net.decoder(self.h)
 
-
-def build_model(name: str, **options: object) -> TrackingModel:
-    """Kept for existing imports: see :func:`model.registry.build_model`."""
-    from model.registry import build_model as build
-
-    return build(name, **options)
