@@ -1,15 +1,19 @@
 """PAC-Net, its ablations and the paper's metrics; meets the rest of the project only through the dataset files.
 
 ``build_model(name, **options)`` (``pacnet``, ``cnet``, ``pnet``, ``cnn``), ``online(net)`` and
-``resnet18/resnet34/resnet50(num_outputs=...)`` are the API; metrics in :mod:`model.metrics`.
+``resnet18/resnet34/resnet50(num_outputs=...)`` are the API; every model's one recurrence is
+``net.forward_chunk(frames, state)`` with a :class:`TrackState` (:mod:`model.tracking`); metrics in
+:mod:`model.metrics`.
 """
 
 from model.ablations import CNet, CNNBaseline, OnlineCNet, OnlineCNN, OnlinePNet, PNet
 from model.metrics import aggregate, clip_metrics, format_table
-from model.pacnet import OnlinePACNet, PACNet, PACNetConfig, TrackingModel
+from model.pacnet import OnlinePACNet, PACNet, PACNetConfig
 from model.registry import MODEL_NAMES, build_model, load_pretrained_backbones, online
 from model.resnet import load_backbone_weights, resnet18, resnet34, resnet50
+from model.tracking import OnlineModel, TrackingModel, TrackState
 
-__all__ = ["MODEL_NAMES", "CNNBaseline", "CNet", "OnlineCNN", "OnlineCNet", "OnlinePACNet", "OnlinePNet", "PACNet",
-           "PACNetConfig", "PNet", "TrackingModel", "aggregate", "build_model", "clip_metrics", "format_table",
-           "load_backbone_weights", "load_pretrained_backbones", "online", "resnet18", "resnet34", "resnet50"]
+__all__ = ["MODEL_NAMES", "CNNBaseline", "CNet", "OnlineCNN", "OnlineCNet", "OnlineModel", "OnlinePACNet",
+           "OnlinePNet", "PACNet", "PACNetConfig", "PNet", "TrackState", "TrackingModel", "aggregate", "build_model",
+           "clip_metrics", "format_table", "load_backbone_weights", "load_pretrained_backbones", "online", "resnet18",
+           "resnet34", "resnet50"]

@@ -17,42 +17,39 @@ Every model takes ``backbone`` (the ResNet) and ``backbone_width`` (its stem and
 default, is torchvision's ResNet, narrower ones such as 8 train on a CPU but cannot load ImageNet weights).
 Every model: ``forward(frames (B, T, 3, H, W) in [0, 1], start_xy (B, 2) | None) -> (B, T - warmup, 2)``
 positions in route units, and attributes ``model_name``, ``model_options``, ``warmup``, ``needs_start``.
-The ``Online*`` classes take one frame at a time and keep the state, and compute the same function.
+Each implements its recurrence once, in ``forward_chunk(frames (B, k, 3, H, W), state) -> (positions, state)``
+(:mod:`model.tracking`): ``forward`` is one chunk over the clip, the ``Online*`` classes chunks of one frame.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from model.pacnet import TrackingModel, check_encoder_batch
 from model.pacnet import backbone as make_backbone
+from model.pacnet import check_encoder_batch
 from model.resnet import ResNet
+from model.tracking import (
+    OnlineModel,
+    TrackingModel,
+    TrackState,
+    check_frames,
+    check_start,
+    difference_frames,
+    no_positions,
+    stages,
+)
+
+__all__ = ["CNNBaseline", "CNet", "OnlineCNN", "OnlineCNet", "OnlinePNet", "PNet", "check_frames", "check_start",
+           "decoder"]
 
 
 def decoder(hidden: int) -> nn.Sequential:
     """The paper's two-layer MLP decoder: hidden -> 64 -> ReLU -> 2."""
     return nn.Sequential(nn.Linear(hidden, 64), nn.ReLU(inplace=True), nn.Linear(64, 2))
-
-
-def check_frames(frames: Tensor, warmup: int) -> None:
-    """Raise ValueError unless ``frames`` is (B, T, 3, H, W) with T > warmup."""
-    if frames.ndim != 5 or frames.shape[2] != 3:
-        raise ValueError(f"expected frames (B, T, 3, H, W), got {tuple(frames.shape)}")
-    if frames.shape[1] <= warmup:
-        raise ValueError(f"a clip of {frames.shape[1]} frames has no tracking stage after {warmup} warm-up frames")
-
-
-def check_start(start_xy: Tensor | None, batch: int, model: str) -> Tensor:
-    """(B, 2) true start position -> itself; ValueError when it is missing or misshapen."""
-    if start_xy is None:
-        raise ValueError(f"{model} accumulates velocities from the true initial position: pass start_xy (B, 2), "
-                         "the true position at the first predicted frame (route[:, warmup])")
-    if start_xy.shape != (batch, 2):
-        raise ValueError(f"start_xy: expected shape ({batch}, 2), got {tuple(start_xy.shape)}")
-    return start_xy
 
 
 def _check_options(hidden: int, warmup: int, layers: int) -> None:
@@ -91,14 +88,22 @@ class CNet(TrackingModel):
         self.gru = nn.GRU(hidden, hidden, num_layers=layers, batch_first=True)
         self.decoder = decoder(hidden)
 
-    def forward(self, frames: Tensor, start_xy: Tensor | None = None) -> Tensor:
-        check_frames(frames, self.warmup)
-        W = self.warmup
-        h = None
-        if self.warmup_encoder is not None and self.warmup_gru is not None:
-            _, h = self.warmup_gru(_encode(self.warmup_encoder, frames[:, :W], "C-Net's warm-up encoder"))
-        states, _ = self.gru(_encode(self.encoder, frames[:, W:], "C-Net's encoder"), h)
-        return self.decoder(states)
+    def forward_chunk(self, frames: Tensor, state: TrackState) -> tuple[Tensor, TrackState]:
+        """(B, k, 3, H, W) frames, state -> (B, k', 2) positions of the chunk's tracking-stage frames, new state.
+
+        The warm-up rows go through the warm-up encoder and GRU, whose state (both layers) starts the tracking GRU.
+        """
+        h = state.hidden
+        positions = no_positions(frames)
+        for a, b, warming in stages(state.frames_seen, frames.shape[1], self.warmup):
+            encoder = self.warmup_encoder if warming else self.encoder
+            gru = self.warmup_gru if warming else self.gru
+            assert encoder is not None and gru is not None
+            where = "C-Net's warm-up encoder" if warming else "C-Net's encoder"
+            out, h = gru(_encode(encoder, frames[:, a:b], where), h)
+            if not warming:
+                positions = self.decoder(out)
+        return positions, replace(state, frames_seen=state.frames_seen + frames.shape[1], hidden=h)
 
 
 class PNet(TrackingModel):
@@ -118,20 +123,44 @@ class PNet(TrackingModel):
         self.gru = nn.GRU(hidden, hidden, num_layers=layers, batch_first=True)
         self.decoder = decoder(hidden)
 
+    def initial_state(self, batch: int, start_xy: Tensor | None = None) -> TrackState:
+        """Batch size, (B, 2) true position at frame ``warmup`` (required) -> the state before a clip's first frame."""
+        return TrackState(start_xy=check_start(start_xy, batch, "P-Net"))
+
+    def _velocities(self, diffs: Tensor, h: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        """(B, n, 3, H, W) difference frames, GRU state -> (B, n, 2) displacements they show, GRU state after."""
+        if diffs.shape[1] == 0:
+            return diffs.new_zeros(diffs.shape[0], 0, 2), h
+        states, h = self.gru(_encode(self.encoder, diffs, "P-Net's encoder", "difference frames"), h)
+        return self.decoder(states), h
+
     def velocities(self, frames: Tensor) -> Tensor:
         """(B, T, 3, H, W) -> (B, T - 1, 2): element k is the displacement from frame k to frame k + 1."""
-        diffs = frames[:, 1:] - frames[:, :-1]
-        if diffs.shape[1] == 0:
-            return frames.new_zeros(frames.shape[0], 0, 2)
-        states, _ = self.gru(_encode(self.encoder, diffs, "P-Net's encoder", "difference frames"))
-        return self.decoder(states)
+        return self._velocities(difference_frames(frames, None), None)[0]
 
-    def forward(self, frames: Tensor, start_xy: Tensor | None = None) -> Tensor:
-        check_frames(frames, self.warmup)
-        start = check_start(start_xy, frames.shape[0], "P-Net").to(frames.dtype)
-        v = self.velocities(frames)[:, self.warmup:]
-        steps = torch.cat([torch.zeros_like(start)[:, None], torch.cumsum(v, dim=1)], dim=1)
-        return start[:, None] + steps
+    def forward_chunk(self, frames: Tensor, state: TrackState) -> tuple[Tensor, TrackState]:
+        """(B, k, 3, H, W) frames, state -> (B, k', 2) positions of the chunk's frames from frame ``warmup`` on,
+        new state. The first of them is ``state.start_xy``; each later one adds its frame's displacement."""
+        B, k = frames.shape[:2]
+        diffs = difference_frames(frames, state.previous)
+        first = k - diffs.shape[1]  # chunk row of the first difference (1 at the clip's very first frame)
+        v, h = self._velocities(diffs, state.hidden)  # v[:, j - first]: displacement from row j - 1 to row j
+        j0 = min(k, max(0, self.warmup - state.frames_seen))  # the chunk's first predicted row
+        position = state.position
+        # Added up as a cumulative sum from the last known position, so that one chunk over the clip is
+        # start + cumsum(v) and chunks of one frame are position + v.
+        if j0 == k:
+            positions = no_positions(frames)
+        elif position is None:  # row j0 is the clip's first predicted frame: the true start
+            start = check_start(state.start_xy, B, "P-Net").to(frames.dtype)
+            steps = torch.cumsum(v[:, j0 + 1 - first:], dim=1)
+            positions = start[:, None] + torch.cat([torch.zeros_like(start)[:, None], steps], dim=1)
+        else:
+            positions = position[:, None] + torch.cumsum(v[:, j0 - first:], dim=1)
+        if positions.shape[1]:
+            position = positions[:, -1].clone()  # kept apart from the output, which the caller owns
+        return positions, replace(state, frames_seen=state.frames_seen + k, hidden=h,
+                                  previous=frames[:, -1].clone(), position=position)
 
 
 class CNNBaseline(TrackingModel):
@@ -151,83 +180,31 @@ class CNNBaseline(TrackingModel):
         self.encoder = make_backbone(backbone, hidden, backbone_width)
         self.decoder = decoder(hidden)
 
-    def forward(self, frames: Tensor, start_xy: Tensor | None = None) -> Tensor:
-        check_frames(frames, 0)
-        return self.decoder(_encode(self.encoder, frames, "The CNN baseline's encoder"))
+    def forward_chunk(self, frames: Tensor, state: TrackState) -> tuple[Tensor, TrackState]:
+        """(B, k, 3, H, W) frames, state -> (B, k, 2) their positions, the state with k more frames seen."""
+        positions = self.decoder(_encode(self.encoder, frames, "The CNN baseline's encoder"))
+        return positions, replace(state, frames_seen=state.frames_seen + frames.shape[1])
 
 
-class OnlineCNet:
-    """One frame in, one position out (None during the warm-up stage); the same function as CNet.forward."""
+class OnlineCNet(OnlineModel):
+    """One frame in, one position out (None during the warm-up stage): :meth:`CNet.forward_chunk`, chunks of 1."""
 
     def __init__(self, net: CNet) -> None:
-        self.net = net
-        self.reset()
-
-    def reset(self, start_xy: Tensor | None = None) -> None:
-        """Start a new clip (``start_xy`` is ignored: C-Net does not use it)."""
-        self.h: Tensor | None = None
-        self.count = 0
-
-    @torch.no_grad()
-    def step(self, frame: Tensor) -> Tensor | None:
-        """(B, 3, H, W) frame in [0, 1] -> (B, 2) position, or None while warming up."""
-        net = self.net
-        warming = self.count < net.warmup
-        encoder = net.warmup_encoder if warming else net.encoder
-        gru = net.warmup_gru if warming else net.gru
-        assert encoder is not None and gru is not None
-        out, self.h = gru(encoder(frame)[:, None], self.h)
-        self.count += 1
-        return None if warming else net.decoder(out[:, 0])
+        super().__init__(net)
 
 
-class OnlinePNet:
-    """One frame in, one position out (None during the warm-up frames); the same function as PNet.forward."""
+class OnlinePNet(OnlineModel):
+    """One frame in, one position out (None before frame ``warmup``): :meth:`PNet.forward_chunk`, chunks of 1.
+
+    ``reset(start_xy)`` with the true position (B, 2) at frame ``warmup`` is required before the first step.
+    """
 
     def __init__(self, net: PNet) -> None:
-        self.net = net
-        self.reset()
-
-    def reset(self, start_xy: Tensor | None = None) -> None:
-        """Start a new clip from the true position ``start_xy`` (B, 2) at the first predicted frame (required)."""
-        self.start = start_xy
-        self.h: Tensor | None = None
-        self.previous: Tensor | None = None
-        self.position: Tensor | None = None
-        self.count = 0
-
-    @torch.no_grad()
-    def step(self, frame: Tensor) -> Tensor | None:
-        """(B, 3, H, W) frame in [0, 1] -> (B, 2) position, or None before the first predicted frame."""
-        net = self.net
-        start = check_start(self.start, frame.shape[0], "P-Net (online: reset(start_xy=...))")
-        v = None
-        if self.previous is not None:
-            out, self.h = net.gru(net.encoder(frame - self.previous)[:, None], self.h)
-            v = net.decoder(out[:, 0])
-        self.previous = frame
-        self.count += 1
-        if self.count <= net.warmup:
-            return None
-        if self.position is None:
-            self.position = start.to(frame.dtype).clone()
-        else:
-            assert v is not None
-            self.position = self.position + v
-        return self.position
+        super().__init__(net)
 
 
-class OnlineCNN:
-    """One frame in, one position out; the same function as CNNBaseline.forward."""
+class OnlineCNN(OnlineModel):
+    """One frame in, one position out: :meth:`CNNBaseline.forward_chunk`, chunks of 1."""
 
     def __init__(self, net: CNNBaseline) -> None:
-        self.net = net
-
-    def reset(self, start_xy: Tensor | None = None) -> None:
-        """Nothing to reset: the baseline keeps no state."""
-
-    @torch.no_grad()
-    def step(self, frame: Tensor) -> Tensor | None:
-        """(B, 3, H, W) frame in [0, 1] -> (B, 2) position."""
-        result: Tensor = self.net.decoder(self.net.encoder(frame))
-        return result
+        super().__init__(net)

@@ -6,21 +6,23 @@ which has no predecessor), then ``h = C-GRU(ResNet_C(I_T), h~)`` (calibrate), an
 from a zero state; its final state starts the Tracking PAC-Cell, whose outputs alone are returned
 (and supervised).
 
-Two forms of one function: :meth:`PACNet.forward` encodes all frames of a clip at once and then runs
-the recurrence (training, evaluation); :class:`OnlinePACNet` takes one frame at a time and keeps the
-state between calls (live tracking). Axis order: (batch, time, channel, y, x); positions (batch, time, 2).
+One function, :meth:`PACNet.forward_chunk`, runs the recurrence over a chunk of frames from a
+:class:`model.tracking.TrackState`: :meth:`PACNet.forward` is one chunk over the whole clip (training,
+evaluation), :class:`OnlinePACNet` chunks of one frame (live tracking). Each chunk's frames go through the
+encoders at once, then the GRU cells step through them. Axis order: (batch, time, channel, y, x); positions
+(batch, time, 2).
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import asdict, dataclass, replace
 
 import torch
 from torch import Tensor, nn
 
 from model.errors import ModelInputError
 from model.resnet import ResNet, check_width, resnet18, resnet34, resnet50
+from model.tracking import OnlineModel, TrackingModel, TrackState, difference_frames, no_positions, stages
 
 _BACKBONES = {"resnet18": resnet18, "resnet34": resnet34, "resnet50": resnet50}
 
@@ -68,8 +70,8 @@ class PACCell(nn.Module):
         """(B, T, 3, H, W) frames, (B, hidden) state, (B, 3, H, W) frame before them or None
         -> (B, T, hidden) state after each frame, (B, hidden) final state. Encoders run on all frames at once."""
         B, T = frames.shape[:2]
-        before = frames[:, :-1] if previous is None else torch.cat([previous[:, None], frames[:, :-1]], dim=1)
-        diffs = frames[:, 1:] - before if previous is None else frames - before
+        diffs = difference_frames(frames, previous)
+        first = T - diffs.shape[1]  # the first frame with a difference (1 at a clip's very first frame)
         if self.training:
             check_encoder_batch(self.c_encoder, frames.flatten(0, 1), f"PAC-Net's {self.name} C-encoder",
                                 f"batch {B} x {T} frames")
@@ -80,21 +82,11 @@ class PACCell(nn.Module):
         p_feat = self.p_encoder(diffs.flatten(0, 1)).view(B, diffs.shape[1], -1) if diffs.shape[1] else None
         states = []
         for t in range(T):
-            k = t if previous is not None else t - 1  # index of this frame's difference, -1 for none
-            if k >= 0 and p_feat is not None:
-                h = self.p_gru(p_feat[:, k], h)
+            if t >= first and p_feat is not None:
+                h = self.p_gru(p_feat[:, t - first], h)
             h = self.c_gru(c_feat[:, t], h)
             states.append(h)
         return torch.stack(states, dim=1), h
-
-    def step(self, frame: Tensor, h: Tensor, previous: Tensor | None) -> Tensor:
-        """(B, 3, H, W) frame, (B, hidden) state, previous frame or None -> (B, hidden) new state."""
-        if self.training:
-            check_encoder_batch(self.c_encoder, frame, f"PAC-Net's {self.name} C-encoder",
-                                f"batch {frame.shape[0]} x 1 frame")
-        if previous is not None:
-            h = self.p_gru(self.p_encoder(frame - previous), h)
-        return self.c_gru(self.c_encoder(frame), h)
 
 
 @dataclass(frozen=True)
@@ -115,23 +107,6 @@ class PACNetConfig:
         check_width(self.backbone_width)
 
 
-class TrackingModel(nn.Module):
-    """What every model of :func:`model.build_model` has (PAC-Net, C-Net, P-Net, the CNN baseline).
-
-    ``forward(frames (B, T, 3, H, W) in [0, 1], start_xy (B, 2) | None) -> (B, T - warmup, 2)`` positions in
-    route units; ``start_xy`` (the true position at frame ``warmup``) is used only where ``needs_start``.
-    """
-
-    model_name: str
-    """The name build_model knows it by."""
-    model_options: dict[str, Any]
-    """JSON-able options: ``build_model(model_name, **model_options)`` rebuilds the same architecture."""
-    warmup: int
-    """Leading frames of a clip that are not predicted."""
-    needs_start: bool
-    """Whether forward needs ``start_xy``."""
-
-
 class PACNet(TrackingModel):
     """(B, T, 3, H, W) frames in [0, 1] -> (B, T - warmup, 2) positions of the tracking stage."""
 
@@ -149,48 +124,30 @@ class PACNet(TrackingModel):
         self.tracking_cell = PACCell(c.hidden, c.backbone, c.backbone_width, "Tracking PAC-Cell")
         self.decoder = nn.Sequential(nn.Linear(c.hidden, 64), nn.ReLU(inplace=True), nn.Linear(64, 2))
 
-    def forward(self, frames: Tensor, start_xy: Tensor | None = None) -> Tensor:
-        """``start_xy`` is accepted for a common interface with P-Net and ignored."""
-        if frames.ndim != 5 or frames.shape[2] != 3:
-            raise ValueError(f"expected frames (B, T, 3, H, W), got {tuple(frames.shape)}")
-        W = self.config.warmup
-        if frames.shape[1] <= W:
-            raise ValueError(f"a clip of {frames.shape[1]} frames has no tracking stage after {W} warm-up frames")
-        h = frames.new_zeros(frames.shape[0], self.config.hidden)
-        previous = None
-        if self.warmup_cell is not None:
-            _, h = self.warmup_cell.run(frames[:, :W], h, None)
-            previous = frames[:, W - 1]
-        states, _ = self.tracking_cell.run(frames[:, W:], h, previous)
-        return self.decoder(states)
+    def forward_chunk(self, frames: Tensor, state: TrackState) -> tuple[Tensor, TrackState]:
+        """(B, k, 3, H, W) frames, state -> (B, k', 2) positions of the chunk's tracking-stage frames, new state.
+
+        Each stage's rows go through its own PAC-Cell; the tracking stage's first difference frame is with the
+        last warm-up frame, and the clip's very first frame has none.
+        """
+        B = frames.shape[0]
+        h = state.hidden if state.hidden is not None else frames.new_zeros(B, self.config.hidden)
+        previous = state.previous
+        positions = no_positions(frames)
+        for a, b, warming in stages(state.frames_seen, frames.shape[1], self.warmup):
+            cell = self.warmup_cell if warming else self.tracking_cell
+            assert cell is not None
+            states, h = cell.run(frames[:, a:b], h, previous)
+            previous = frames[:, b - 1]
+            if not warming:
+                positions = self.decoder(states)
+        # The state outlives the chunk, whose frames a caller may overwrite (the live tracker's buffer).
+        return positions, replace(state, frames_seen=state.frames_seen + frames.shape[1], hidden=h,
+                                  previous=frames[:, -1].clone())
 
 
-class OnlinePACNet:
-    """One frame in, one position out (None during the warm-up stage); the same function as PACNet.forward."""
+class OnlinePACNet(OnlineModel):
+    """One frame in, one position out (None during the warm-up stage): :meth:`PACNet.forward_chunk`, chunks of 1."""
 
     def __init__(self, net: PACNet) -> None:
-        self.net = net
-        self.reset()
-
-    def reset(self, start_xy: Tensor | None = None) -> None:
-        """Start a new clip (``start_xy`` is ignored: PAC-Net does not use it)."""
-        self.h: Tensor | None = None
-        self.previous: Tensor | None = None
-        self.count = 0
-
-    @torch.no_grad()
-    def step(self, frame: Tensor) -> Tensor | None:
-        """(B, 3, H, W) frame in [0, 1] -> (B, 2) position, or None while warming up."""
-        if self.h is None:
-            self.h = frame.new_zeros(frame.shape[0], self.net.config.hidden)
-        W = self.net.config.warmup
-        cell = self.net.warmup_cell if self.count < W else self.net.tracking_cell
-        assert cell is not None
-        # The first frame of each stage has no difference in the warm-up, and the tracking stage's first
-        # difference is with the last warm-up frame.
-        previous = self.previous if self.count > 0 else None
-        self.h = cell.step(frame, self.h, previous)
-        self.previous = frame
-        self.count += 1
-        return None if self.count <= W else self.net.decoder(self.h)
-
+        super().__init__(net)

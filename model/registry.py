@@ -4,7 +4,9 @@
 ``model_name``, ``model_options`` (JSON-able; ``build_model(m.model_name, **m.model_options)`` rebuilds it, as
 a checkpoint loader does), ``warmup`` (leading frames not predicted), ``needs_start`` (P-Net wants the true
 position at the first predicted frame) and ``forward(frames (B, T, 3, H, W), start_xy (B, 2) | None)
--> (B, T - warmup, 2)``. ``online(net)`` wraps it in the matching one-frame-at-a-time tracker.
+-> (B, T - warmup, 2)``, one chunk over the clip of ``forward_chunk(frames (B, k, 3, H, W), state)
+-> ((B, k', 2), state)`` (:mod:`model.tracking`). ``online(net)`` wraps it in the matching one-frame-at-a-time
+tracker (chunks of one frame).
 """
 
 from __future__ import annotations
@@ -16,8 +18,9 @@ from typing import Protocol
 from torch import Tensor, nn
 
 from model.ablations import CNet, CNNBaseline, OnlineCNet, OnlineCNN, OnlinePNet, PNet
-from model.pacnet import OnlinePACNet, PACNet, PACNetConfig, TrackingModel
+from model.pacnet import OnlinePACNet, PACNet, PACNetConfig
 from model.resnet import ResNet, load_backbone_weights
+from model.tracking import OnlineModel, TrackingModel
 
 MODEL_NAMES = ("pacnet", "cnet", "pnet", "cnn")
 """The names :func:`build_model` knows, in Table 2's order: ours, then the ablations and the baseline."""
@@ -69,6 +72,8 @@ def online(net: nn.Module) -> OnlineTracker:
         return OnlinePNet(net)
     if isinstance(net, CNNBaseline):
         return OnlineCNN(net)
+    if isinstance(net, TrackingModel):
+        return OnlineModel(net)
     raise ValueError(f"no online form for {type(net).__name__} (expected one of the models of build_model)")
 
 
