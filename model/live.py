@@ -14,6 +14,10 @@ Two modes of one computation:
   higher because convolutions at batch 4-8 use the cores better than at batch 1. :meth:`OnlineTracker.flush`
   runs a partial window (end of a stream).
 
+Both modes call the model's own chunk function, ``net.forward_chunk(window (1, k, 3, H, W), state)``
+(:mod:`model.tracking`), with chunks of 1 or ``window`` frames: the tracker only buffers frames and keeps the
+:class:`model.tracking.TrackState` between calls; it has no recurrence of its own.
+
 Frames are ``(3, H, W)`` RGB, float in [0, 1] or uint8 (divided by 255, as the training loader does with
 ``video_128.npy``), at the size the model was trained on (128 x 128 for the dataset layout).
 
@@ -22,7 +26,7 @@ CNN baseline, all in both modes.
 
 Speed-ups that leave the function unchanged (options, on by default where they measured faster; see
 benchmarks/online_tracker.py): BatchNorm folded into the preceding convolution (on a copy of the model),
-channels-last memory layout, preallocated frame buffers, ``torch.inference_mode``.
+channels-last memory layout, a preallocated window buffer, ``torch.inference_mode``.
 """
 
 from __future__ import annotations
@@ -35,8 +39,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from model.ablations import CNet, CNNBaseline, PNet
-from model.pacnet import PACNet
+from model.tracking import TrackingModel, TrackState
 
 log = logging.getLogger(__name__)
 
@@ -118,24 +121,23 @@ class OnlineTracker:
             raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
         if isinstance(window, bool) or int(window) < 1:
             raise ValueError(f"window must be an integer >= 1 frame, got {window!r}")
-        if not isinstance(net, (PACNet, CNet, PNet, CNNBaseline)):
+        if not isinstance(net, TrackingModel):
             raise ValueError(f"online tracking supports PAC-Net, C-Net, P-Net and the CNN baseline, "
                              f"not {type(net).__name__}")
         self.mode: str = mode
         self.window = int(window) if mode == "windowed" else 1
         self.device = torch.device(device)
         self.channels_last = bool(channels_last)
-        self.model_name: str = str(getattr(net, "model_name", type(net).__name__))
-        self.warmup = int(getattr(net, "warmup", 0))
-        self.needs_start = bool(getattr(net, "needs_start", False))
+        self.model_name: str = net.model_name
+        self.warmup = int(net.warmup)
+        self.needs_start = bool(net.needs_start)
         net.eval()
         if fold_bn:
             net = copy.deepcopy(net)
             fold_batchnorm(net)
-        self.net = net.to(self.device)
+        self.net: TrackingModel = net.to(self.device)
         if self.channels_last:
             self.net.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-        self._hidden = int(net.config.hidden) if isinstance(net, PACNet) else int(getattr(net, "hidden", 0))
         self._shape: tuple[int, int, int] | None = None
         self.reset(start_xy)
 
@@ -155,11 +157,8 @@ class OnlineTracker:
         elif not hasattr(self, "_start"):
             self._start = None
         self.frames_in = 0  # frames pushed since the last reset
-        self._done = 0  # frames whose recurrence step has run
         self._pending = 0  # frames waiting in the window buffer
-        self._h: Tensor | None = None
-        self._has_prev = False
-        self._position: Tensor | None = None  # P-Net: the accumulated position
+        self._state: TrackState | None = None  # made at the first window, once start_xy must be known
 
     @property
     def latency_frames(self) -> int:
@@ -170,10 +169,7 @@ class OnlineTracker:
         fmt = torch.channels_last if self.channels_last else torch.contiguous_format
         n = self.window
         with torch.inference_mode():
-            # win: the current window's frames; prev: the frame before them; diff: their differences.
             self._win = torch.empty((n, *shape), device=self.device).contiguous(memory_format=fmt)
-            self._prev = torch.empty((1, *shape), device=self.device).contiguous(memory_format=fmt)
-            self._diff = torch.empty((n, *shape), device=self.device).contiguous(memory_format=fmt)
         self._shape = shape
 
     def _store(self, frame: np.ndarray | Tensor, slot: int) -> None:
@@ -213,113 +209,23 @@ class OnlineTracker:
             return self._run()
 
     def _run(self) -> list[Position]:
-        n, k0 = self._pending, self._done
-        self._pending = 0
-        win = self._win
-        # Differences: frame j minus the frame before it (the previous window's last frame for j = 0).
-        first = 0 if self._has_prev else 1  # first window row that has a difference
-        if isinstance(self.net, (PACNet, PNet)):
-            if self._has_prev:
-                torch.sub(win[:1], self._prev, out=self._diff[:1])
-            if n > 1:
-                torch.sub(win[1:n], win[:n - 1], out=self._diff[1:n])
-        if isinstance(self.net, PACNet):
-            ready, pos = self._pacnet(n, k0, first)
-        elif isinstance(self.net, CNet):
-            ready, pos = self._cnet(n, k0)
-        elif isinstance(self.net, PNet):
-            ready, pos = self._pnet(n, k0, first)
-        else:
-            ready, pos = list(range(k0, k0 + n)), self.net(win[None, :n])[0]
-        self._done += n
-        if isinstance(self.net, (PACNet, PNet)):
-            self._prev.copy_(win[n - 1:n])
-            self._has_prev = True
+        """The frames waiting in the window -> the positions of those past the warm-up (the window's last ones)."""
+        n, self._pending = self._pending, 0
+        state = self._state if self._state is not None else self._initial_state()
+        done = state.frames_seen
+        positions, self._state = self.net.forward_chunk(self._win[None, :n], state)
+        ready = positions.shape[1]
         if not ready:
             return []
-        values = pos.float().cpu().numpy()
-        return [(k, values[i]) for i, k in enumerate(ready)]
+        values = positions[0].float().cpu().numpy()
+        return [(done + n - ready + i, values[i]) for i in range(ready)]
 
-    def _segments(self, n: int, k0: int) -> list[tuple[int, int, bool]]:
-        """Window rows [a, b) of one stage each: (a, b, in warm-up)."""
-        out = []
-        a = 0
-        while a < n:
-            warming = k0 + a < self.warmup
-            b = min(n, self.warmup - k0) if warming else n
-            out.append((a, b, warming))
-            a = b
-        return out
-
-    def _pacnet(self, n: int, k0: int, first: int) -> tuple[list[int], Tensor]:
-        net = self.net
-        assert isinstance(net, PACNet)
-        h = self._h if self._h is not None else torch.zeros((1, self._hidden), device=self.device)
-        states: list[Tensor] = []
-        ready: list[int] = []
-        for a, b, warming in self._segments(n, k0):
-            cell = net.warmup_cell if warming else net.tracking_cell
-            assert cell is not None
-            c_feat = cell.c_encoder(self._win[a:b])
-            d0 = max(a, first)
-            p_feat = cell.p_encoder(self._diff[d0:b]) if d0 < b else None
-            for j in range(a, b):
-                if p_feat is not None and j >= d0:
-                    h = cell.p_gru(p_feat[j - d0:j - d0 + 1], h)
-                h = cell.c_gru(c_feat[j - a:j - a + 1], h)
-                if not warming:
-                    states.append(h)
-                    ready.append(k0 + j)
-        self._h = h
-        if not states:
-            return [], h
-        return ready, net.decoder(states[0] if len(states) == 1 else torch.cat(states, dim=0))
-
-    def _cnet(self, n: int, k0: int) -> tuple[list[int], Tensor]:
-        net = self.net
-        assert isinstance(net, CNet)
-        h = self._h
-        outs: list[Tensor] = []
-        ready: list[int] = []
-        for a, b, warming in self._segments(n, k0):
-            encoder = net.warmup_encoder if warming else net.encoder
-            gru = net.warmup_gru if warming else net.gru
-            assert encoder is not None and gru is not None
-            out, h = gru(encoder(self._win[a:b])[None], h)
-            if not warming:
-                outs.append(out[0])
-                ready += list(range(k0 + a, k0 + b))
-        self._h = h
-        if not outs:
-            return [], self._win
-        return ready, net.decoder(outs[0] if len(outs) == 1 else torch.cat(outs, dim=0))
-
-    def _pnet(self, n: int, k0: int, first: int) -> tuple[list[int], Tensor]:
-        net = self.net
-        assert isinstance(net, PNet)
-        v = None
-        if first < n:  # velocities v[j - first]: displacement from frame k0 + j - 1 to k0 + j
-            out, self._h = net.gru(net.encoder(self._diff[first:n])[None], self._h)
-            v = net.decoder(out[0])
-        positions: list[Tensor] = []
-        ready: list[int] = []
-        for j in range(n):
-            k = k0 + j
-            if k < self.warmup:
-                continue
-            if self._position is None:
-                if self._start is None:
-                    raise ValueError("P-Net accumulates velocities from the true initial position: give "
-                                     "start_xy (the position at frame warmup) to OnlineTracker or reset()")
-                self._position = self._start.clone()
-            else:
-                assert v is not None
-                self._position = self._position + v[j - first:j - first + 1]
-            positions.append(self._position)
-            ready.append(k)
-        if not positions:
-            return [], self._win
-        return ready, torch.cat(positions, dim=0)
+    def _initial_state(self) -> TrackState:
+        """-> the model's state before frame 0 of the stream (ValueError: a model that needs_start has none)."""
+        if self.needs_start and self._start is None:
+            raise ValueError(f"model {self.model_name!r} starts from the true position at frame {self.warmup}: give "
+                             "start_xy to OnlineTracker or reset()")
+        return self.net.initial_state(1, self._start)
 
 
 def track_frames(tracker: OnlineTracker, frames: np.ndarray | Tensor,
