@@ -272,17 +272,6 @@ def validate(model: nn.Module, dataset: ClipWindows, device: torch.device, batch
     return out
 
 
-def _resolve_resume(config: TrainConfig, out: Path) -> dict[str, Any]:
-    ckpt = read_checkpoint(out / LAST)
-    saved = read_config_file(out / CONFIG_NAME) if (out / CONFIG_NAME).is_file() else None
-    if saved is not None:
-        changed = [k for k in config_differences(saved, config) if k not in RESUMABLE_CHANGES]
-        if changed:
-            raise ModelInputError(f"{out / CONFIG_NAME}: the run was started with other settings ({', '.join(changed)}"
-                                  f"); resume with the same settings or train into a new folder")
-    return ckpt
-
-
 def train(config: TrainConfig, dataset: Path, out: Path, *, resume: bool = False, progress: bool = True,
           until_epoch: int | None = None) -> TrainResult:
     """Train ``config.model`` on the clips of ``dataset`` into the run folder ``out`` -> :class:`TrainResult`.
@@ -308,8 +297,110 @@ def train(config: TrainConfig, dataset: Path, out: Path, *, resume: bool = False
 
 def _train(config: TrainConfig, dataset: Path, out: Path, resume: bool, progress: bool, d: _Dist,
            until_epoch: int | None) -> TrainResult:
-    from tqdm import tqdm
+    """The run: set up (or resume), then per epoch train, validate when due, record and save."""
+    run, done = _setup(config, dataset, out, resume, d)
+    stop = config.optim.epochs if until_epoch is None else min(config.optim.epochs, int(until_epoch))
+    for epoch in range(done.epoch, stop):
+        row = _run_epoch(run, done, epoch, progress)
+        improved = _record(run, done, row)
+        _report(run, row, progress)
+        if d.main:
+            _save(run, done, improved)
+        if d.world > 1:
+            dist.barrier()
+    if d.main:
+        _plot_history(out / "metrics.png", done.history)
+    return TrainResult(out, done.epoch, done.step, done.best, done.metrics, done.history)
 
+
+# ---------------------------------------------------------------- set-up
+
+@dataclass(frozen=True)
+class _Run:
+    """What one run trains with; built once by :func:`_setup` (a resumed run builds the same)."""
+
+    config: TrainConfig
+    out: Path
+    d: _Dist
+    device: torch.device
+    net: nn.Module
+    """The model itself: what checkpoints save."""
+    model: nn.Module
+    """What the steps call: ``net``, or ``net`` in DistributedDataParallel."""
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    train_ds: ClipWindows
+    val_ds: ClipWindows | None
+    sampler: DistributedSampler
+    loader: DataLoader
+    warmup: int
+    amp: bool
+    dataset_info: dict[str, Any]
+    """The dataset's path, subset and splits, saved in every checkpoint (a resume checks them)."""
+    best_metric: str
+    """The metrics row's key that picks best.pt (the training loss when there is no validation split)."""
+
+
+@dataclass
+class _Progress:
+    """What a run has done: completed epochs, optimizer steps, the best epoch, the last metrics, their history."""
+
+    epoch: int
+    step: int
+    best: dict[str, Any]
+    metrics: dict[str, float] = field(default_factory=dict)
+    history: list[dict[str, float]] = field(default_factory=list)
+
+
+def _setup(config: TrainConfig, dataset: Path, out: Path, resume: bool, d: _Dist) -> tuple[_Run, _Progress]:
+    """Run folder, model, optimizer, data loader and, when resuming, their saved states -> the run, its progress.
+
+    The order matters for repeatability: the seed before the model (its initial weights), the saved generator
+    states last (nothing after them draws before the first epoch).
+    """
+    _check_folders(dataset, out, resume)
+    device = _device(config, d)
+    dc, oc = config.data, config.optim
+    _seed_all(config.run.seed)
+    split = splits(dataset, Path(dc.split_file) if dc.split_file else None, dc.subset)
+    if not split["train"]:
+        raise ModelInputError(f"{dataset}: the train split has no clips")
+    net = _build(config)
+    warmup = model_warmup(net)
+    train_ds, val_ds = _datasets(config, dataset, split, warmup)
+
+    ckpt = _checkpoint_to_resume(config, dataset, out, split) if resume else None
+    if ckpt is None and config.model.backbone_weights:
+        n = _load_backbones(net, Path(config.model.backbone_weights))
+        log.info("loaded %s into %d ResNet encoders", config.model.backbone_weights, n)
+    net.to(device)
+    optimizer = torch.optim.AdamW(net.parameters(), lr=oc.lr, weight_decay=oc.weight_decay)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=oc.epochs, eta_min=oc.min_lr)
+    best_metric = "val_rms_x" if val_ds is not None else "train_loss"
+    done = _Progress(0, 0, {"metric": best_metric, "value": math.inf, "epoch": 0})
+    if ckpt is not None:
+        done = _restore(ckpt, net, optimizer, scheduler, done.best, out / CSV_NAME)
+        if done.epoch >= oc.epochs:
+            log.warning("%s: all %d epochs are done already", out, oc.epochs)
+    model: nn.Module = net
+    if d.world > 1:
+        model = nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
+    sampler, loader = _loader(train_ds, config, d, device)
+    run = _Run(config, out, d, device, net, model, optimizer, scheduler, train_ds, val_ds, sampler, loader, warmup,
+               amp=config.run.amp and device.type == "cuda",
+               dataset_info={"path": str(dataset.resolve()), "subset": dc.subset, "splits": split},
+               best_metric=best_metric)
+    if d.main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "checkpoints").mkdir(exist_ok=True)
+        write_config(config, out / CONFIG_NAME)
+    if ckpt is not None:
+        set_rng_state(ckpt["rng"])
+    return run, done
+
+
+def _check_folders(dataset: Path, out: Path, resume: bool) -> None:
+    """ModelInputError unless ``dataset`` exists and ``out`` holds a run exactly when resuming."""
     if not dataset.is_dir():
         raise ModelInputError(f"{dataset}: dataset folder not found")
     if resume and not (out / LAST).is_file():
@@ -317,157 +408,184 @@ def _train(config: TrainConfig, dataset: Path, out: Path, resume: bool, progress
     if not resume and (out / LAST).is_file():
         raise ModelInputError(f"{out}: holds a run already ({LAST}); pass --resume to continue it or choose a new "
                               "folder")
-    device = _device(config, d)
-    dc, oc, rc = config.data, config.optim, config.run
-    _seed_all(rc.seed)
-    split_file = Path(dc.split_file) if dc.split_file else None
-    split = splits(dataset, split_file, dc.subset)
-    if not split["train"]:
-        raise ModelInputError(f"{dataset}: the train split has no clips")
-    net = _build(config)
-    warmup = model_warmup(net)
+
+
+def _datasets(config: TrainConfig, dataset: Path, split: Mapping[str, list[str]], warmup: int
+              ) -> tuple[ClipWindows, ClipWindows | None]:
+    """-> random training windows of the train clips, whole validation clips (None without a val split)."""
+    dc, seed = config.data, config.run.seed
     if dc.window < warmup + 2:
         raise ModelInputError(f"data.window: {dc.window} frames leave fewer than 2 to track after the model's "
                               f"{warmup} warm-up frames")
     train_ds = ClipWindows(dataset, clip_ids=split["train"], window=dc.window, image_size=dc.image_size,
-                           seed=rc.seed, random=True, subset=dc.subset, video_file=dc.video_file,
+                           seed=seed, random=True, subset=dc.subset, video_file=dc.video_file,
                            windows_per_clip=dc.windows_per_clip)
-    val_ds: ClipWindows | None = None
-    if split["val"]:
-        val_window = dc.val_window or min(load_route(dataset / dc.subset / c)[0].shape[0] for c in split["val"])
-        if val_window < warmup + 2:
-            raise ModelInputError(f"data.val_window: {val_window} frames leave fewer than 2 to track after "
-                                  f"{warmup} warm-up frames")
-        val_ds = ClipWindows(dataset, clip_ids=split["val"], window=val_window, image_size=dc.image_size,
-                             seed=rc.seed, random=False, subset=dc.subset, video_file=dc.video_file)
-    else:
+    if not split["val"]:
         log.warning("%s has no validation clips: best.pt follows the training loss", dataset)
-    best_metric = "val_rms_x" if val_ds is not None else "train_loss"
+        return train_ds, None
+    val_window = dc.val_window or min(load_route(dataset / dc.subset / c)[0].shape[0] for c in split["val"])
+    if val_window < warmup + 2:
+        raise ModelInputError(f"data.val_window: {val_window} frames leave fewer than 2 to track after "
+                              f"{warmup} warm-up frames")
+    val_ds = ClipWindows(dataset, clip_ids=split["val"], window=val_window, image_size=dc.image_size,
+                         seed=seed, random=False, subset=dc.subset, video_file=dc.video_file)
+    return train_ds, val_ds
 
-    ckpt: dict[str, Any] | None = _resolve_resume(config, out) if resume else None
-    if ckpt is not None and ckpt.get("dataset", {}).get("splits", split) != split:
+
+def _checkpoint_to_resume(config: TrainConfig, dataset: Path, out: Path, split: Mapping[str, list[str]]
+                          ) -> dict[str, Any]:
+    """-> RUN/last.pt; ModelInputError when the run was started with other settings or other splits."""
+    ckpt = read_checkpoint(out / LAST)
+    saved = read_config_file(out / CONFIG_NAME) if (out / CONFIG_NAME).is_file() else None
+    if saved is not None:
+        changed = [k for k in config_differences(saved, config) if k not in RESUMABLE_CHANGES]
+        if changed:
+            raise ModelInputError(f"{out / CONFIG_NAME}: the run was started with other settings ({', '.join(changed)}"
+                                  f"); resume with the same settings or train into a new folder")
+    if ckpt.get("dataset", {}).get("splits", split) != split:
         raise ModelInputError(f"{dataset}: its train/val/test clips differ from those the run in {out} was "
                               "trained on (checkpoint 'dataset.splits'); resume on the same dataset")
-    if ckpt is None and config.model.backbone_weights:
-        n = _load_backbones(net, Path(config.model.backbone_weights))
-        log.info("loaded %s into %d ResNet encoders", config.model.backbone_weights, n)
-    net.to(device)
-    optimizer = torch.optim.AdamW(net.parameters(), lr=oc.lr, weight_decay=oc.weight_decay)
-    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=oc.epochs, eta_min=oc.min_lr)
-    start_epoch, step = 0, 0
-    best: dict[str, Any] = {"metric": best_metric, "value": math.inf, "epoch": 0}
-    last_metrics: dict[str, float] = {}
-    if ckpt is not None:
-        net.load_state_dict(ckpt["state_dict"], strict=True)
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        start_epoch, step = int(ckpt["epoch"]), int(ckpt["step"])
-        best = dict(ckpt.get("best") or best)
-        last_metrics = dict(ckpt.get("metrics") or {})
-        if start_epoch >= oc.epochs:
-            log.warning("%s: all %d epochs are done already", out, oc.epochs)
-    model: nn.Module = net
-    if d.world > 1:
-        model = nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
+    return ckpt
 
+
+def _restore(ckpt: Mapping[str, Any], net: nn.Module, optimizer: torch.optim.Optimizer, scheduler: Any,
+             best: dict[str, Any], history_csv: Path) -> _Progress:
+    """Load a checkpoint's model, optimizer and scheduler states -> its progress (``best`` if it has none)."""
+    net.load_state_dict(ckpt["state_dict"], strict=True)
+    optimizer.load_state_dict(ckpt["optimizer"])
+    scheduler.load_state_dict(ckpt["scheduler"])
+    epoch = int(ckpt["epoch"])
+    return _Progress(epoch, int(ckpt["step"]), dict(ckpt.get("best") or best), dict(ckpt.get("metrics") or {}),
+                     _read_history(history_csv, epoch))
+
+
+def _loader(train_ds: ClipWindows, config: TrainConfig, d: _Dist, device: torch.device
+            ) -> tuple[DistributedSampler, DataLoader]:
+    """-> the sampler sharding each epoch's shuffled clips over the ranks, and this rank's loader."""
+    oc, dc = config.optim, config.data
     per_rank = max(1, oc.batch_size // d.world)
     if oc.batch_size % d.world:
         log.warning("optim.batch_size %d is not a multiple of %d processes: %d clips per process",
                     oc.batch_size, d.world, per_rank)
     sampler: DistributedSampler = DistributedSampler(train_ds, num_replicas=d.world, rank=d.rank, shuffle=True,
-                                                     seed=rc.seed)
+                                                     seed=config.run.seed)
     loader = DataLoader(train_ds, batch_size=per_rank, sampler=_EpochKeys(sampler), num_workers=dc.workers,
                         persistent_workers=dc.workers > 0, pin_memory=device.type == "cuda", drop_last=False)
-    amp = rc.amp and device.type == "cuda"
-    dataset_info = {"path": str(dataset.resolve()), "subset": dc.subset, "splits": split}
-    history = _read_history(out / CSV_NAME, start_epoch) if ckpt is not None else []
-    if d.main:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "checkpoints").mkdir(exist_ok=True)
-        write_config(config, out / CONFIG_NAME)
-    if ckpt is not None:
-        set_rng_state(ckpt["rng"])
+    return sampler, loader
 
-    stop = oc.epochs if until_epoch is None else min(oc.epochs, int(until_epoch))
-    for epoch in range(start_epoch, stop):
-        t0 = time.perf_counter()
-        sampler.set_epoch(epoch)
-        train_ds.set_epoch(epoch)
-        model.train()
-        lr = float(optimizer.param_groups[0]["lr"])
-        sums = torch.zeros(4, dtype=torch.float64)  # loss, loss_x, loss_v (each times batch), samples
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{oc.epochs}", unit="batch", leave=False,
-                   disable=not (progress and d.main), dynamic_ncols=True)
-        for frames, route in bar:
-            frames = frames.to(device, non_blocking=True)
-            route = route.to(device, non_blocking=True)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-                pred = predict(model, frames, route)
-            loss, loss_x, loss_v = tracking_loss(pred.float(), route[:, warmup:], oc.alpha_v)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if oc.grad_clip is not None:
-                nn.utils.clip_grad_norm_(model.parameters(), oc.grad_clip)
-            optimizer.step()
-            step += 1
-            b = frames.shape[0]
-            values = torch.stack([loss, loss_x, loss_v]).detach().double().cpu()  # one device sync per step
-            sums += torch.cat([values * b, torch.tensor([b], dtype=torch.float64)])
-            bar.set_postfix(loss=f"{values[0].item():.4g}")
-        bar.close()
-        if d.world > 1:
-            reduced = sums.to(device)  # nccl reduces CUDA tensors only
-            dist.all_reduce(reduced)
-            sums = reduced.cpu()
-        scheduler.step()
-        samples = max(float(sums[3].item()), 1.0)
-        row: dict[str, float] = {"epoch": epoch + 1, "step": step, "train_loss": sums[0].item() / samples,
-                                 "train_loss_x": sums[1].item() / samples, "train_loss_v": sums[2].item() / samples,
-                                 "lr": lr}
-        last_epoch = epoch + 1 == oc.epochs
-        if val_ds is not None and ((epoch + 1) % rc.val_every == 0 or last_epoch):
-            if d.world > 1:  # every rank validates (and rank 0 saves) rank 0's BatchNorm statistics
-                for buf in net.buffers():
-                    dist.broadcast(buf, 0)
-            val = validate(model, val_ds, device, rc.val_batch_size, d, amp)
-            row.update({f"val_{k}" if k != "clips" else "val_clips": v for k, v in val.items()})
-        row["seconds"] = time.perf_counter() - t0
-        history.append(row)
-        last_metrics = dict(row)
-        value = row.get(best_metric, math.nan)
-        improved = math.isfinite(value) and value < best["value"]
-        if improved:
-            best = {"metric": best_metric, "value": float(value), "epoch": epoch + 1}
-        line = "epoch {}/{}: train loss {:.4g}{}, {:.0f} s".format(
-            epoch + 1, oc.epochs, row["train_loss"], f", val rms_x {row['val_rms_x']:.4g}" if "val_rms_x" in row
-            else "", row["seconds"])
-        if progress and d.main:
-            tqdm.write(line)  # one line per epoch stays on the terminal; the bar of the epoch goes
-        log.info("%s", line)
-        if d.main:
-            _write_history(out / CSV_NAME, history)
-            state: dict[str, Any] = {
-                "model": net, "optimizer": optimizer, "scheduler": scheduler, "epoch": epoch + 1, "step": step,
-                "config": config.to_dict(), "metrics": last_metrics, "best": best, "dataset": dataset_info,
-                "rng": rng_state()}
-            # One file written per epoch, the others linked to it; last.pt, the resume point, moves last.
-            written = out / "checkpoints" / f"epoch_{epoch + 1:04d}.pt"
-            if (epoch + 1) % rc.checkpoint_every == 0 or last_epoch:
-                save_checkpoint(written, **state)
-            else:
-                written = save_checkpoint(out / f"{LAST}.next", **state)
-            if improved:
-                place_copy(written, out / BEST)
-            if written.parent == out:
-                written.replace(out / LAST)
-            else:
-                place_copy(written, out / LAST)
-                _prune(out / "checkpoints", rc.keep_checkpoints)
-        if d.world > 1:
-            dist.barrier()
-    if d.main:
-        _plot_history(out / "metrics.png", history)
-    return TrainResult(out, max(start_epoch, stop), step, best, last_metrics, history)
+
+# ---------------------------------------------------------------- one epoch
+
+def _run_epoch(run: _Run, done: _Progress, epoch: int, progress: bool) -> dict[str, float]:
+    """Train epoch ``epoch`` (0-based), validate when due -> its metrics row (the columns of metrics.csv)."""
+    t0 = time.perf_counter()
+    row = _train_epoch(run, done, epoch, progress)
+    number, rc = epoch + 1, run.config.run
+    if run.val_ds is not None and (number % rc.val_every == 0 or number == run.config.optim.epochs):
+        row.update(_validate_epoch(run, run.val_ds))
+    row["seconds"] = time.perf_counter() - t0
+    return row
+
+
+def _train_epoch(run: _Run, done: _Progress, epoch: int, progress: bool) -> dict[str, float]:
+    """One pass over the training windows (``done.step`` counts the steps) -> epoch, step, losses and lr."""
+    from tqdm import tqdm
+
+    oc, d = run.config.optim, run.d
+    run.sampler.set_epoch(epoch)
+    run.train_ds.set_epoch(epoch)
+    run.model.train()
+    lr = float(run.optimizer.param_groups[0]["lr"])
+    sums = torch.zeros(4, dtype=torch.float64)  # loss, loss_x, loss_v (each times batch), samples
+    bar = tqdm(run.loader, desc=f"epoch {epoch + 1}/{oc.epochs}", unit="batch", leave=False,
+               disable=not (progress and d.main), dynamic_ncols=True)
+    for frames, route in bar:
+        values = _step(run, frames.to(run.device, non_blocking=True), route.to(run.device, non_blocking=True))
+        done.step += 1
+        b = frames.shape[0]
+        sums += torch.cat([values * b, torch.tensor([b], dtype=torch.float64)])
+        bar.set_postfix(loss=f"{values[0].item():.4g}")
+    bar.close()
+    if d.world > 1:
+        reduced = sums.to(run.device)  # nccl reduces CUDA tensors only
+        dist.all_reduce(reduced)
+        sums = reduced.cpu()
+    run.scheduler.step()
+    samples = max(float(sums[3].item()), 1.0)
+    return {"epoch": epoch + 1, "step": done.step, "train_loss": sums[0].item() / samples,
+            "train_loss_x": sums[1].item() / samples, "train_loss_v": sums[2].item() / samples, "lr": lr}
+
+
+def _step(run: _Run, frames: Tensor, route: Tensor) -> Tensor:
+    """(B, T, 3, H, W) frames, (B, T, 2) route -> (3,) float64 CPU loss, loss_x, loss_v after one optimizer step."""
+    oc = run.config.optim
+    with torch.autocast(run.device.type, dtype=torch.bfloat16, enabled=run.amp):
+        pred = predict(run.model, frames, route)
+    loss, loss_x, loss_v = tracking_loss(pred.float(), route[:, run.warmup:], oc.alpha_v)
+    run.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if oc.grad_clip is not None:
+        nn.utils.clip_grad_norm_(run.model.parameters(), oc.grad_clip)
+    run.optimizer.step()
+    return torch.stack([loss, loss_x, loss_v]).detach().double().cpu()  # one device sync per step
+
+
+def _validate_epoch(run: _Run, val_ds: ClipWindows) -> dict[str, float]:
+    """-> the validation metrics as metrics.csv names them (``val_rms_x``, ..., ``val_clips``)."""
+    if run.d.world > 1:  # every rank validates (and rank 0 saves) rank 0's BatchNorm statistics
+        for buf in run.net.buffers():
+            dist.broadcast(buf, 0)
+    val = validate(run.model, val_ds, run.device, run.config.run.val_batch_size, run.d, run.amp)
+    return {f"val_{k}" if k != "clips" else "val_clips": v for k, v in val.items()}
+
+
+# ---------------------------------------------------------------- record and save
+
+def _record(run: _Run, done: _Progress, row: dict[str, float]) -> bool:
+    """Add an epoch's row to the progress -> whether it is the best so far (lowest ``run.best_metric``)."""
+    done.epoch = int(row["epoch"])
+    done.history.append(row)
+    done.metrics = dict(row)
+    value = row.get(run.best_metric, math.nan)
+    improved = math.isfinite(value) and value < done.best["value"]
+    if improved:
+        done.best = {"metric": run.best_metric, "value": float(value), "epoch": done.epoch}
+    return improved
+
+
+def _report(run: _Run, row: Mapping[str, float], progress: bool) -> None:
+    """One line per epoch: to the log, and to the terminal under the progress bar."""
+    from tqdm import tqdm
+
+    line = "epoch {}/{}: train loss {:.4g}{}, {:.0f} s".format(
+        int(row["epoch"]), run.config.optim.epochs, row["train_loss"],
+        f", val rms_x {row['val_rms_x']:.4g}" if "val_rms_x" in row else "", row["seconds"])
+    if progress and run.d.main:
+        tqdm.write(line)  # one line per epoch stays on the terminal; the bar of the epoch goes
+    log.info("%s", line)
+
+
+def _save(run: _Run, done: _Progress, improved: bool) -> None:
+    """Rank 0 after an epoch: metrics.csv, the epoch's checkpoint, last.pt, and best.pt when ``improved``."""
+    out, rc = run.out, run.config.run
+    _write_history(out / CSV_NAME, done.history)
+    state: dict[str, Any] = {
+        "model": run.net, "optimizer": run.optimizer, "scheduler": run.scheduler, "epoch": done.epoch,
+        "step": done.step, "config": run.config.to_dict(), "metrics": done.metrics, "best": done.best,
+        "dataset": run.dataset_info, "rng": rng_state()}
+    # One file written per epoch, the others linked to it; last.pt, the resume point, moves last.
+    written = out / "checkpoints" / f"epoch_{done.epoch:04d}.pt"
+    if done.epoch % rc.checkpoint_every == 0 or done.epoch == run.config.optim.epochs:
+        save_checkpoint(written, **state)
+    else:
+        written = save_checkpoint(out / f"{LAST}.next", **state)
+    if improved:
+        place_copy(written, out / BEST)
+    if written.parent == out:
+        written.replace(out / LAST)
+    else:
+        place_copy(written, out / LAST)
+        _prune(out / "checkpoints", rc.keep_checkpoints)
 
 
 def _prune(folder: Path, keep: int | None) -> None:
