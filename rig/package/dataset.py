@@ -18,8 +18,10 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import logging
 import shutil
 from dataclasses import dataclass
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +29,12 @@ import numpy as np
 import scipy.io
 
 from nlos_core.atomic import atomic_write
+from nlos_core.config import differences
+from nlos_core.digest import file_digest
 from nlos_core.errors import ConfigError, MediaError
+from nlos_core.version import package_version
+
+log = logging.getLogger(__name__)
 
 SUBSET = "real-shot"
 MANIFEST = "manifest.json"
@@ -152,3 +159,106 @@ def verify(dataset: Path) -> list[str]:
             elif sha256(path) != digest:
                 problems.append(f"{path}: checksum differs from the manifest")
     return problems
+
+def open_manifest(dataset: Path, plain: dict[str, Any], force: bool) -> dict[str, Any]:
+    manifest = load_manifest(dataset)
+    if manifest is not None:
+        held = normalize_config(manifest.get("config"))
+        if held != plain:
+            changed = differences(held, plain)
+            if not force:
+                raise ConfigError(dataset / MANIFEST, "config",
+                                  "the dataset holds clips made with other settings (" + "; ".join(changed)
+                                  + "): write to another folder, or --force to start it afresh")
+            log.warning("--force: starting %s afresh (%s)", dataset, "; ".join(changed))
+            remove_clips(dataset, manifest["clips"])
+            (dataset / MANIFEST).unlink()
+            manifest = None
+        else:
+            manifest["config"] = plain  # an older flat form of the same settings
+    if manifest is None:
+        manifest = {"format": "NLOS-Track real-shot", "software": {"nlos-rig": package_version()}, "config": plain,
+                    "clips": [], "takes": []}
+    return manifest
+
+
+def clip_folder(dataset: Path, clip_id: Any) -> Path:
+    """A manifest's clip id -> its folder, refusing any id that is not a plain folder name inside the dataset."""
+    if not isinstance(clip_id, str) or not clip_id.isdigit():
+        raise ConfigError(Path(dataset) / MANIFEST, "clips.id", f"expected a clip number like '0000', got {clip_id!r}")
+    return Path(dataset) / SUBSET / clip_id
+
+
+def remove_clips(dataset: Path, clips: list[dict[str, Any]]) -> None:
+    for c in clips:
+        shutil.rmtree(clip_folder(dataset, c.get("id")), ignore_errors=True)
+
+
+def kept_prefix(dataset: Path, manifest: dict[str, Any], wanted: list[tuple[str, str, str]]) -> int:
+    """How many of the manifest's takes are the first of ``wanted`` (session, take, digest), unchanged and with
+    every clip file in place as the manifest's checksums say (a run killed while moving clips in leaves some out)."""
+    n = 0
+    for entry, (session, take, digest) in zip(manifest["takes"], wanted, strict=False):
+        if (entry.get("session"), entry.get("take"), entry.get("provenance")) != (session, take, digest):
+            break
+        clips = [c for c in manifest["clips"] if (c.get("session"), c.get("take")) == (session, take)]
+        if not all(clip_intact(dataset, c) for c in clips):
+            log.warning("%s/%s: clip files missing or changed in %s: packaging it again", session, take, dataset)
+            break
+        n += 1
+    return n
+
+
+def clip_intact(dataset: Path, clip: dict[str, Any]) -> bool:
+    folder = clip_folder(dataset, clip.get("id"))
+    sums = clip.get("sha256")
+    if not isinstance(sums, dict) or not sums:
+        return False
+    for name, digest in sums.items():
+        path = folder / str(name)
+        if Path(str(name)).name != name or not path.is_file():
+            return False
+        try:
+            if file_digest(path) != f"sha256:{digest}":
+                return False
+        except MediaError:
+            return False
+    return True
+
+
+def drop_takes_after(dataset: Path, manifest: dict[str, Any], kept: int) -> None:
+    """Forget (and delete the clips of) every take after the first ``kept``: they are packaged again, in order."""
+    keep = {(t["session"], t["take"]) for t in manifest["takes"][:kept]}
+    dropped = [c for c in manifest["clips"] if (c.get("session"), c.get("take")) not in keep]
+    if not dropped and len(manifest["takes"]) == kept:
+        return
+    remove_clips(dataset, dropped)
+    redo = [f"{t['session']}/{t['take']}" for t in manifest["takes"][kept:]]
+    if redo:
+        log.warning("packaging again (changed, or after a changed take): %s", ", ".join(redo))
+    manifest["clips"] = [c for c in manifest["clips"] if (c.get("session"), c.get("take")) in keep]
+    manifest["takes"] = manifest["takes"][:kept]
+    refresh_manifest(manifest)
+    write_manifest(dataset, manifest)
+
+
+def refresh_manifest(manifest: dict[str, Any]) -> None:
+    manifest["updated_at"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    manifest["splits"] = {s: [c["id"] for c in manifest["clips"] if c["split"] == s] for s in ("train", "val", "test")}
+
+
+def next_clip_id(manifest: dict[str, Any]) -> int:
+    return 1 + max((int(c["id"]) for c in manifest["clips"]), default=-1)
+
+
+_FLAT_CLEAN_KEYS = ("max_fill", "max_speed_m_s", "max_height_dev_m")
+
+
+def normalize_config(plain: Any) -> Any:
+    """A dataset manifest's ``config`` in today's form: the flat cleaning keys of datasets written before
+    ``clean`` was nested are moved into ``clean`` (the same settings, so such a dataset is not refused)."""
+    if not isinstance(plain, dict) or "clean" in plain or not any(k in plain for k in _FLAT_CLEAN_KEYS):
+        return plain
+    out = {k: v for k, v in plain.items() if k not in _FLAT_CLEAN_KEYS}
+    out["clean"] = {k: plain[k] for k in _FLAT_CLEAN_KEYS if k in plain}
+    return out

@@ -61,19 +61,6 @@ class PackageConfig:
 
 
 
-_FLAT_CLEAN_KEYS = ("max_fill", "max_speed_m_s", "max_height_dev_m")
-
-
-def normalize_config(plain: Any) -> Any:
-    """A dataset manifest's ``config`` in today's form: the flat cleaning keys of datasets written before
-    ``clean`` was nested are moved into ``clean`` (the same settings, so such a dataset is not refused)."""
-    if not isinstance(plain, dict) or "clean" in plain or not any(k in plain for k in _FLAT_CLEAN_KEYS):
-        return plain
-    out = {k: v for k, v in plain.items() if k not in _FLAT_CLEAN_KEYS}
-    out["clean"] = {k: plain[k] for k in _FLAT_CLEAN_KEYS if k in plain}
-    return out
-
-
 def split_of(session: str, take: str, config: PackageConfig) -> str:
     """A take's split, the same on every run and machine (a hash of its name, not a random draw)."""
     import hashlib

@@ -25,7 +25,7 @@ from nlos_core.errors import ConfigError
 MANIFEST_NAME = "session.yaml"
 FORMAT_VERSION = 1
 CODECS = ("FFV1", "MJPG", "mp4v", "RAW")
-_TAKE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
 
 def _roi_ok(v: tuple[int, int, int, int]) -> bool:
@@ -113,7 +113,7 @@ class PulseLight:
 class Take:
     """One recorded take: its videos and (where recorded live) per-frame timestamps."""
 
-    name: str = field(metadata=check(lambda v: bool(_TAKE_NAME.match(v)),
+    name: str = field(metadata=check(lambda v: bool(NAME_PATTERN.match(v)),
                                      "a name of letters, digits, '_', '-' or '.' (no spaces or slashes)"))
     wall: Path
     ceiling: Path

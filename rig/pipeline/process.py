@@ -1,0 +1,262 @@
+"""``rig process``: sessions -> dataset. Every take brought up to date (rig.pipeline.takes), then packaged in order.
+
+A take already in the dataset is kept while its content digest (what its stages were made from, the packaging
+settings and code) is unchanged and its clip files are intact; from the first take that differs on, takes are
+packaged again, so the dataset equals one made from scratch. A failing take is reported and the others go on.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nlos_core.config import read_yaml_mapping, to_plain
+from nlos_core.digest import data_digest, source_digest
+from nlos_core.errors import ConfigError, MediaError, UserError
+from nlos_core.provenance import read_record
+from rig.groundtruth.io import load_track_csv
+from rig.groundtruth.track import TrackConfig
+from rig.package.dataset import (
+    SUBSET,
+    drop_takes_after,
+    kept_prefix,
+    next_clip_id,
+    open_manifest,
+    refresh_manifest,
+    write_manifest,
+)
+from rig.package.take import PackageConfig, TakeInfo, TakeResult, package_take, split_of, write_take_clips
+from rig.pipeline.stages import CODE, load_wall_frames
+from rig.pipeline.takes import TakeOutcome, TakeRef, _prepare_session, session_takes
+from rig.session.manifest import Session, load_session
+from rig.sync.io import load_sync
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ProcessSummary:
+    """What ``rig process`` did, take by take."""
+
+    sessions: int
+    outcomes: list[TakeOutcome]
+    clips_written: int
+    takes_kept: int
+
+    @property
+    def failed(self) -> list[TakeOutcome]:
+        return [o for o in self.outcomes if o.status == "failed"]
+
+    @property
+    def takes(self) -> int:
+        return len(self.outcomes)
+
+    @property
+    def takes_skipped(self) -> int:
+        return self.takes_kept
+
+    def format(self) -> str:
+        head = (f"{self.sessions} session(s), {self.takes} take(s): {self.clips_written} clip(s) written, "
+                f"{self.takes_kept} take(s) already in the dataset, {len(self.failed)} failed")
+        rows = [head, "", f"{'take':40s} {'result':10s} detail"]
+        for o in self.outcomes:
+            detail = o.reason if o.status != "ok" else "; ".join(o.notes)
+            if o.diagnostic is not None:
+                detail += f" (plot: {o.diagnostic})"
+            result = f"{o.clips} clip(s)" if o.status == "ok" and o.clips is not None else o.status
+            rows.append(f"{o.session + '/' + o.take:40s} {result:10s} {detail}")
+        return "\n".join(rows)
+
+
+def _calibration_errors(sess: Session) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, path in (("intrinsics", sess.calibration.ceiling_intrinsics), ("room", sess.calibration.room)):
+        if path is None:
+            continue
+        data = read_yaml_mapping(sess.path(path))
+        out[key] = {k: data[k] for k in ("reprojection_error_px", "residual_px", "residual_max_px", "frames_used")
+                    if k in data}
+    return out
+
+
+def _tracking_stats(track_csv: Path) -> dict[str, Any]:
+    t = load_track_csv(track_csv)
+    reproj = t.reproj_px[t.valid]
+    return {"frames": len(t.frame), "measured": int(t.valid.sum()),
+            "median_reproj_px": float(np.median(reproj)) if len(reproj) else None}
+
+
+def dataset_config(config: PackageConfig, track_config: TrackConfig) -> dict[str, Any]:
+    """The settings a dataset's clips are made with, as its manifest stores them."""
+    return {**to_plain(config), "tracking": to_plain(track_config)}
+
+
+def _package_digest(ref: TakeRef, config: PackageConfig) -> str:
+    """Everything a take's clips depend on, by content: what the take's stages were made from (their inputs'
+    digests, settings and code, not where the files lie), the packaging settings and the packaging code."""
+    upstream = {}
+    for stage in ("ceiling", "wall", "sync"):
+        rec = read_record(ref.paths.folder, stage)
+        if rec is None:
+            raise MediaError(f"{ref.paths.folder}: the {stage} result has no provenance record")
+        upstream[stage] = {"inputs": rec.inputs, "settings": rec.settings, "code": rec.code}
+    sess = ref.session
+    return data_digest({
+        "upstream": upstream,
+        "settings": {"package": to_plain(config), "room_size_m": list(sess.room_size_m),
+                     "pulses": sess.pulse_light.pulses, "ceiling_fps": sess.cameras.ceiling.fps,
+                     "session": sess.label, "take": ref.take.name},
+        "code": source_digest(CODE["package"])})
+
+
+def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None = None, force: bool = False,
+            jobs: int = 1, progress: bool = False, report: bool = True, track_config: TrackConfig | None = None,
+            skip: Sequence[str] = (), work: Path | None = None) -> ProcessSummary:
+    """Process every take of every session into ``dataset``; a failing take is reported, the others go on.
+
+    ``skip`` names takes to leave out (``SESSION/TAKE``, the session as typed or by name); ``work`` is where
+    per-take results go instead of ``SESSION/processed/``.
+    """
+    config = config or PackageConfig()
+    track_config = track_config or TrackConfig()
+    dataset = Path(dataset)
+    plain = dataset_config(config, track_config)
+    manifest = open_manifest(dataset, plain, force)  # refuse other settings before any heavy work
+    refs_by_session: list[list[TakeRef]] = []
+    names: dict[str, Path] = {}
+    broken: list[TakeOutcome] = []  # sessions that cannot be read: reported, the others go on
+    for folder in sessions:
+        try:
+            refs = session_takes(Path(folder), work=work, dataset=dataset)
+            sess_name = refs[0].session.label if refs else load_session(Path(folder)).label
+        except UserError as exc:
+            broken.append(TakeOutcome(str(folder), "*", "failed", f"session: {exc}"))
+            continue
+        if sess_name in names:  # a mistake on the command line: refused before any work
+            raise ConfigError(Path(folder) / "session.yaml", "name",
+                              f"{sess_name!r} is also the name of {names[sess_name]}: clips are filed by "
+                              "session name, so each session needs its own")
+        names[sess_name] = Path(folder)
+        refs_by_session.append(refs)
+    outcomes: dict[tuple[str, str], TakeOutcome] = {}
+    todo: list[list[TakeRef]] = []
+    for refs in refs_by_session:
+        keep = []
+        for r in refs:
+            why = r.take.exclude or _skipped(r, skip)
+            if why:
+                outcomes[(r.session.label, r.take.name)] = TakeOutcome(str(r.layout.session), r.take.name, "excluded",
+                                                                       why)
+            else:
+                keep.append(r)
+        todo.append(keep)
+    prepared = _prepare_all(todo, track_config, config.size_px, progress, jobs)
+    for o, r in prepared:
+        outcomes[(r.session.label, r.take.name)] = o
+    good = [r for o, r in prepared if o.status == "ok"]
+    wanted = [(r.session.label, r.take.name, _package_digest(r, config)) for r in good]
+    kept = kept_prefix(dataset, manifest, wanted)
+    drop_takes_after(dataset, manifest, kept)
+    written = 0
+    staging = dataset / ".staging"
+    shutil.rmtree(staging, ignore_errors=True)
+    for r, (_, _, digest) in list(zip(good, wanted, strict=True))[kept:]:
+        o = outcomes[(r.session.label, r.take.name)]
+        try:
+            result = _package_one(r, digest, manifest, dataset, staging, config, report)
+        except UserError as exc:
+            o.status, o.reason = "failed", f"package: {exc}"
+            continue
+        o.clips = len(result.clips)
+        written += len(result.clips)
+        if not result.clips:
+            o.notes.append(_no_clip_advice(result, config, track_config))
+    for r, _ in [(r, 0) for r in good[:kept]]:
+        o = outcomes[(r.session.label, r.take.name)]
+        o.clips = sum(1 for c in manifest["clips"] if (c["session"], c["take"]) == (r.session.label, r.take.name))
+        o.notes.append("already in the dataset")
+    shutil.rmtree(staging, ignore_errors=True)
+    ordered = [outcomes[(r.session.label, r.take.name)] for refs in refs_by_session for r in refs]
+    return ProcessSummary(len(sessions), broken + ordered, written, kept)
+
+
+def _skipped(ref: TakeRef, skip: Sequence[str]) -> str:
+    for item in skip:
+        session, _, take = item.rpartition("/")
+        if take == ref.take.name and session in (str(ref.layout.session), ref.session.label,
+                                                 str(ref.layout.session).rstrip("/")):
+            return "--skip"
+    return ""
+
+
+def _prepare_all(todo: list[list[TakeRef]], track_config: TrackConfig, size_px: int, progress: bool, jobs: int
+                 ) -> list[tuple[TakeOutcome, TakeRef]]:
+    """Tracking, the wall pass and sync of every take: the heavy, independent part (worker processes if asked)."""
+    if jobs > 1 and len(todo) > 1:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            results = list(pool.map(_prepare_session, todo, [track_config] * len(todo), [size_px] * len(todo),
+                                    [False] * len(todo)))
+    else:
+        results = [_prepare_session(refs, track_config, size_px, progress) for refs in todo]
+    return [(o, r) for refs, outs in zip(todo, results, strict=True) for o, r in zip(outs, refs, strict=True)]
+
+
+def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: Path, staging: Path,
+                 config: PackageConfig, report: bool) -> TakeResult:
+    sess, p = ref.session, ref.paths
+    name = sess.label
+    stage = staging / f"{name}-{ref.take.name}"
+    frames = load_wall_frames(p.wall_frames, config.size_px)
+    result = package_take(frames, load_track_csv(p.track_csv), load_sync(p.sync_json),
+                          json.loads(p.sync_json.read_text(encoding="utf-8")), TakeInfo.of(sess, ref.take.name), config)
+    written = write_take_clips(result, stage)
+    stats = _tracking_stats(p.track_csv)
+    calib = _calibration_errors(sess)
+    split = split_of(name, ref.take.name, config)
+    moves = []
+    for k, entry in enumerate(written):
+        clip_id = f"{next_clip_id(manifest):04d}"
+        moves.append((stage / str(k), dataset / SUBSET / clip_id))
+        manifest["clips"].append({"id": clip_id, "split": split, **entry, "tracking": stats, "calibration": calib})
+    manifest["takes"].append({"session": name, "take": ref.take.name, "split": split, "provenance": digest,
+                              **result.summary})
+    refresh_manifest(manifest)
+    # The manifest first, then the clip folders, each moved whole: a folder in real-shot/ is always a complete
+    # clip (the public loader lists the folders), and a run killed in between leaves the manifest naming clips
+    # that are not there yet, which the next run notices (their digests no longer match) and redoes.
+    write_manifest(dataset, manifest)
+    from nlos_core.atomic import replace_folder
+
+    for src, dst in moves:
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if dst.exists():
+            shutil.rmtree(dst)  # left by a run that was killed: not in the manifest
+        replace_folder(src, dst)
+    if report:
+        from rig.package.report import take_report  # matplotlib only when asked for
+
+        take_report(sess, ref.take.name, result, dataset / "reports" / f"{name}_{ref.take.name}.png", frames)
+    return result
+
+
+def _no_clip_advice(result: TakeResult, config: PackageConfig, track_config: TrackConfig) -> str:
+    """Why a take gave no clip, and what would change that."""
+    s = result.summary
+    window, usable = s["window_frames"], s["usable_in_window"]
+    run = int(s.get("longest_usable_run", 0))
+    tips = []
+    if usable < 0.5 * window and track_config.min_markers == 0:
+        tips.append("--min-markers 3 accepts frames with one marker covered")
+    if run and run < config.clip_frames:
+        tips.append(f"--clip-frames {run} fits the longest usable run")
+    why = (f"no clip: {usable} of {window} wall frames between the marks have a usable position, the longest run "
+           f"{run} < {config.clip_frames} frames per clip")
+    return why + (" (" + "; ".join(tips) + ")" if tips else "")

@@ -1,0 +1,249 @@
+"""The cached stages of a take, each with its provenance.
+
+Per take, each video is decoded once:
+
+- **ceiling** pass: the head board tracked in every frame (track CSV, HDF5 detail, plot) and, from the same
+  decoded frames, the ceiling's pulse-light reductions;
+- **wall** pass: the wall's pulse-light reductions and every wall frame reduced as clips store it (the crop,
+  area-averaged to ``size_px`` square, before rounding);
+- **sync**: pulses found in both signals, paired, clock model fitted (sync JSON, plot): no decoding;
+- **package** (:mod:`rig.pipeline.process`): the cleaned track sampled at every wall frame, cut into clips,
+  written into the dataset.
+
+Each of the first three is a :class:`Stage` whose result is cached in the take's work folder
+(:mod:`rig.session.layout`) with its provenance (:mod:`nlos_core.provenance`): it is reused only when the
+inputs' content, the settings the stage reads, its code and its own output files are as recorded; otherwise
+it is recomputed and the log says why.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nlos_core.atomic import atomic_path
+from nlos_core.config import to_plain
+from nlos_core.digest import source_digest
+from nlos_core.errors import ConfigError, MediaError
+from nlos_core.provenance import digests, read_record, record_path, why_stale, write_record
+from rig.groundtruth.track import TrackConfig, run_track
+from rig.package.frames import wall_transform
+from rig.session.layout import TakePaths
+from rig.session.manifest import Session, Take
+from rig.sync.fit import sync_signals
+from rig.sync.pulses import PulseConfig
+from rig.sync.run import camera_source, write_sync_outputs
+from rig.sync.signals import SignalReducer, SignalSource, check_roi, load_signal, save_signal, stream_data
+
+log = logging.getLogger(__name__)
+
+
+_DECODE = ("rig.media.video", "rig.media.rawvideo")
+
+
+CODE = {
+    "ceiling": ("rig.pipeline.stages", "rig.groundtruth.track", "rig.groundtruth.io", "calibration.detect",
+                "calibration.edges", "calibration.headpose", "calibration.room", "calibration.camera",
+                "calibration.boards", "rig.sync.signals", *_DECODE),
+    "ceiling_signal": ("rig.pipeline.stages", "rig.sync.signals", *_DECODE),
+    "wall": ("rig.pipeline.stages", "rig.package.frames", "rig.sync.signals", *_DECODE),
+    "sync": ("rig.pipeline.stages", "rig.sync.signals", "rig.sync.pulses", "rig.sync.fit", "rig.sync.io",
+             "rig.sync.run"),
+    "package": ("rig.pipeline.process", "rig.package.take", "rig.package.clips", "rig.package.dataset",
+                "rig.groundtruth.clean", "rig.package.frames"),
+}
+"""The modules whose source is each stage's code version."""
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One cached step of a take.
+
+    Attributes:
+        name: ``ceiling``, ``wall`` or ``sync``.
+        folder: where its outputs and provenance live.
+        inputs: input name -> file (their content is digested).
+        settings: the settings the stage reads, as plain data.
+        outputs: output name -> file the run writes (the plots are not results and not listed).
+        run: computes and writes the outputs.
+    """
+
+    name: str
+    folder: Path
+    inputs: dict[str, Path]
+    settings: dict[str, Any]
+    outputs: dict[str, Path]
+    run: Callable[[], None]
+
+
+def ensure(stage: Stage, *, context: str = "") -> str | None:
+    """Run ``stage`` unless its cached result is provably current -> why it was (re)computed, or None."""
+    code = source_digest(CODE[stage.name])
+    if read_record(stage.folder, stage.name) is None and not record_path(stage.folder, stage.name).exists():
+        # A first run: nothing to compare with, so the inputs are hashed while the stage decodes them (a thread
+        # of its own; hashlib lets go of the GIL), not before it.
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            hashing = pool.submit(digests, stage.inputs)
+            stage.run()
+            inputs = hashing.result()
+        write_record(stage.folder, stage.name, code, inputs, stage.settings, stage.outputs)
+        return "no earlier result"
+    inputs = digests(stage.inputs)
+    why = why_stale(stage.folder, stage.name, code, inputs, stage.settings, stage.outputs)
+    if why is None:
+        return None
+    log.warning("%s%s: recomputing (%s)", context, stage.name, why)
+    stage.run()
+    write_record(stage.folder, stage.name, code, inputs, stage.settings, stage.outputs)
+    return why
+
+
+def _signal_source(sess: Session, take: Take, cam: str) -> SignalSource:
+    spec = sess.cameras.wall if cam == "wall" else sess.cameras.ceiling
+    video = take.wall if cam == "wall" else take.ceiling
+    ts = take.wall_timestamps if cam == "wall" else take.ceiling_timestamps
+    return camera_source(spec, sess.path(video), sess.path(ts) if ts else None)
+
+
+def _signal_settings(src: SignalSource) -> dict[str, Any]:
+    """What the per-frame reduction depends on (the rest of a source's settings is the sync's)."""
+    return {"roi_px": list(src.roi_px) if src.roi_px is not None else None}
+
+
+def ceiling_stage(sess: Session, take: Take, paths: TakePaths, config: TrackConfig, *, progress: bool = False,
+                  plot: bool = True, allow_truncated: bool = False) -> Stage:
+    """Track the head board and reduce the ceiling's pulse light, in one decode of the ceiling video."""
+    cal = sess.calibration
+    missing = [key for key, value in (("calibration.ceiling_intrinsics", cal.ceiling_intrinsics),
+                                      ("calibration.room", cal.room)) if value is None]
+    if missing:
+        raise ConfigError(sess.manifest, missing[0],
+                          "needed for tracking: run `rig calibrate intrinsics` / `rig calibrate room` and add it")
+    assert cal.ceiling_intrinsics is not None and cal.room is not None
+    video = sess.path(take.ceiling)
+    inputs = {"ceiling_video": video, "intrinsics": sess.path(cal.ceiling_intrinsics), "room": sess.path(cal.room),
+              "head_board": sess.path(sess.boards.head)}
+    src = _signal_source(sess, take, "ceiling")
+
+    def run() -> None:
+        from rig.media.video import probe_video
+
+        info = probe_video(video)
+        check_roi(src, info.width, info.height)
+        reducer = SignalReducer(src)
+        run_track(video, inputs["intrinsics"], inputs["room"], inputs["head_board"], paths.track_csv, config=config,
+                  progress=progress, plot=plot, allow_truncated=allow_truncated, also=reducer.add)
+        save_signal(paths.ceiling_signal, reducer.rows(), info.fps, (info.width, info.height))
+
+    settings = {"tracking": to_plain(config), "allow_truncated": allow_truncated, "signal": _signal_settings(src)}
+    outputs = {"track.csv": paths.track_csv, "track.h5": paths.track_h5, "ceiling_signal": paths.ceiling_signal}
+    return Stage("ceiling", paths.folder, inputs, settings, outputs, run)
+
+
+def ceiling_signal_stage(sess: Session, take: Take, paths: TakePaths, *, progress: bool = False) -> Stage:
+    """Only the ceiling's pulse-light reductions (``rig sync SESSION`` of a session not calibrated or tracked).
+
+    Its output is byte for byte the one the ceiling pass writes from the same video, so either may feed sync.
+    """
+    video = sess.path(take.ceiling)
+    src = _signal_source(sess, take, "ceiling")
+
+    def run() -> None:
+        from tqdm import tqdm
+
+        from rig.media.video import decoded_frames, probe_video
+
+        info = probe_video(video)
+        check_roi(src, info.width, info.height)
+        reducer = SignalReducer(src)
+        with tqdm(total=info.frames, unit="frame", desc=f"{take.name} ceiling", disable=not progress,
+                  leave=False) as bar:
+            for frame in decoded_frames(video, buffer=16):
+                reducer.add(frame)
+                bar.update(1)
+        rows = reducer.rows()
+        if len(rows) < info.frames:
+            raise MediaError(f"{video}: truncated or damaged: its header says {info.frames} frames but only "
+                             f"{len(rows)} could be decoded")
+        save_signal(paths.ceiling_signal, rows, info.fps, (info.width, info.height))
+
+    return Stage("ceiling_signal", paths.folder, {"ceiling_video": video}, {"signal": _signal_settings(src)},
+                 {"ceiling_signal": paths.ceiling_signal}, run)
+
+
+def wall_stage(sess: Session, take: Take, paths: TakePaths, size_px: int, *, progress: bool = False) -> Stage:
+    """Reduce the wall's pulse light and every wall frame as clips store it, in one decode of the wall video."""
+    video = sess.path(take.wall)
+    src = _signal_source(sess, take, "wall")
+    spec = sess.cameras.wall
+
+    def run() -> None:
+        from tqdm import tqdm
+
+        from rig.media.video import decoded_frames, probe_video
+
+        info = probe_video(video)
+        check_roi(src, info.width, info.height)
+        transform = wall_transform(spec, size_px, (info.width, info.height))
+        reducer = SignalReducer(src)
+        n = 0
+        with atomic_path(paths.wall_frames) as tmp, tmp.open("wb") as fh, \
+                tqdm(total=info.frames, unit="frame", desc=f"{take.name} wall", disable=not progress,
+                     leave=False) as bar:
+            for frame in decoded_frames(video, buffer=16):
+                reducer.add(frame)
+                fh.write(np.ascontiguousarray(transform(frame), dtype=np.float32).tobytes())
+                n += 1
+                bar.update(1)
+            if n < info.frames:
+                raise MediaError(f"{video}: truncated or damaged: its header says {info.frames} frames but only "
+                                 f"{n} could be decoded")
+        save_signal(paths.wall_signal, reducer.rows(), info.fps, (info.width, info.height))
+
+    settings = {"signal": _signal_settings(src), "frames": {"size_px": size_px, "crop": to_plain(spec.crop)}}
+    outputs = {"wall_signal": paths.wall_signal, "wall_frames": paths.wall_frames}
+    return Stage("wall", paths.folder, {"wall_video": video}, settings, outputs, run)
+
+
+def load_wall_frames(path: Path, size_px: int) -> np.ndarray:
+    """The wall pass's reduced frames -> ``(N, S, S, 3) float32`` RGB (memory-mapped, read-only)."""
+    frame_bytes = size_px * size_px * 3 * 4
+    size = path.stat().st_size
+    if size % frame_bytes:
+        raise MediaError(f"{path}: {size} bytes is not a whole number of {size_px}x{size_px} frames")
+    return np.memmap(path, dtype=np.float32, mode="r", shape=(size // frame_bytes, size_px, size_px, 3))
+
+
+def sync_stage(sess: Session, take: Take, paths: TakePaths, *, config: PulseConfig | None = None,
+               max_drift_ppm: float = 1000.0, plot: bool = True) -> Stage:
+    """Find the pulses in both passes' signals and fit the clock model (no decoding)."""
+    cfg = config or PulseConfig()
+    wall_src, ceil_src = _signal_source(sess, take, "wall"), _signal_source(sess, take, "ceiling")
+    pulse_s = sess.pulse_light.pulse_s
+    inputs = {"wall_signal": paths.wall_signal, "ceiling_signal": paths.ceiling_signal}
+    for name, ts in (("wall_timestamps", wall_src.timestamps), ("ceiling_timestamps", ceil_src.timestamps)):
+        if ts is not None:
+            inputs[name] = ts
+
+    def run() -> None:
+        datas = []
+        for src, path in ((wall_src, paths.wall_signal), (ceil_src, paths.ceiling_signal)):
+            rows, fps, size = load_signal(path)
+            datas.append(stream_data(src, rows, fps, size, pulse_s))
+        result = sync_signals(wall_src, datas[0], ceil_src, datas[1], pulse_s=pulse_s, config=cfg,
+                              max_drift_ppm=max_drift_ppm)
+        write_sync_outputs(result, paths.sync_json, plot=plot)
+
+    def source_settings(src: SignalSource) -> dict[str, Any]:
+        return {"roi_px": list(src.roi_px) if src.roi_px is not None else None, "bands": src.bands,
+                "shutter": src.shutter, "readout": src.readout, "surround": src.surround}
+
+    settings = {"pulse_s": pulse_s, "max_drift_ppm": max_drift_ppm, "detector": to_plain(cfg),
+                "wall": source_settings(wall_src), "ceiling": source_settings(ceil_src)}
+    return Stage("sync", paths.folder, inputs, settings, {"sync.json": paths.sync_json}, run)

@@ -1,0 +1,137 @@
+"""The one take loop: a session's takes, each brought up to date stage by stage; a failure is described, not raised.
+
+``rig track SESSION`` and ``rig sync SESSION`` run it on their stages; ``rig process`` on all of them.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from nlos_core.errors import ConfigError, UserError
+from rig.groundtruth.track import TrackConfig
+from rig.package.take import PackageConfig
+from rig.pipeline.stages import Stage, ceiling_signal_stage, ceiling_stage, ensure, sync_stage, wall_stage
+from rig.session.layout import SessionLayout, TakePaths, session_layout
+from rig.session.manifest import NAME_PATTERN, Session, Take, load_session
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TakeRef:
+    """One take of one session, as the loop meets it."""
+
+    session: Session
+    take: Take
+    layout: SessionLayout
+
+    @property
+    def label(self) -> str:
+        return f"{self.layout.session}/{self.take.name}"
+
+    @property
+    def paths(self) -> TakePaths:
+        return self.layout.take(self.take.name)
+
+
+@dataclass
+class TakeOutcome:
+    """What happened to one take: its status is ``ok``, ``failed`` or ``excluded``."""
+
+    session: str
+    take: str
+    status: str = "ok"
+    reason: str = ""
+    notes: list[str] = field(default_factory=list)
+    clips: int | None = None
+    diagnostic: Path | None = None
+
+
+def session_takes(session: Path, *, takes: Sequence[str] | None = None, work: Path | None = None,
+                  dataset: Path | None = None) -> list[TakeRef]:
+    """A session's takes (or those named) with the folder their results go to."""
+    sess = load_session(Path(session))
+    name = sess.label
+    if not NAME_PATTERN.match(name):
+        raise ConfigError(sess.manifest, "name", f"{name!r} cannot name a folder (letters, digits, '_', '-' or '.'; "
+                                                 "with no name, the session folder's name is used)")
+    known = [t.name for t in sess.takes]
+    unknown = sorted(set(takes or []) - set(known))
+    if unknown:
+        raise ConfigError(sess.manifest, "takes", f"no take called {unknown[0]!r} (takes: {', '.join(known)})")
+    layout = session_layout(Path(session), name, work=work, dataset=dataset)
+    return [TakeRef(sess, t, layout) for t in sess.takes if not takes or t.name in takes]
+
+
+def _diagnostic(ref: TakeRef, stage: str) -> Path | None:
+    """After a failure: a plot a person can look at (the pulse signals, or the tracking coverage)."""
+    from rig.package.diagnostics import signal_plot, track_coverage_plot
+
+    try:
+        if stage == "ceiling" and ref.paths.track_csv.is_file():
+            return track_coverage_plot(ref.paths.track_csv, ref.paths.folder / "failed_track.png")
+        if stage in ("sync", "wall", "ceiling"):
+            return signal_plot({cam: path for cam, path in (("wall", ref.paths.wall_signal),
+                                                           ("ceiling", ref.paths.ceiling_signal)) if path.is_file()},
+                               ref.paths.folder / "failed_signals.png", title=ref.label)
+    except (UserError, OSError, ValueError) as exc:
+        log.debug("no diagnostic plot for %s: %s", ref.label, exc)
+    return None
+
+
+def prepare_take(ref: TakeRef, *, track_config: TrackConfig, size_px: int, progress: bool = False,
+                 stages: Sequence[str] = ("ceiling", "wall", "sync"), plot: bool = True,
+                 max_drift_ppm: float = 1000.0, raise_errors: bool = False, allow_truncated: bool = False
+                 ) -> TakeOutcome:
+    """Bring a take's cached stages up to date -> its outcome (a failure is caught and described, not raised)."""
+    out = TakeOutcome(str(ref.layout.session), ref.take.name)
+    context = f"{ref.label}: "
+    builders: dict[str, Callable[[], Stage]] = {
+        "ceiling": lambda: ceiling_stage(ref.session, ref.take, ref.paths, track_config, progress=progress,
+                                         plot=plot, allow_truncated=allow_truncated),
+        "ceiling_signal": lambda: ceiling_signal_stage(ref.session, ref.take, ref.paths, progress=progress),
+        "wall": lambda: wall_stage(ref.session, ref.take, ref.paths, size_px, progress=progress),
+        "sync": lambda: sync_stage(ref.session, ref.take, ref.paths, max_drift_ppm=max_drift_ppm, plot=plot),
+    }
+    for name in stages:
+        try:
+            why = ensure(builders[name](), context=context)
+        except UserError as exc:
+            if raise_errors:
+                raise
+            out.status, out.reason = "failed", f"{name}: {exc}"
+            out.diagnostic = _diagnostic(ref, name)
+            return out
+        if why is not None:
+            out.notes.append(f"{name} {'computed' if why == 'no earlier result' else 'recomputed: ' + why}")
+    return out
+
+
+def _prepare_session(refs: list[TakeRef], track_config: TrackConfig, size_px: int, progress: bool
+                     ) -> list[TakeOutcome]:
+    return [prepare_take(r, track_config=track_config, size_px=size_px, progress=progress) for r in refs]
+
+
+def track_session(session: Path, *, takes: list[str] | None = None, config: TrackConfig | None = None,
+                  progress: bool = False, plot: bool = True, allow_truncated: bool = False, work: Path | None = None
+                  ) -> list[TakeOutcome]:
+    """``rig track SESSION``: the ceiling pass of every take (or those named), reused where current.
+
+    The first failing take raises: a person tracking one session wants its error, not a table.
+    """
+    refs = session_takes(Path(session), takes=takes, work=work)
+    cfg = config or TrackConfig()
+    return [prepare_take(r, track_config=cfg, size_px=PackageConfig().size_px, progress=progress, plot=plot,
+                         stages=("ceiling",), raise_errors=True, allow_truncated=allow_truncated) for r in refs]
+
+
+def sync_session(session: Path, *, takes: list[str] | None = None, progress: bool = False, plot: bool = True,
+                 max_drift_ppm: float = 1000.0, work: Path | None = None) -> list[TakeOutcome]:
+    """``rig sync SESSION``: the pulse signals of both videos and the sync of every take (or those named)."""
+    refs = session_takes(Path(session), takes=takes, work=work)
+    return [prepare_take(r, track_config=TrackConfig(), size_px=PackageConfig().size_px, progress=progress,
+                         plot=plot, max_drift_ppm=max_drift_ppm, stages=("ceiling_signal", "wall", "sync"),
+                         raise_errors=True) for r in refs]
