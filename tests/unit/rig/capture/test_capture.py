@@ -32,7 +32,7 @@ from rig.cli import main
 from rig.media.rawvideo import RawVideoWriter
 from rig.media.timestamps import load_timestamps
 from rig.session.manifest import CameraSettings, CameraSpec, load_session
-from tests.rig.conftest import TimestampsFactory
+from tests.unit.rig.conftest import TimestampsFactory
 
 W, H = 64, 48
 

@@ -24,7 +24,7 @@ from model.errors import ModelInputError
 from model.train import add_train_arguments, config_from_args, predict, tracking_loss, train, validate
 from rig.cli import build_parser, main
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 # Narrow encoders (ResNet-18 of width 8: 8-64 channels instead of 64-512) and hidden 16 keep the steps fast and
 # the checkpoints small (about 1 MB instead of 270 MB); what the tests check does not depend on the width.

@@ -18,9 +18,9 @@ from torch.utils.data import DataLoader, DistributedSampler
 from model.data import ClipWindows, load_clip, splits
 from model.errors import ModelInputError
 from model.train import _EpochKeys
-from tests.model.conftest import SYNTH_FRAMES, SYNTH_SIZE, SYNTH_TAKES
+from tests.unit.model.conftest import SYNTH_FRAMES, SYNTH_SIZE, SYNTH_TAKES
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 def test_load_clip_gives_the_contract_arrays(synthetic_dataset: Path) -> None:

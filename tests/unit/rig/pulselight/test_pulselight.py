@@ -39,11 +39,11 @@ from rig.pulselight.client import (
 from rig.session.init import init_session
 from rig.session.manifest import PulseLight
 from rig.sim.pulse_device import DeviceFault, SimulatedPulseLight, simulated_pulse_light
-from tests.rig.conftest import ManifestEditor
+from tests.unit.rig.conftest import ManifestEditor
 
 TIMEOUT_S = 0.15
 SPACING_TOL_US = 15_000  # the simulator is a Python thread on two busy cores
-FIRMWARE = Path(__file__).resolve().parents[2] / "firmware" / "pulse_light"
+FIRMWARE = Path(__file__).resolve().parents[4] / "firmware" / "pulse_light"
 
 
 def client(dev: SimulatedPulseLight | str, *, timeout_s: float = TIMEOUT_S, retries: int = 2,
