@@ -60,7 +60,7 @@ def test_board_pose_file(cal: Path, truth: RigidTransform, tmp_path: Path, capsy
     assert "residual" in stdout and "above the floor" in stdout and "tilt" in stdout
     room = load_room(out)
     assert room.room_size_m == (3.0, 2.5)
-    # 9.0 mm, 0.17 deg measured (see tests/calibration/test_room_pose.py).
+    # 9.0 mm, 0.17 deg measured (see tests/unit/calibration/test_room_pose.py).
     assert_close(room.T_room_from_cam, truth, 13.0, 0.25)
     data = yaml.safe_load(out.read_text())
     assert set(CONTRACT_EXTRAS) <= set(data)

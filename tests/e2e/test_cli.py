@@ -1,9 +1,12 @@
-"""The ``rig`` command end to end: exit codes and messages, never a traceback for a user mistake."""
+"""The ``rig`` command end to end (version, help, init, check, simulate): exit codes and messages, never a traceback
+for a user mistake."""
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 
@@ -72,3 +75,16 @@ def test_simulate_lossy_writes_mjpg(tmp_path: Path) -> None:
     assert (tmp_path / "s" / "raw" / "take01" / "wall.avi").is_file()
     assert (tmp_path / "s" / "raw" / "take01" / "ceiling.avi").is_file()
     assert rig("check", str(tmp_path / "s")).returncode == 0
+
+
+def test_killed_simulation_leaves_no_session(tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "simulate", str(out), "--preset", "tiny", "-q"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 30
+    while not (tmp_path / "killed.partial" / "raw").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert (tmp_path / "killed.partial").exists()
+    assert not out.exists()

@@ -1,9 +1,9 @@
-"""`rig live`: frames preprocessed as packaging does, one CSV row per tracked frame, Ctrl-C keeps the track."""
+"""`rig live`: one CSV row per tracked frame, user errors, Ctrl-C keeps the track (frames preprocessed as packaging
+does: tests/stages/test_live_frames.py)."""
 
 from __future__ import annotations
 
 import csv
-import json
 import os
 import shutil
 import signal
@@ -22,14 +22,11 @@ from rig.cli import main
 from rig.live.frames import video_frames
 from rig.session.manifest import load_session
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
 REPO = Path(__file__).resolve().parents[2]
 WARMUP = 3
 SIZE = 32
-
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> None:
-    torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
@@ -87,21 +84,6 @@ def test_video_track_has_a_row_per_tracked_frame(checkpoint: Path, example_sessi
     rows4 = read_track(out4)
     assert [r["frame"] for r in rows4] == [r["frame"] for r in rows]
     np.testing.assert_allclose([[float(r["x_route"]), float(r["y_route"])] for r in rows4], route, atol=2e-5)
-
-
-def test_frames_are_the_packaged_clip_frames(example_session: Path, tmp_path: Path) -> None:
-    session = tmp_path / "example"
-    shutil.copytree(example_session, session)
-    dataset = tmp_path / "dataset"
-    assert main(["process", "-q", "--no-report", str(session), "--out", str(dataset), "--min-markers", "3",
-                 "--clip-frames", "50"]) == 0
-    clip = json.loads((dataset / "manifest.json").read_text())["clips"][-1]
-    a, b = clip["wall_frames"]
-    video = np.load(dataset / "real-shot" / str(clip["id"]) / "video_128.npy")
-    sess = load_session(session)
-    live = [f.image for f in video_frames(sess.path(sess.take("take01").wall), spec=sess.cameras.wall)]
-    assert video.shape == (3, b - a, 128, 128)
-    np.testing.assert_array_equal(np.stack(live[a:b], axis=1), video)
 
 
 def test_user_errors(checkpoint: Path, example_session: Path, tmp_path: Path,

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from calibration.boards import CharucoSpec, MarkerBoard, aruco_dictionary, load_board, load_charuco
+from calibration.boards import MarkerBoard, aruco_dictionary, load_board, load_charuco
 from rig.calibrate.markers import SheetError, marker_side_px, quiet_zone_warnings, render_sheet
 from rig.cli import main
 
@@ -113,12 +113,6 @@ def test_board_too_big_for_the_paper(tmp_path: Path, example_session: Path,
     assert not (tmp_path / "out").exists()
     with pytest.raises(SheetError, match="LETTER"):
         render_sheet(load_board(board), paper="letter")
-
-
-def test_head_board_fits_a3_and_small_charuco_fits_a4() -> None:
-    sheet = render_sheet(CharucoSpec(5, 4, 0.03, 0.022, "DICT_4X4_50"), dpi=100, paper="a4")
-    assert sheet.page_mm in ((210.0, 297.0), (297.0, 210.0))
-    assert sheet.image.shape == (round(sheet.page_mm[1] / 25.4 * 100), round(sheet.page_mm[0] / 25.4 * 100))
 
 
 def test_markers_without_a_quiet_zone_warn(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:

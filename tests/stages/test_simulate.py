@@ -1,14 +1,11 @@
 """A simulated session is a real session: its files open and match the contracts, and its ground
-truth agrees with what was rendered into the videos."""
+truth agrees with what was rendered into the videos (``sim_session``, simulated once per run, and the committed
+example). A killed `rig simulate` is in tests/e2e/test_cli.py."""
 
 from __future__ import annotations
 
 import csv
 import json
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -204,19 +201,6 @@ def test_wall_changes_with_position_but_faintly(example_session: Path) -> None:
 def test_config_saved_beside_output_loads_back(sim_session: Path) -> None:
     cfg = build_config("default", sim_session / "truth" / "sim_config.yaml")
     assert cfg.seed == 7 and cfg.ceiling.drop_frames == (40, 41, 90)
-
-
-def test_killed_simulation_leaves_no_session(tmp_path: Path) -> None:
-    out = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "simulate", str(out), "--preset", "tiny", "-q"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 30
-    while not (tmp_path / "killed.partial" / "raw").exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert (tmp_path / "killed.partial").exists()
-    assert not out.exists()
 
 
 def test_truth_files_are_plain_csv_and_json(sim_session: Path) -> None:

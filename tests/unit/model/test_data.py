@@ -18,7 +18,7 @@ from torch.utils.data import DataLoader, DistributedSampler
 from model.data import ClipWindows, load_clip, splits
 from model.errors import ModelInputError
 from model.train import _EpochKeys
-from tests.unit.model.conftest import SYNTH_FRAMES, SYNTH_SIZE, SYNTH_TAKES
+from tests.conftest import SYNTH_FRAMES, SYNTH_SIZE, SYNTH_TAKES
 
 REPO = Path(__file__).resolve().parents[3]
 

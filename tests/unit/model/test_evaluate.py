@@ -1,4 +1,5 @@
-"""Evaluation of a checkpoint: whole clips, tracking stage only, per-clip metrics, outputs, CLI errors."""
+"""Evaluation of a checkpoint: whole clips, tracking stage only, per-clip metrics, outputs (`rig evaluate` itself:
+tests/e2e/test_evaluate_cli.py)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,6 @@ from model.checkpoint import save_checkpoint
 from model.data import load_clip, to_frames
 from model.evaluate import evaluate, resolve_checkpoint, write_outputs
 from model.metrics import METRIC_KEYS, clip_metrics
-from rig.cli import main
 
 TEST4 = "test: ['0000-0003']\nval: ['0004']\ntrain: ['0005']\n"
 # PAC-Net with narrow encoders (ResNet-18 of width 8) and hidden 16: a 3 MB checkpoint instead of 180 MB.
@@ -124,38 +124,3 @@ def test_run_folder_means_best(tmp_path: Path, pac_ckpt: Path) -> None:
     run.mkdir()
     (run / "best.pt").write_bytes(pac_ckpt.read_bytes())
     assert resolve_checkpoint(run) == run / "best.pt"
-
-
-def test_cli_writes_results(pac_ckpt: Path, synthetic_dataset: Path, tmp_path: Path,
-                            capsys: pytest.CaptureFixture[str]) -> None:
-    code = main(["evaluate", str(pac_ckpt.parent), str(synthetic_dataset), "--out", str(tmp_path / "ev"), "-q"])
-    out = capsys.readouterr().out
-    assert code == 0
-    assert "PAC-Net + Warm-up" in out and "RMS_x" in out
-    assert (tmp_path / "ev" / "metrics.csv").is_file() and (tmp_path / "ev" / "trajectories_00.png").is_file()
-
-
-def test_cli_user_errors(pac_ckpt: Path, synthetic_dataset: Path, tmp_path: Path,
-                         capsys: pytest.CaptureFixture[str]) -> None:
-    missing = tmp_path / "nope.pt"
-    assert main(["evaluate", str(missing), str(synthetic_dataset), "-q"]) == 2
-    err = capsys.readouterr().err
-    assert "nope.pt" in err and "not found" in err and "Traceback" not in err
-
-    empty = tmp_path / "empty"
-    (empty / "real-shot").mkdir(parents=True)
-    assert main(["evaluate", str(pac_ckpt), str(empty), "-q"]) == 2
-    assert "no clip folders" in capsys.readouterr().err
-
-    wrong = tmp_path / "wrong.pt"
-    wrong.write_text("not a checkpoint\n")
-    assert main(["evaluate", str(wrong), str(synthetic_dataset), "-q"]) == 2
-    assert "wrong.pt" in capsys.readouterr().err
-
-    bare = tmp_path / "bare.pt"
-    torch.save(build_model("pacnet", **PAC).state_dict(), bare)
-    assert main(["evaluate", str(bare), str(synthetic_dataset), "-q"]) == 2
-    assert "bare state dict" in capsys.readouterr().err
-
-    assert main(["evaluate", str(pac_ckpt), str(synthetic_dataset), "--device", "gpu7", "-q"]) == 2
-    assert "device" in capsys.readouterr().err

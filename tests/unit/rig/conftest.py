@@ -1,20 +1,22 @@
-"""Fixtures for the rig tests: tiny real videos, timestamps CSVs and complete session folders."""
+"""Fixtures for the rig unit tests: tiny real videos, timestamps CSVs and complete session folders.
+
+(``edit_manifest``, which the e2e tests use too, is in tests/conftest.py.)
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
-import yaml
 
 from calibration.camera import CameraIntrinsics, save_camera_info
 from calibration.room import RigidTransform, RoomCalibration, save_room
 from rig.media.timestamps import FrameTimestamps, save_timestamps
 from rig.media.video import VideoWriter
 from rig.session.init import init_session
+from tests.conftest import read_manifest, write_manifest
 
 WALL_SIZE = (64, 48)
 CEILING_SIZE = (64, 48)
@@ -26,7 +28,6 @@ ROOM_SIZE = (4.0, 3.0)
 
 VideoFactory = Callable[..., Path]
 TimestampsFactory = Callable[..., Path]
-ManifestEditor = Callable[[Path, Callable[[dict[str, Any]], None]], None]
 
 
 @pytest.fixture
@@ -62,29 +63,6 @@ def make_timestamps() -> TimestampsFactory:
         return path
 
     return make
-
-
-def read_manifest(folder: Path) -> dict[str, Any]:
-    """The session.yaml of ``folder`` as plain data (comments dropped)."""
-    data = yaml.safe_load((folder / "session.yaml").read_text(encoding="utf-8"))
-    assert isinstance(data, dict)
-    return data
-
-
-def write_manifest(folder: Path, data: dict[str, Any]) -> None:
-    (folder / "session.yaml").write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
-
-
-@pytest.fixture
-def edit_manifest() -> ManifestEditor:
-    """-> ``edit(folder, change)``: load session.yaml, let ``change`` mutate the dict, write it back."""
-
-    def edit(folder: Path, change: Callable[[dict[str, Any]], None]) -> None:
-        data = read_manifest(folder)
-        change(data)
-        write_manifest(folder, data)
-
-    return edit
 
 
 def intrinsics(size: tuple[int, int]) -> CameraIntrinsics:

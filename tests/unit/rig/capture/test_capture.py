@@ -1,4 +1,5 @@
-"""Cameras: file replay (frames, sensor numbers, pacing, drops), settings reports and checks, stalls, devices."""
+"""Cameras: file replay (frames, sensor numbers, pacing, drops), settings reports and checks, stalls, devices
+(`rig cameras` itself: tests/e2e/test_cameras_cli.py)."""
 
 from __future__ import annotations
 
@@ -28,7 +29,6 @@ from rig.capture import (
 from rig.capture.camera import SensorCounter
 from rig.capture.opencv_camera import OpenCVCamera, ThreadedCamera
 from rig.capture.v4l2 import parse_formats
-from rig.cli import main
 from rig.media.rawvideo import RawVideoWriter
 from rig.media.timestamps import load_timestamps
 from rig.session.manifest import CameraSettings, CameraSpec, load_session
@@ -394,17 +394,6 @@ def test_missing_sources_are_clear_errors(tmp_path: Path) -> None:
         open_camera(_spec(source="x.rawv"), name="wall", folder=tmp_path).read()
     assert [source_kind(s) for s in (0, "2", "/dev/video0", "rtsp://cam/1", "raw/w.rawv")] == \
         ["device", "device", "device", "stream", "file"]
-
-
-def test_rig_cameras_without_cameras_says_so(capsys: pytest.CaptureFixture[str]) -> None:
-    if list(Path("/dev").glob("video*")):
-        pytest.skip("this machine has video devices")
-    assert list_devices() == []
-    assert main(["cameras"]) == 0
-    out = capsys.readouterr().out
-    assert "no video devices found" in out and "hint:" in out
-    assert main(["cameras", "--probe"]) == 0
-    assert "no video devices found" in capsys.readouterr().out
 
 
 def test_device_nodes_are_listed_with_sysfs_names(tmp_path: Path) -> None:

@@ -350,3 +350,14 @@ def test_clean_track_record_checks_its_invariants() -> None:
         CleanTrack(xyz, no, no, no, CleanConfig())
     with pytest.raises(ValueError, match=r"flagged must have shape \(3,\)"):
         CleanTrack(xyz, yes, no, np.zeros(2, dtype=bool), CleanConfig())
+
+
+def test_cleaning_fills_nine_but_not_ten() -> None:
+    n = 60
+    xyz = np.column_stack([np.linspace(0, 1, n), np.linspace(1, 2, n), np.full(n, 1.7)])
+    valid = np.ones(n, dtype=bool)
+    valid[10:19] = False  # 9 missing
+    valid[30:40] = False  # 10 missing
+    cleaned = clean_track(np.where(valid[:, None], xyz, np.nan), valid, 25.0, CleanConfig())
+    assert cleaned.filled[10:19].all() and not cleaned.filled[30:40].any()
+    assert np.allclose(cleaned.xyz_m[10:19], xyz[10:19])

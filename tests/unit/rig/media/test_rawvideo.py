@@ -20,7 +20,7 @@ from rig.media.rawvideo import HEADER_BYTES, MAGIC, RawVideoReader, RawVideoWrit
 from rig.media.video import CODECS, VideoWriter, decoded_frames, iter_frames, open_video, probe_video, read_all_frames
 from rig.session.check import check_session
 from rig.session.manifest import load_session
-from tests.unit.rig.conftest import ManifestEditor
+from tests.conftest import ManifestEditor
 
 REPO = Path(__file__).resolve().parents[4]
 W, H = 64, 48

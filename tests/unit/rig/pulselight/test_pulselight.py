@@ -1,7 +1,7 @@
 """The pulse light host driver (real pyserial) against the simulated board on a pseudo-terminal.
 
-Also the firmware itself, compiled for this PC with a tiny Arduino shim, on a pty (skipped without g++),
-and ``rig pulse``. Timeouts are short so the file runs in seconds.
+Also the firmware itself, compiled for this PC with a tiny Arduino shim, on a pty (skipped without g++).
+Timeouts are short so the file runs in seconds.
 """
 
 from __future__ import annotations
@@ -14,13 +14,11 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 import serial
 
 from nlos_core.errors import ConfigError
-from rig.cli import main
 from rig.pulselight.client import (
     NoAnswer,
     PortBusy,
@@ -36,10 +34,8 @@ from rig.pulselight.client import (
     read_pulse_log,
     write_pulse_log,
 )
-from rig.session.init import init_session
 from rig.session.manifest import PulseLight
 from rig.sim.pulse_device import DeviceFault, SimulatedPulseLight, simulated_pulse_light
-from tests.unit.rig.conftest import ManifestEditor
 
 TIMEOUT_S = 0.15
 SPACING_TOL_US = 15_000  # the simulator is a Python thread on two busy cores
@@ -266,44 +262,6 @@ def test_closed_client_and_lost_port() -> None:
 def test_a_url_port_with_no_device_is_not_mistaken_for_one() -> None:
     with pytest.raises(WrongFirmware, match=r"loop://.*answered 'PING 1'"):
         client("loop://").open()  # pyserial's loopback echoes the commands
-
-
-# -- the CLI ---------------------------------------------------------------------------------------------------
-
-def test_cli_checks_and_fires_a_mark(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                     edit_manifest: ManifestEditor) -> None:
-    folder = tmp_path / "lab"
-    init_session(folder)
-    with simulated_pulse_light() as dev:
-        def use_sim(data: dict[str, Any]) -> None:
-            data["pulse_light"] = {"port": dev.port, "baud": 115200, "pulse_s": 0.02, "gap_s": 0.023, "pulses": 3}
-
-        edit_manifest(folder, use_sim)
-        assert main(["pulse", str(folder), "--timeout", "0.2"]) == 0
-        out = capsys.readouterr().out
-        assert f"pulse light on {dev.port} at 115200 baud: NLOSPULSE 1.0" in out and "ping round trip" in out
-        assert dev.pulses == []
-
-        log_csv = tmp_path / "pulses.csv"
-        assert main(["pulse", str(folder), "--fire", "--count", "2", "--every", "0.05", "--log", str(log_csv)]) == 0
-        out = capsys.readouterr().out
-        assert "mark 2/2: 3 pulses of 20 ms, 23 ms dark between" in out
-        assert len(dev.pulses) == 6
-        rows = read_pulse_log(log_csv)
-        assert [m for m, _ in rows] == ["mark1"] * 3 + ["mark2"] * 3
-        assert [r.device_us for _, r in rows] == [p.on_us for p in dev.pulses]
-
-
-def test_cli_errors_name_the_port(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    missing = str(tmp_path / "ttyUSB9")
-    assert main(["pulse", "--port", missing]) == 2
-    err = capsys.readouterr().err
-    assert f"rig pulse: error: pulse light on {missing}: no such serial port" in err and "Traceback" not in err
-    with simulated_pulse_light("silent") as dev:
-        assert main(["pulse", "--port", dev.port, "--timeout", "0.1", "--boot-s", "0.2"]) == 2
-        assert f"pulse light on {dev.port}: no answer to PING" in capsys.readouterr().err
-    assert main(["pulse", "--port", missing, "--fire", "--count", "0"]) == 2
-    assert "--count" in capsys.readouterr().err
 
 
 # -- the firmware source, compiled for this PC -----------------------------------------------------------------
