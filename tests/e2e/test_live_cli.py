@@ -9,8 +9,10 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 import pytest
@@ -101,6 +103,13 @@ def test_user_errors(checkpoint: Path, example_session: Path, tmp_path: Path,
     assert not out.exists() and not list(tmp_path.glob("*.partial"))  # no track from a source that never opened
 
 
+def _collect(stream: IO[str] | None, lines: list[str]) -> None:
+    """Read ``stream`` line by line into ``lines`` until it closes."""
+    assert stream is not None
+    for line in stream:
+        lines.append(line)
+
+
 def test_camera_session_stops_cleanly_on_ctrl_c(checkpoint: Path, example_session: Path, tmp_path: Path) -> None:
     session = tmp_path / "example"
     shutil.copytree(example_session, session, ignore=shutil.ignore_patterns("processed", "truth"))
@@ -108,19 +117,30 @@ def test_camera_session_stops_cleanly_on_ctrl_c(checkpoint: Path, example_sessio
     text = yaml_path.read_text()
     yaml_path.write_text(text.replace("  wall:\n    source: 0\n", "  wall:\n    source: raw/take01/wall.mkv\n", 1))
     out = tmp_path / "live.csv"
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "live", str(checkpoint), "--session", str(session),
                              "--size", str(SIZE), "--out", str(out), "-q"], cwd=tmp_path, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     partial = out.with_name(out.name + ".partial")
+    # Each position is printed once it is written to the partial CSV (whose buffer reaches the disk only now and
+    # then): Ctrl-C once 8 positions are out, rather than after the first few kilobytes of CSV.
+    printed: dict[str, list[str]] = {"out": [], "err": []}
+    readers = [threading.Thread(target=_collect, args=(stream, printed[name]), daemon=True)
+               for name, stream in (("out", proc.stdout), ("err", proc.stderr))]
+    for reader in readers:
+        reader.start()
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and proc.poll() is None:
-        if partial.is_file() and partial.read_text().count("\n") > 8:
+        if sum(line.startswith("frame ") for line in printed["out"]) >= 8:
             break
-        time.sleep(0.2)
-    assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    assert proc.poll() is None, printed
+    assert partial.is_file()  # the track is streamed under its partial name
     proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=60)
+    proc.wait(timeout=60)
+    for reader in readers:
+        reader.join(timeout=10)
+    stdout, stderr = "".join(printed["out"]), "".join(printed["err"])
     assert proc.returncode == 0, stderr
     assert "stopped (Ctrl-C)" in stdout
     rows = read_track(out)

@@ -78,7 +78,8 @@ def test_default_policy_leaves_covered_marker_frames_out(processed_example: tupl
     # filled when the run is short, splitting the take when it is long; never in a clip as measured.
     session, dataset = processed_example
     copy = tmp_path / "s"
-    shutil.copytree(session, copy, ignore=shutil.ignore_patterns("processed"))
+    # With processed/: the sync is reused; the tracking (three markers) is not what this run asks for, so it is redone.
+    shutil.copytree(session, copy)
     out = tmp_path / "d"
     assert main(["process", "-q", "--no-report", str(copy), "--out", str(out)]) == 0
     strict = json.loads((out / "manifest.json").read_text())["takes"][0]["clean"]
@@ -99,7 +100,7 @@ def test_several_sessions_in_worker_processes(processed_example: tuple[Path, Pat
     copies = []
     for name in ("lab-a", "lab-b"):
         copy = tmp_path / name
-        shutil.copytree(session, copy, ignore=shutil.ignore_patterns("processed"))
+        shutil.copytree(session, copy)  # with processed/: the tracking is reused (the sync, older than the edit, not)
         manifest = yaml.safe_load((copy / "session.yaml").read_text())
         manifest["name"] = name
         (copy / "session.yaml").write_text(yaml.safe_dump(manifest, sort_keys=False))

@@ -189,12 +189,18 @@ def test_diagnosis_spots_swapped_squares(spec: CharucoSpec, frames: list[np.ndar
 
 @pytest.fixture(scope="module")
 def tiny_charuco(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A freshly simulated tiny session (640x480, wide angle) with a 25-frame ChArUco video."""
+    """A freshly simulated tiny session (640x480, wide angle) with a 25-frame ChArUco video.
+
+    Only its calibration is used: the take is cut to a fifth of a second (the calibration files come from their own
+    seeded generator, so the ChArUco frames are those of the preset's 3 s take, pixel for pixel).
+    """
     from rig.sim.config import build_config
     from rig.sim.session import simulate_session
 
     out = tmp_path_factory.mktemp("tiny_charuco") / "session"
-    simulate_session(out, build_config("tiny", overrides={"charuco_frames": 25, "seed": 3}), progress=False)
+    short_take = {"walk_s": 0.2, "lead_in_s": 0.1, "tail_s": 0.1, "start_spread_s": 0.0}
+    simulate_session(out, build_config("tiny", overrides={"charuco_frames": 25, "seed": 3, "timing": short_take}),
+                     progress=False)
     return out
 
 
