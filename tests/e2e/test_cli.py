@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 
 def rig(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "rig.cli", *args], capture_output=True, text=True, cwd=cwd,
@@ -56,6 +58,7 @@ def test_check_of_the_example_session(example_session: Path) -> None:
     assert "take01" in out.stdout
 
 
+@pytest.mark.slow
 def test_simulate_refuses_to_overwrite_and_rejects_unknown_settings(tmp_path: Path) -> None:
     (tmp_path / "keep.txt").write_text("recorded data")
     out = rig("simulate", str(tmp_path), "--preset", "tiny", "-q")

@@ -110,6 +110,7 @@ def _collect(stream: IO[str] | None, lines: list[str]) -> None:
         lines.append(line)
 
 
+@pytest.mark.slow
 def test_camera_session_stops_cleanly_on_ctrl_c(checkpoint: Path, example_session: Path, tmp_path: Path) -> None:
     session = tmp_path / "example"
     shutil.copytree(example_session, session, ignore=shutil.ignore_patterns("processed", "truth"))

@@ -73,6 +73,7 @@ def test_shorter_clips_with_stride_and_high_precision(processed_example: tuple[P
     assert verify(out) == []
 
 
+@pytest.mark.slow
 def test_default_policy_leaves_covered_marker_frames_out(processed_example: tuple[Path, Path], tmp_path: Path) -> None:
     # With all four markers required (the paper's rule), frames with a hand over a marker are not measured:
     # filled when the run is short, splitting the take when it is long; never in a clip as measured.
@@ -92,6 +93,7 @@ def test_default_policy_leaves_covered_marker_frames_out(processed_example: tupl
     assert verify(out) == []
 
 
+@pytest.mark.slow
 def test_several_sessions_in_worker_processes(processed_example: tuple[Path, Path], tmp_path: Path,
                                               capsys: pytest.CaptureFixture[str]) -> None:
     import yaml

@@ -92,6 +92,7 @@ def _wait_frames(take: Path, frames: int, proc: subprocess.Popen[str], timeout_s
     raise AssertionError(f"the recorder did not reach {frames} wall frames in {timeout_s} s")
 
 
+@pytest.mark.slow
 def test_recording_from_files_matches_the_sources(rec_session: Path) -> None:
     result = record_take(rec_session, "walk", config=FAST, pulses=False, skip_preflight=True)
     assert result.ok, result.summary
@@ -126,6 +127,7 @@ def test_recording_from_files_matches_the_sources(rec_session: Path) -> None:
         record_take(rec_session, "walk", config=FAST, pulses=False, skip_preflight=True)
 
 
+@pytest.mark.slow
 def test_preflight_pulses_and_marks_in_real_time(pulse_session: tuple[Path, Any]) -> None:
     folder, dev = pulse_session
     cfg = RecordConfig(lead_s=0.3, trail_s=0.3, preflight_s=0.5, disk_reserve_mb=10.0)
@@ -234,6 +236,7 @@ def test_a_full_disk_stops_with_a_clear_message_and_a_readable_take(rec_session:
     assert check_session(rec_session).ok
 
 
+@pytest.mark.slow
 def test_sigkill_keeps_all_but_the_last_second_and_recovers(rec_session: Path) -> None:
     proc = _cli(rec_session, "--take", "killed", "--no-pulses", "--skip-preflight", "--set", "fsync_every_s=0.5")
     take = rec_session / "raw/killed"
@@ -258,6 +261,7 @@ def test_sigkill_keeps_all_but_the_last_second_and_recovers(rec_session: Path) -
     assert report.ok, report.format()
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_cleanly_fires_the_stop_mark_and_registers(pulse_session: tuple[Path, Any]) -> None:
     folder, dev = pulse_session
     proc = _cli(folder, "--take", "ctrlc", "--skip-preflight", "--lead-s", "0.2", "--trail-s", "0.2")

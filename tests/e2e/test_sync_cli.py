@@ -63,6 +63,7 @@ def test_simulated_session_with_drops_and_timestamps(sim_session: Path, tmp_path
     assert err["wall"] < 0.05 and err["ceiling_beyond"] < 0.02 and err["map"] < err["ceiling_unc"] + 0.02, err
 
 
+@pytest.mark.slow
 def test_contract_command_with_whole_frames(example_session: Path, tmp_path: Path) -> None:
     # No session: the light is found in the frames, the pulse length is the rig's default.
     raw = example_session / "raw" / "take01"
@@ -175,6 +176,7 @@ def test_no_pulse_at_all(sim_session: Path, frames: dict[str, np.ndarray], tmp_p
     assert f"wall ({wall})" in err and "no light pulse found" in err and "Is the pulse light in view" in err
 
 
+@pytest.mark.slow
 def test_bad_options_and_files(sim_session: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     raw = sim_session / "raw" / "take01"
     out = tmp_path / "sync.json"
@@ -218,6 +220,7 @@ def small_session(folder: Path, seed: int, shutter: float, pulses_per_mark: int 
     return simulate_session(folder, cfg).folder
 
 
+@pytest.mark.slow
 def test_whole_frame_exposures_within_five_hundredths_of_a_frame(tmp_path: Path) -> None:
     for codec, target in (("FFV1", 0.05), ("MJPG", 0.15)):
         session = small_session(tmp_path / codec, 101, 1.0, codec=codec)
@@ -226,6 +229,7 @@ def test_whole_frame_exposures_within_five_hundredths_of_a_frame(tmp_path: Path)
         assert err["wall"] < target and err["map"] < target, (codec, err)
 
 
+@pytest.mark.slow
 def test_trains_of_pulses_pin_down_a_short_shutter(tmp_path: Path) -> None:
     # A 0.35 shutter leaves each single onset uncertain by +-0.3 frames; three pulses at each mark, at
     # different phases of the frames, cut the intervals down (this seed: 0.14 frames -> 0.01).

@@ -115,6 +115,7 @@ def test_training_steps_reduce_the_loss(example_dataset: Path, tmp_path: Path,
     assert [r["epoch"] for r in rows(run)] == ["1"] and float(rows(run)[0]["train_loss"]) > 0
 
 
+@pytest.mark.slow
 def test_two_processes_with_gloo_write_one_set_of_checkpoints(synthetic_dataset: Path, tmp_path: Path) -> None:
     split_file = tmp_path / "split.json"  # two validation clips: one per rank
     split_file.write_text(json.dumps({"train": ["0000-0003"], "val": ["0004", "0005"]}))
