@@ -73,14 +73,18 @@ def test_shorter_clips_with_stride_and_high_precision(processed_example: tuple[P
     assert verify(out) == []
 
 
-@pytest.mark.slow
-def test_default_policy_leaves_covered_marker_frames_out(processed_example: tuple[Path, Path], tmp_path: Path) -> None:
+def test_default_policy_leaves_covered_marker_frames_out(processed_example: tuple[Path, Path], tracked_example: Path,
+                                                         tmp_path: Path) -> None:
     # With all four markers required (the paper's rule), frames with a hand over a marker are not measured:
     # filled when the run is short, splitting the take when it is long; never in a clip as measured.
     session, dataset = processed_example
     copy = tmp_path / "s"
-    # With processed/: the sync is reused; the tracking (three markers) is not what this run asks for, so it is redone.
-    shutil.copytree(session, copy)
+    shutil.copytree(session, copy)  # with processed/: the sync is reused
+    # The take tracked with all four markers is `rig track`'s run (tracked_example: the same settings, the same
+    # file as `rig track SESSION` writes), put where `rig process` looks for it: reused too.
+    track = copy / "processed" / "take01" / "track.csv"
+    shutil.copy2(tracked_example, track)
+    shutil.copy2(tracked_example.with_suffix(".h5"), track.with_suffix(".h5"))
     out = tmp_path / "d"
     assert main(["process", "-q", "--no-report", str(copy), "--out", str(out)]) == 0
     strict = json.loads((out / "manifest.json").read_text())["takes"][0]["clean"]

@@ -32,6 +32,7 @@ def test_fewer_markers_accepted_on_request_and_labelled(example_session: Path, t
     assert not (tmp_path / "partial_track.png").exists()
 
 
+@pytest.mark.slow
 def test_window_search_agrees_with_whole_frame_search(tracked_example: Path, example_session: Path,
                                                        tmp_path: Path) -> None:
     out = tmp_path / "full.csv"
