@@ -10,7 +10,10 @@ DATASET/
 ```
 A clip folder is written as ``NNNN.partial`` and renamed when every file in it is complete, so an
 interrupted run never leaves a clip that looks whole. manifest.json is rewritten (atomically) after
-every take; a clip folder not in it is not part of the dataset.
+every take; a clip folder not in it is not part of the dataset. Each take's entry holds the content digest
+of what its clips were made from: :func:`kept_prefix` and :func:`drop_takes_after` keep the takes that are
+unchanged and intact, and forget the rest. Clip ids read from a manifest are checked (:func:`clip_folder`)
+before any file is read or deleted, so a crafted manifest cannot reach outside ``real-shot/``.
 """
 
 from __future__ import annotations
@@ -151,8 +154,11 @@ def verify(dataset: Path) -> list[str]:
         return [f"{dataset}: no {MANIFEST}"]
     problems = []
     for clip in manifest["clips"]:
-        folder = Path(dataset) / SUBSET / clip["id"]
+        folder = clip_folder(dataset, clip.get("id"))
         for name, digest in clip["sha256"].items():
+            if Path(str(name)).name != name:
+                problems.append(f"{folder}: the manifest names a file {name!r} outside the clip folder")
+                continue
             path = folder / name
             if not path.is_file():
                 problems.append(f"{path}: missing")
@@ -161,6 +167,11 @@ def verify(dataset: Path) -> list[str]:
     return problems
 
 def open_manifest(dataset: Path, plain: dict[str, Any], force: bool) -> dict[str, Any]:
+    """The dataset's manifest for a run with settings ``plain`` (a new one when there is none).
+
+    Other settings are refused, naming only those that differ, unless ``force``, which deletes the clips and
+    starts afresh; the same settings in an older form are accepted as they are (and never wiped).
+    """
     manifest = load_manifest(dataset)
     if manifest is not None:
         held = normalize_config(manifest.get("config"))
@@ -174,8 +185,9 @@ def open_manifest(dataset: Path, plain: dict[str, Any], force: bool) -> dict[str
             remove_clips(dataset, manifest["clips"])
             (dataset / MANIFEST).unlink()
             manifest = None
-        else:
-            manifest["config"] = plain  # an older flat form of the same settings
+        elif manifest.get("config") != plain:  # an older (flat) form of the same settings: written in today's form
+            manifest["config"] = plain
+            write_manifest(dataset, manifest)
     if manifest is None:
         manifest = {"format": "NLOS-Track real-shot", "software": {"nlos-rig": package_version()}, "config": plain,
                     "clips": [], "takes": []}

@@ -196,6 +196,7 @@ def wall_stage(sess: Session, take: Take, paths: TakePaths, size_px: int, *, pro
         with atomic_path(paths.wall_frames) as tmp, tmp.open("wb") as fh, \
                 tqdm(total=info.frames, unit="frame", desc=f"{take.name} wall", disable=not progress,
                      leave=False) as bar:
+            fh.write(_npy_header(0, size_px))  # the count is known only at the end: rewritten in place
             for frame in decoded_frames(video, buffer=16):
                 reducer.add(frame)
                 fh.write(np.ascontiguousarray(transform(frame), dtype=np.float32).tobytes())
@@ -204,6 +205,8 @@ def wall_stage(sess: Session, take: Take, paths: TakePaths, size_px: int, *, pro
             if n < info.frames:
                 raise MediaError(f"{video}: truncated or damaged: its header says {info.frames} frames but only "
                                  f"{n} could be decoded")
+            fh.seek(0)
+            fh.write(_npy_header(n, size_px))
         save_signal(paths.wall_signal, reducer.rows(), info.fps, (info.width, info.height))
 
     settings = {"signal": _signal_settings(src), "frames": {"size_px": size_px, "crop": to_plain(spec.crop)}}
@@ -211,13 +214,25 @@ def wall_stage(sess: Session, take: Take, paths: TakePaths, size_px: int, *, pro
     return Stage("wall", paths.folder, {"wall_video": video}, settings, outputs, run)
 
 
+_NPY_HEADER_BYTES = 128
+
+
+def _npy_header(frames: int, size_px: int) -> bytes:
+    """A .npy (format 1.0) header for ``(frames, S, S, 3) float32`` of a fixed length, so it can be rewritten."""
+    text = f"{{'descr': '<f4', 'fortran_order': False, 'shape': ({frames}, {size_px}, {size_px}, 3), }}"
+    text = text.ljust(_NPY_HEADER_BYTES - 10 - 1) + "\n"
+    return b"\x93NUMPY\x01\x00" + len(text).to_bytes(2, "little") + text.encode("latin1")
+
+
 def load_wall_frames(path: Path, size_px: int) -> np.ndarray:
     """The wall pass's reduced frames -> ``(N, S, S, 3) float32`` RGB (memory-mapped, read-only)."""
-    frame_bytes = size_px * size_px * 3 * 4
-    size = path.stat().st_size
-    if size % frame_bytes:
-        raise MediaError(f"{path}: {size} bytes is not a whole number of {size_px}x{size_px} frames")
-    return np.memmap(path, dtype=np.float32, mode="r", shape=(size // frame_bytes, size_px, size_px, 3))
+    try:
+        frames = np.load(path, mmap_mode="r")
+    except (OSError, ValueError) as exc:
+        raise MediaError(f"{path}: not a readable frames file ({exc})") from exc
+    if frames.dtype != np.float32 or frames.ndim != 4 or frames.shape[1:] != (size_px, size_px, 3):
+        raise MediaError(f"{path}: holds {frames.dtype} {frames.shape}, not (N, {size_px}, {size_px}, 3) float32")
+    return frames
 
 
 def sync_stage(sess: Session, take: Take, paths: TakePaths, *, config: PulseConfig | None = None,

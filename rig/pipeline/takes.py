@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -96,18 +97,41 @@ def prepare_take(ref: TakeRef, *, track_config: TrackConfig, size_px: int, progr
         "wall": lambda: wall_stage(ref.session, ref.take, ref.paths, size_px, progress=progress),
         "sync": lambda: sync_stage(ref.session, ref.take, ref.paths, max_drift_ppm=max_drift_ppm, plot=plot),
     }
+    # The passes over the two videos are independent: they run side by side (decoding, OpenCV and hashing let
+    # go of the GIL), then sync, which needs both.
+    passes = [name for name in stages if name != "sync"]
+    with ThreadPoolExecutor(max_workers=max(len(passes), 1)) as pool:
+        running = {name: pool.submit(lambda n: ensure(builders[n](), context=context), name) for name in passes}
+        results = {name: _result(future) for name, future in running.items()}
+    if "sync" in stages and not any(isinstance(r, UserError) for r in results.values()):
+        results["sync"] = _result_now(lambda: ensure(builders["sync"](), context=context))
     for name in stages:
-        try:
-            why = ensure(builders[name](), context=context)
-        except UserError as exc:
+        if name not in results:
+            continue
+        why = results[name]
+        if isinstance(why, UserError):
             if raise_errors:
-                raise
-            out.status, out.reason = "failed", f"{name}: {exc}"
+                raise why
+            out.status, out.reason = "failed", f"{name}: {why}"
             out.diagnostic = _diagnostic(ref, name)
             return out
         if why is not None:
             out.notes.append(f"{name} {'computed' if why == 'no earlier result' else 'recomputed: ' + why}")
     return out
+
+
+def _result(future: Future[str | None]) -> str | UserError | None:
+    try:
+        return future.result()
+    except UserError as exc:
+        return exc
+
+
+def _result_now(run: Callable[[], str | None]) -> str | UserError | None:
+    try:
+        return run()
+    except UserError as exc:
+        return exc
 
 
 def _prepare_session(refs: list[TakeRef], track_config: TrackConfig, size_px: int, progress: bool

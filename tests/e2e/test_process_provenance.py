@@ -171,3 +171,16 @@ def test_an_unreadable_session_is_reported_and_the_others_go_on(processed: tuple
     row = next(line for line in out.splitlines() if line.startswith(f"{bad}/*"))
     assert "failed" in row and "cameras" in row
     assert json.loads((tmp_path / "d" / "manifest.json").read_text())["clips"]
+
+
+def test_a_dataset_written_with_the_flat_cleaning_keys_is_the_same_settings(
+        processed: tuple[Path, Path], tmp_path: Path) -> None:
+    session, dataset = _copy(processed, tmp_path)
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    clean = manifest["config"].pop("clean")
+    manifest["config"].update(clean)  # the form written before `clean` was nested
+    (dataset / "manifest.json").write_text(json.dumps(manifest))
+    before = {p: p.stat().st_mtime_ns for p in (dataset / SUBSET).rglob("*") if p.is_file()}
+    assert main(["process", str(session), "--out", str(dataset), "--force", *CLIP]) == 0  # not refused, not wiped
+    assert {p: p.stat().st_mtime_ns for p in (dataset / SUBSET).rglob("*") if p.is_file()} == before
+    assert json.loads((dataset / "manifest.json").read_text())["config"]["clean"] == clean
