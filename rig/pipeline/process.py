@@ -35,7 +35,7 @@ from rig.package.dataset import (
 )
 from rig.package.take import PackageConfig, TakeInfo, TakeResult, package_take, split_of, write_take_clips
 from rig.pipeline.stages import CODE, load_wall_frames
-from rig.pipeline.takes import TakeOutcome, TakeRef, _prepare_session, session_takes
+from rig.pipeline.takes import TakeOutcome, TakeRef, prepare_session, session_takes
 from rig.session.manifest import Session, load_session
 from rig.sync.io import load_sync
 
@@ -179,7 +179,7 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
         written += len(result.clips)
         if not result.clips:
             o.notes.append(_no_clip_advice(result, config, track_config))
-    for r, _ in [(r, 0) for r in good[:kept]]:
+    for r in good[:kept]:
         o = outcomes[(r.session.label, r.take.name)]
         o.clips = sum(1 for c in manifest["clips"] if (c["session"], c["take"]) == (r.session.label, r.take.name))
         o.notes.append("already in the dataset")
@@ -202,10 +202,10 @@ def _prepare_all(todo: list[list[TakeRef]], track_config: TrackConfig, size_px: 
     """Tracking, the wall pass and sync of every take: the heavy, independent part (worker processes if asked)."""
     if jobs > 1 and len(todo) > 1:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
-            results = list(pool.map(_prepare_session, todo, [track_config] * len(todo), [size_px] * len(todo),
+            results = list(pool.map(prepare_session, todo, [track_config] * len(todo), [size_px] * len(todo),
                                     [False] * len(todo)))
     else:
-        results = [_prepare_session(refs, track_config, size_px, progress) for refs in todo]
+        results = [prepare_session(refs, track_config, size_px, progress) for refs in todo]
     return [(o, r) for refs, outs in zip(todo, results, strict=True) for o, r in zip(outs, refs, strict=True)]
 
 

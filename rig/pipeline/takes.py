@@ -134,7 +134,7 @@ def _result_now(run: Callable[[], str | None]) -> str | UserError | None:
         return exc
 
 
-def _prepare_session(refs: list[TakeRef], track_config: TrackConfig, size_px: int, progress: bool
+def prepare_session(refs: list[TakeRef], track_config: TrackConfig, size_px: int, progress: bool
                      ) -> list[TakeOutcome]:
     return [prepare_take(r, track_config=track_config, size_px=size_px, progress=progress) for r in refs]
 
