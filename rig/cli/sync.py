@@ -32,14 +32,13 @@ def cmd_sync(args: argparse.Namespace) -> int:
 def _sync_session(session: Path, args: argparse.Namespace) -> int:
     import json
 
-    from rig.pipeline import session_takes, sync_session
+    from rig.pipeline import sync_session
 
-    work = Path(args.work) if args.work else None
     outcomes = sync_session(session, takes=args.take, progress=not args.quiet, plot=not args.no_plot,
-                            max_drift_ppm=args.max_drift_ppm, work=work)
-    refs = {r.take.name: r for r in session_takes(session, takes=args.take, work=work)}
+                            max_drift_ppm=args.max_drift_ppm, work=Path(args.work) if args.work else None)
     for o in outcomes:
-        path = refs[o.take].paths.sync_json
+        assert o.paths is not None
+        path = o.paths.sync_json
         data = json.loads(path.read_text(encoding="utf-8"))
         fit = data["ceiling_frame_of_wall_frame"]
         what = "; ".join(o.notes) if o.notes else "up to date (inputs and settings unchanged)"

@@ -38,14 +38,14 @@ def cmd_track(args: argparse.Namespace) -> int:
 
 def _track_session(source: Path, args: argparse.Namespace, config: TrackConfig) -> int:
     from rig.groundtruth.io import load_track_csv
-    from rig.pipeline import session_takes, track_session
+    from rig.pipeline import track_session
 
-    work = Path(args.work) if args.work else None
     outcomes = track_session(source, takes=args.take, config=config, progress=not args.quiet,
-                             plot=not args.no_plot, allow_truncated=args.allow_truncated, work=work)
-    refs = {r.take.name: r for r in session_takes(source, takes=args.take, work=work)}
+                             plot=not args.no_plot, allow_truncated=args.allow_truncated,
+                             work=Path(args.work) if args.work else None)
     for o in outcomes:
-        csv = refs[o.take].paths.track_csv
+        assert o.paths is not None
+        csv = o.paths.track_csv
         t = load_track_csv(csv)
         what = "; ".join(o.notes) if o.notes else "up to date (inputs and settings unchanged)"
         print(f"{o.take}: {what}: {len(t.frame)} frames, {int(t.valid.sum())} measured; {csv}")

@@ -18,7 +18,6 @@ before any file is read or deleted, so a crafted manifest cannot reach outside `
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import logging
@@ -33,7 +32,7 @@ import scipy.io
 
 from nlos_core.atomic import atomic_write
 from nlos_core.config import differences
-from nlos_core.digest import file_digest
+from nlos_core.digest import file_digest, hash_bytes_of
 from nlos_core.errors import ConfigError, MediaError
 from nlos_core.version import package_version
 
@@ -68,14 +67,6 @@ class Clip:
     source: dict[str, Any]
 
 
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with Path(path).open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def write_clip(folder: Path, clip: Clip) -> dict[str, str]:
     """Write one clip folder (via ``<folder>.partial``) -> {file name: sha256}."""
     T = clip.video.shape[1]
@@ -95,7 +86,7 @@ def write_clip(folder: Path, clip: Clip) -> dict[str, str]:
         "route": route, "map_size": np.array([[W, D]], dtype=np.float64), "route_m": clip.route_m,
         "z_m": clip.z_m, "t_s": clip.t_s, "interpolated": clip.interpolated.astype(np.uint8),
         "source": json.dumps(clip.source)}))
-    sums = {p.name: sha256(p) for p in sorted(tmp.iterdir())}
+    sums = {p.name: hash_bytes_of(p) for p in sorted(tmp.iterdir())}
     if folder.exists():
         shutil.rmtree(folder)
     tmp.rename(folder)
@@ -162,7 +153,7 @@ def verify(dataset: Path) -> list[str]:
             path = folder / name
             if not path.is_file():
                 problems.append(f"{path}: missing")
-            elif sha256(path) != digest:
+            elif hash_bytes_of(path) != digest:
                 problems.append(f"{path}: checksum differs from the manifest")
     return problems
 

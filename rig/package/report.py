@@ -29,11 +29,11 @@ def take_report(sess: Session, take: str, result: TakeResult, path: Path, clip_f
     ax.plot(r.xyz_m[:, 0], r.xyz_m[:, 1], color="0.75", lw=0.8)
     ax.scatter(r.xyz_m[ok, 0], r.xyz_m[ok, 1], s=3, color="tab:blue", label="measured")
     ax.scatter(r.xyz_m[r.interpolated, 0], r.xyz_m[r.interpolated, 1], s=10, color="tab:orange", label="filled")
-    for entry in result.clips:
+    for entry in result.entries:
         a, b = entry["wall_frames"]
         ax.plot(r.xyz_m[a:b, 0], r.xyz_m[a:b, 1], lw=2, alpha=0.4)
     ax.set(aspect="equal", xlim=(-0.1, W + 0.1), ylim=(-0.1, D + 0.1), xlabel="x (m)", ylabel="y (m)",
-           title=f"{sess.label}/{take}: {len(result.clips)} clip(s), route at wall frames")
+           title=f"{sess.label}/{take}: {len(result.entries)} clip(s), route at wall frames")
     ax.legend(loc="upper right", fontsize=8)
 
     t_ax = fig.add_subplot(grid[0, 2:])
@@ -42,7 +42,7 @@ def take_report(sess: Session, take: str, result: TakeResult, path: Path, clip_f
     t_ax.fill_between(frames, 0, r.interpolated.astype(float), step="mid", color="tab:orange", alpha=0.8,
                       label="filled")
     t_ax.axvspan(*result.window, color="tab:green", alpha=0.1, label="between the marks")
-    for entry in result.clips:
+    for entry in result.entries:
         a, b = entry["wall_frames"]
         t_ax.plot([a, b], [1.1, 1.1], lw=4)
     t_ax.set(xlabel="wall frame", yticks=[], ylim=(0, 1.3), title="clips (bars), usable and filled frames")

@@ -96,7 +96,7 @@ class TakeInfo:
 class TakeResult:
     """What packaging one take produced: its clips (data, not yet written) and how they were cut.
 
-    ``clip(i)`` makes the ``i``-th :class:`~rig.package.dataset.Clip` on demand; ``entries`` (also ``clips``)
+    ``clip(i)`` makes the ``i``-th :class:`~rig.package.dataset.Clip` on demand; ``entries``
     are their manifest entries, without the dataset-wide id and the checksums.
     """
 
@@ -109,17 +109,12 @@ class TakeResult:
     summary: dict[str, Any]
     entries: list[dict[str, Any]]
     frames: np.ndarray = field(repr=False)
-    fps: float = 25.0
-    info: TakeInfo | None = None
+    fps: float
+    info: TakeInfo
     high_precision: bool = False
-
-    @property
-    def clips(self) -> list[dict[str, Any]]:
-        return self.entries
 
     def clip(self, i: int) -> Clip:
         """The ``i``-th clip's content (its frames rounded as video_128.npy stores them)."""
-        assert self.info is not None
         a, b = self.ranges[i]
         video_f = np.transpose(np.asarray(self.frames[a:b], np.float32), (3, 0, 1, 2))  # (T, S, S, 3) -> (3, T, S, S)
         r = self.route

@@ -22,7 +22,7 @@ from nlos_core.config import read_yaml_mapping, to_plain
 from nlos_core.digest import data_digest, source_digest
 from nlos_core.errors import ConfigError, MediaError, UserError
 from nlos_core.provenance import read_record
-from rig.groundtruth.io import load_track_csv
+from rig.groundtruth.io import TrackTable, load_track_csv
 from rig.groundtruth.track import TrackConfig
 from rig.package.dataset import (
     SUBSET,
@@ -59,10 +59,6 @@ class ProcessSummary:
     def takes(self) -> int:
         return len(self.outcomes)
 
-    @property
-    def takes_skipped(self) -> int:
-        return self.takes_kept
-
     def format(self) -> str:
         head = (f"{self.sessions} session(s), {self.takes} take(s): {self.clips_written} clip(s) written, "
                 f"{self.takes_kept} take(s) already in the dataset, {len(self.failed)} failed")
@@ -87,8 +83,7 @@ def _calibration_errors(sess: Session) -> dict[str, Any]:
     return out
 
 
-def _tracking_stats(track_csv: Path) -> dict[str, Any]:
-    t = load_track_csv(track_csv)
+def _tracking_stats(t: TrackTable) -> dict[str, Any]:
     reproj = t.reproj_px[t.valid]
     return {"frames": len(t.frame), "measured": int(t.valid.sum()),
             "median_reproj_px": float(np.median(reproj)) if len(reproj) else None}
@@ -175,9 +170,9 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
         except UserError as exc:
             o.status, o.reason = "failed", f"package: {exc}"
             continue
-        o.clips = len(result.clips)
-        written += len(result.clips)
-        if not result.clips:
+        o.clips = len(result.entries)
+        written += len(result.entries)
+        if not result.entries:
             o.notes.append(_no_clip_advice(result, config, track_config))
     for r in good[:kept]:
         o = outcomes[(r.session.label, r.take.name)]
@@ -215,10 +210,11 @@ def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: P
     name = sess.label
     stage = staging / f"{name}-{ref.take.name}"
     frames = load_wall_frames(p.wall_frames, config.size_px)
-    result = package_take(frames, load_track_csv(p.track_csv), load_sync(p.sync_json),
-                          json.loads(p.sync_json.read_text(encoding="utf-8")), TakeInfo.of(sess, ref.take.name), config)
+    track = load_track_csv(p.track_csv)
+    result = package_take(frames, track, load_sync(p.sync_json), json.loads(p.sync_json.read_text(encoding="utf-8")),
+                          TakeInfo.of(sess, ref.take.name), config)
     written = write_take_clips(result, stage)
-    stats = _tracking_stats(p.track_csv)
+    stats = _tracking_stats(track)
     calib = _calibration_errors(sess)
     split = split_of(name, ref.take.name, config)
     moves = []

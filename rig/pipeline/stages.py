@@ -31,7 +31,7 @@ from nlos_core.atomic import atomic_path
 from nlos_core.config import to_plain
 from nlos_core.digest import source_digest
 from nlos_core.errors import ConfigError, MediaError
-from nlos_core.provenance import digests, read_record, record_path, why_stale, write_record
+from nlos_core.provenance import digests, record_path, why_stale, write_record
 from rig.groundtruth.track import TrackConfig, run_track
 from rig.package.frames import wall_transform
 from rig.session.layout import TakePaths
@@ -39,7 +39,7 @@ from rig.session.manifest import Session, Take
 from rig.sync.fit import sync_signals
 from rig.sync.pulses import PulseConfig
 from rig.sync.run import camera_source, write_sync_outputs
-from rig.sync.signals import SignalReducer, SignalSource, check_roi, load_signal, save_signal, stream_data
+from rig.sync.signals import SignalReducer, SignalSource, check_roi, load_signal, reduce_video, save_signal, stream_data
 
 log = logging.getLogger(__name__)
 
@@ -85,7 +85,7 @@ class Stage:
 def ensure(stage: Stage, *, context: str = "") -> str | None:
     """Run ``stage`` unless its cached result is provably current -> why it was (re)computed, or None."""
     code = source_digest(CODE[stage.name])
-    if read_record(stage.folder, stage.name) is None and not record_path(stage.folder, stage.name).exists():
+    if not record_path(stage.folder, stage.name).exists():
         # A first run: nothing to compare with, so the inputs are hashed while the stage decodes them (a thread
         # of its own; hashlib lets go of the GIL), not before it.
         with ThreadPoolExecutor(max_workers=1) as pool:
@@ -155,22 +155,7 @@ def ceiling_signal_stage(sess: Session, take: Take, paths: TakePaths, *, progres
     src = _signal_source(sess, take, "ceiling")
 
     def run() -> None:
-        from tqdm import tqdm
-
-        from rig.media.video import decoded_frames, probe_video
-
-        info = probe_video(video)
-        check_roi(src, info.width, info.height)
-        reducer = SignalReducer(src)
-        with tqdm(total=info.frames, unit="frame", desc=f"{take.name} ceiling", disable=not progress,
-                  leave=False) as bar:
-            for frame in decoded_frames(video, buffer=16):
-                reducer.add(frame)
-                bar.update(1)
-        rows = reducer.rows()
-        if len(rows) < info.frames:
-            raise MediaError(f"{video}: truncated or damaged: its header says {info.frames} frames but only "
-                             f"{len(rows)} could be decoded")
+        rows, info = reduce_video(src, progress=progress, desc=f"{take.name} ceiling")
         save_signal(paths.ceiling_signal, rows, info.fps, (info.width, info.height))
 
     return Stage("ceiling_signal", paths.folder, {"ceiling_video": video}, {"signal": _signal_settings(src)},
@@ -184,30 +169,20 @@ def wall_stage(sess: Session, take: Take, paths: TakePaths, size_px: int, *, pro
     spec = sess.cameras.wall
 
     def run() -> None:
-        from tqdm import tqdm
-
-        from rig.media.video import decoded_frames, probe_video
+        from rig.media.video import probe_video
 
         info = probe_video(video)
-        check_roi(src, info.width, info.height)
         transform = wall_transform(spec, size_px, (info.width, info.height))
-        reducer = SignalReducer(src)
-        n = 0
-        with atomic_path(paths.wall_frames) as tmp, tmp.open("wb") as fh, \
-                tqdm(total=info.frames, unit="frame", desc=f"{take.name} wall", disable=not progress,
-                     leave=False) as bar:
+        with atomic_path(paths.wall_frames) as tmp, tmp.open("wb") as fh:
             fh.write(_npy_header(0, size_px))  # the count is known only at the end: rewritten in place
-            for frame in decoded_frames(video, buffer=16):
-                reducer.add(frame)
-                fh.write(np.ascontiguousarray(transform(frame), dtype=np.float32).tobytes())
-                n += 1
-                bar.update(1)
-            if n < info.frames:
-                raise MediaError(f"{video}: truncated or damaged: its header says {info.frames} frames but only "
-                                 f"{n} could be decoded")
+
+            def keep(frame: np.ndarray) -> None:
+                fh.write(np.asarray(transform(frame), np.float32).tobytes())
+
+            rows, _ = reduce_video(src, info=info, progress=progress, desc=f"{take.name} wall", also=keep)
             fh.seek(0)
-            fh.write(_npy_header(n, size_px))
-        save_signal(paths.wall_signal, reducer.rows(), info.fps, (info.width, info.height))
+            fh.write(_npy_header(len(rows), size_px))
+        save_signal(paths.wall_signal, rows, info.fps, (info.width, info.height))
 
     settings = {"signal": _signal_settings(src), "frames": {"size_px": size_px, "crop": to_plain(spec.crop)}}
     outputs = {"wall_signal": paths.wall_signal, "wall_frames": paths.wall_frames}

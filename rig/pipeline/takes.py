@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,6 +49,7 @@ class TakeOutcome:
     notes: list[str] = field(default_factory=list)
     clips: int | None = None
     diagnostic: Path | None = None
+    paths: TakePaths | None = None  # where the take's results are (None for a session that could not be read)
 
 
 def session_takes(session: Path, *, takes: Sequence[str] | None = None, work: Path | None = None,
@@ -88,7 +89,7 @@ def prepare_take(ref: TakeRef, *, track_config: TrackConfig, size_px: int, progr
                  max_drift_ppm: float = 1000.0, raise_errors: bool = False, allow_truncated: bool = False
                  ) -> TakeOutcome:
     """Bring a take's cached stages up to date -> its outcome (a failure is caught and described, not raised)."""
-    out = TakeOutcome(str(ref.layout.session), ref.take.name)
+    out = TakeOutcome(str(ref.layout.session), ref.take.name, paths=ref.paths)
     context = f"{ref.label}: "
     builders: dict[str, Callable[[], Stage]] = {
         "ceiling": lambda: ceiling_stage(ref.session, ref.take, ref.paths, track_config, progress=progress,
@@ -97,14 +98,19 @@ def prepare_take(ref: TakeRef, *, track_config: TrackConfig, size_px: int, progr
         "wall": lambda: wall_stage(ref.session, ref.take, ref.paths, size_px, progress=progress),
         "sync": lambda: sync_stage(ref.session, ref.take, ref.paths, max_drift_ppm=max_drift_ppm, plot=plot),
     }
+    def attempt(name: str) -> str | UserError | None:
+        try:
+            return ensure(builders[name](), context=context)
+        except UserError as exc:
+            return exc
+
     # The passes over the two videos are independent: they run side by side (decoding, OpenCV and hashing let
     # go of the GIL), then sync, which needs both.
     passes = [name for name in stages if name != "sync"]
     with ThreadPoolExecutor(max_workers=max(len(passes), 1)) as pool:
-        running = {name: pool.submit(lambda n: ensure(builders[n](), context=context), name) for name in passes}
-        results = {name: _result(future) for name, future in running.items()}
+        results = dict(zip(passes, pool.map(attempt, passes), strict=True))
     if "sync" in stages and not any(isinstance(r, UserError) for r in results.values()):
-        results["sync"] = _result_now(lambda: ensure(builders["sync"](), context=context))
+        results["sync"] = attempt("sync")
     for name in stages:
         if name not in results:
             continue
@@ -118,20 +124,6 @@ def prepare_take(ref: TakeRef, *, track_config: TrackConfig, size_px: int, progr
         if why is not None:
             out.notes.append(f"{name} {'computed' if why == 'no earlier result' else 'recomputed: ' + why}")
     return out
-
-
-def _result(future: Future[str | None]) -> str | UserError | None:
-    try:
-        return future.result()
-    except UserError as exc:
-        return exc
-
-
-def _result_now(run: Callable[[], str | None]) -> str | UserError | None:
-    try:
-        return run()
-    except UserError as exc:
-        return exc
 
 
 def prepare_session(refs: list[TakeRef], track_config: TrackConfig, size_px: int, progress: bool

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +22,7 @@ from tqdm import tqdm
 from nlos_core.atomic import atomic_path
 from nlos_core.errors import ConfigError, MediaError
 from rig.media.timestamps import load_timestamps
-from rig.media.video import open_video, probe_video
+from rig.media.video import VideoInfo, decoded_frames, probe_video
 from rig.sync.pulses import StreamSignal, detect_pulses
 
 log = logging.getLogger(__name__)
@@ -119,29 +120,35 @@ def stream_data(src: SignalSource, data: np.ndarray, fps: float, size_px: tuple[
     return StreamData(StreamSignal(values, sensor, offset, fps, src.shutter), roi, n, (width, height), found)
 
 
+def reduce_video(src: SignalSource, *, info: VideoInfo | None = None, progress: bool = False, desc: str = "",
+                 also: Callable[[np.ndarray], None] | None = None) -> tuple[np.ndarray, VideoInfo]:
+    """Decode ``src.video`` once -> its per-frame reductions ``(N, ...)`` and its header's info.
+
+    ``also(frame)`` sees every decoded frame, so other work on the same video shares this decode. A video
+    that ends before the frame count its header gives is refused as truncated.
+    """
+    info = info or probe_video(src.video)
+    check_roi(src, info.width, info.height)
+    reducer = SignalReducer(src)
+    with tqdm(total=info.frames, unit="frame", desc=desc or src.video.name, disable=not progress,
+              leave=False) as bar:
+        for frame in decoded_frames(src.video, buffer=16):
+            reducer.add(frame)
+            if also is not None:
+                also(frame)
+            bar.update(1)
+    rows = reducer.rows()
+    if len(rows) < info.frames:
+        raise MediaError(f"{src.video}: truncated or damaged: its header says {info.frames} frames but only "
+                         f"{len(rows)} could be decoded")
+    return rows, info
+
+
 def read_signal(src: SignalSource, *, progress: bool = False, desc: str = "", pulse_s: float | None = None
                 ) -> StreamData:
     """Decode ``src.video`` once -> its pulse-region signal, numbered by sensor frame."""
-    info = probe_video(src.video)
-    check_roi(src, info.width, info.height)
-    reducer = SignalReducer(src)
-    cap = open_video(src.video)
-    try:
-        with tqdm(total=info.frames, unit="frame", desc=desc or src.video.name, disable=not progress,
-                  leave=False) as bar:
-            while True:
-                ok, frame = cap.read()
-                if not ok:
-                    break
-                reducer.add(frame)
-                bar.update(1)
-    finally:
-        cap.release()
-    data = reducer.rows()
-    if len(data) < info.frames:
-        raise MediaError(f"{src.video}: truncated or damaged: its header says {info.frames} frames but only "
-                         f"{len(data)} could be decoded")
-    return stream_data(src, data, info.fps, (info.width, info.height), pulse_s)
+    rows, info = reduce_video(src, progress=progress, desc=desc)
+    return stream_data(src, rows, info.fps, (info.width, info.height), pulse_s)
 
 
 def _reduce(frame: np.ndarray, src: SignalSource) -> np.ndarray:
