@@ -13,7 +13,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from nlos_core.errors import UserError
+from nlos_core.errors import UserError, os_error_text
 from nlos_core.version import package_version
 from rig.cli import calibrate, cameras, evaluate, live, markers, process, pulse, record, sync, track, train, verify
 
@@ -161,6 +161,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UserError as exc:
         print(f"rig {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except OSError as exc:
+        # The environment, not a bug (a full disk, no permission, a file where a folder should be) that no writer
+        # turned into a UserError: one line naming the file; the traceback only with -vv.
+        log.debug("%s", type(exc).__name__, exc_info=exc)
+        print(f"rig {args.command}: error: {os_error_text(exc)}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"rig {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -11,7 +11,10 @@ def cmd_process(args: argparse.Namespace) -> int:
     from nlos_core.config import load_dataclass
     from rig.package.take import PackageConfig
     from rig.pipeline import process
+    from rig.session.layout import check_output_folders
 
+    # A file, or a read-only folder, where the results go: refused before hours of tracking.
+    check_output_folders({"--out": Path(args.out), **({"--work": Path(args.work)} if args.work else {})})
     options: dict[str, object] = {k: v for k, v in (("clip_frames", args.clip_frames), ("stride", args.stride))
                                   if v is not None}
     if args.max_fill is not None:

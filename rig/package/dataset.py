@@ -22,6 +22,7 @@ import io
 import json
 import logging
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -75,22 +76,43 @@ def write_clip(folder: Path, clip: Clip) -> dict[str, str]:
     if clip.route_m.shape != (T, 2):
         raise ValueError(f"route_m must be ({T}, 2), got {clip.route_m.shape}")
     W, D = clip.map_size_m
-    tmp = folder.with_name(folder.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    np.save(tmp / "video_128.npy", clip.video)
-    if clip.video_f16 is not None:
-        np.save(tmp / "video_128_f16.npy", clip.video_f16)
     route = np.column_stack([clip.route_m[:, 0] / W, clip.route_m[:, 1] / D])
-    (tmp / "route.mat").write_bytes(mat_bytes({
+    f16 = clip.video_f16
+    files: dict[str, Callable[[], bytes]] = {"video_128.npy": lambda: npy_bytes(clip.video)}
+    if f16 is not None:
+        files["video_128_f16.npy"] = lambda: npy_bytes(f16)
+    files["route.mat"] = lambda: mat_bytes({
         "route": route, "map_size": np.array([[W, D]], dtype=np.float64), "route_m": clip.route_m,
         "z_m": clip.z_m, "t_s": clip.t_s, "interpolated": clip.interpolated.astype(np.uint8),
-        "source": json.dumps(clip.source)}))
-    sums = {p.name: hash_bytes_of(p) for p in sorted(tmp.iterdir())}
-    if folder.exists():
-        shutil.rmtree(folder)
-    tmp.rename(folder)
+        "source": json.dumps(clip.source)})
+    tmp = folder.with_name(folder.name + ".partial")
+    current = tmp
+    try:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        for name, content in files.items():
+            current = tmp / name
+            current.write_bytes(content())
+        current = tmp
+        sums = {p.name: hash_bytes_of(p) for p in sorted(tmp.iterdir())}
+        current = folder
+        if folder.exists():
+            shutil.rmtree(folder)
+        tmp.rename(folder)
+    except BaseException as exc:  # no half-written clip left behind, whatever stopped it
+        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OSError):  # a full disk, no permission: named with the file it happened to
+            raise MediaError(f"{exc.filename or current}: cannot be written ({exc.strerror or exc})") from exc
+        raise
     return sums
+
+
+def npy_bytes(array: np.ndarray) -> bytes:
+    """An array as ``np.save`` writes it (written with one ``write``, so a failure carries its errno: ``np.save``
+    to a file name reports a full disk as "problem writing element N" without saying why)."""
+    buf = io.BytesIO()
+    np.save(buf, array)
+    return buf.getvalue()
 
 
 MAT_HEADER = b"MATLAB 5.0 MAT-file, written by nlos-rig (NLOS-Track real-shot clip)"

@@ -7,11 +7,13 @@ packaged again, so the dataset equals one made from scratch. A failing take is r
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import shutil
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,7 +22,7 @@ import numpy as np
 
 from nlos_core.config import read_yaml_mapping, to_plain
 from nlos_core.digest import data_digest, source_digest
-from nlos_core.errors import ConfigError, MediaError, UserError
+from nlos_core.errors import ConfigError, MediaError, UserError, os_error_text
 from nlos_core.provenance import read_record
 from rig.groundtruth.io import TrackTable, load_track_csv
 from rig.groundtruth.track import TrackConfig
@@ -163,22 +165,26 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
     written = 0
     staging = dataset / ".staging"
     shutil.rmtree(staging, ignore_errors=True)
-    for r, (_, _, digest) in list(zip(good, wanted, strict=True))[kept:]:
-        o = outcomes[(r.session.label, r.take.name)]
-        try:
-            result = _package_one(r, digest, manifest, dataset, staging, config, report)
-        except UserError as exc:
-            o.status, o.reason = "failed", f"package: {exc}"
-            continue
-        o.clips = len(result.entries)
-        written += len(result.entries)
-        if not result.entries:
-            o.notes.append(_no_clip_advice(result, config, track_config))
+    try:
+        for r, (_, _, digest) in list(zip(good, wanted, strict=True))[kept:]:
+            o = outcomes[(r.session.label, r.take.name)]
+            try:
+                result, no_report = _package_one(r, digest, manifest, dataset, staging, config, report)
+            except (UserError, OSError) as exc:  # a full disk fails this take; the manifest does not claim it
+                o.status, o.reason = "failed", f"package: {_error_text(exc)}"
+                continue
+            o.clips = len(result.entries)
+            written += len(result.entries)
+            if not result.entries:
+                o.notes.append(_no_clip_advice(result, config, track_config))
+            if no_report:
+                o.notes.append(no_report)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)  # also after an error or Ctrl-C: no half-written clip is left
     for r in good[:kept]:
         o = outcomes[(r.session.label, r.take.name)]
         o.clips = sum(1 for c in manifest["clips"] if (c["session"], c["take"]) == (r.session.label, r.take.name))
         o.notes.append("already in the dataset")
-    shutil.rmtree(staging, ignore_errors=True)
     ordered = [outcomes[(r.session.label, r.take.name)] for refs in refs_by_session for r in refs]
     return ProcessSummary(len(sessions), broken + ordered, written, kept)
 
@@ -192,20 +198,69 @@ def _skipped(ref: TakeRef, skip: Sequence[str]) -> str:
     return ""
 
 
+def _error_text(exc: UserError | OSError) -> str:
+    return os_error_text(exc) if isinstance(exc, OSError) and not isinstance(exc, UserError) else str(exc)
+
+
 def _prepare_all(todo: list[list[TakeRef]], track_config: TrackConfig, size_px: int, progress: bool, jobs: int
                  ) -> list[tuple[TakeOutcome, TakeRef]]:
     """Tracking, the wall pass and sync of every take: the heavy, independent part (worker processes if asked)."""
     if jobs > 1 and len(todo) > 1:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            results = list(pool.map(prepare_session, todo, [track_config] * len(todo), [size_px] * len(todo),
-                                    [False] * len(todo)))
+        results = _prepare_in_workers(todo, track_config, size_px, jobs)
     else:
         results = [prepare_session(refs, track_config, size_px, progress) for refs in todo]
     return [(o, r) for refs, outs in zip(todo, results, strict=True) for o, r in zip(outs, refs, strict=True)]
 
 
+WORKER_DIED = "worker process died (killed, e.g. by the out-of-memory killer or a signal)"
+
+
+def _failed_session(refs: list[TakeRef], reason: str) -> list[TakeOutcome]:
+    return [TakeOutcome(str(r.layout.session), r.take.name, "failed", reason, paths=r.paths) for r in refs]
+
+
+def _prepare_in_workers(todo: list[list[TakeRef]], track_config: TrackConfig, size_px: int, jobs: int
+                        ) -> list[list[TakeOutcome]]:
+    """:func:`prepare_session` of each session in worker processes -> each session's outcomes, in order.
+
+    An error a worker raises fails only its session's takes. A worker that dies breaks the whole pool, and every
+    session not finished by then with it: those are run again, each in a worker of its own, so that only the
+    sessions whose own worker dies are reported failed (a bug still raises, with the worker's traceback).
+    """
+    results: dict[int, list[TakeOutcome]] = {}
+    broken: list[int] = []
+
+    def run(pool: ProcessPoolExecutor, indices: list[int]) -> None:
+        futures = {i: pool.submit(prepare_session, todo[i], track_config, size_px, False) for i in indices}
+        for i, future in futures.items():
+            try:
+                results[i] = future.result()
+            except BrokenProcessPool:
+                broken.append(i)
+            except (UserError, OSError) as exc:
+                results[i] = _failed_session(todo[i], _error_text(exc))
+
+    with ProcessPoolExecutor(max_workers=min(jobs, len(todo))) as pool:
+        run(pool, list(range(len(todo))))
+    if broken:
+        again, broken[:] = list(broken), []
+        log.warning("a worker process died: running the %d session(s) it left unfinished again, one per worker",
+                    len(again))
+        for i in again:
+            with ProcessPoolExecutor(max_workers=1) as pool:
+                run(pool, [i])
+        for i in broken:
+            results[i] = _failed_session(todo[i], WORKER_DIED)
+    return [results[i] for i in range(len(todo))]
+
+
 def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: Path, staging: Path,
-                 config: PackageConfig, report: bool) -> TakeResult:
+                 config: PackageConfig, report: bool) -> tuple[TakeResult, str]:
+    """Package one take into the dataset -> its result, and why it has no quick-look page ("" when it has one).
+
+    On an error the in-memory manifest and the clip folders are as before the take (a full disk while the clips
+    are moved in must not leave the manifest claiming a take whose clips are not all there).
+    """
     sess, p = ref.session, ref.paths
     name = sess.label
     stage = staging / f"{name}-{ref.take.name}"
@@ -218,6 +273,7 @@ def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: P
     calib = _calibration_errors(sess)
     split = split_of(name, ref.take.name, config)
     moves = []
+    held = len(manifest["clips"]), len(manifest["takes"])
     for k, entry in enumerate(written):
         clip_id = f"{next_clip_id(manifest):04d}"
         moves.append((stage / str(k), dataset / SUBSET / clip_id))
@@ -228,19 +284,34 @@ def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: P
     # The manifest first, then the clip folders, each moved whole: a folder in real-shot/ is always a complete
     # clip (the public loader lists the folders), and a run killed in between leaves the manifest naming clips
     # that are not there yet, which the next run notices (their digests no longer match) and redoes.
-    write_manifest(dataset, manifest)
     from nlos_core.atomic import replace_folder
 
-    for src, dst in moves:
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        if dst.exists():
-            shutil.rmtree(dst)  # left by a run that was killed: not in the manifest
-        replace_folder(src, dst)
+    moved: list[Path] = []
+    try:
+        write_manifest(dataset, manifest)
+        for src, dst in moves:
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            if dst.exists():
+                shutil.rmtree(dst)  # left by a run that was killed: not in the manifest
+            replace_folder(src, dst)
+            moved.append(dst)
+    except (UserError, OSError):
+        del manifest["clips"][held[0]:], manifest["takes"][held[1]:]
+        refresh_manifest(manifest)
+        for dst in moved:
+            shutil.rmtree(dst, ignore_errors=True)
+        with contextlib.suppress(UserError):  # the manifest on disk may name this take's clips: not any more
+            write_manifest(dataset, manifest)
+        raise
+    no_report = ""
     if report:
         from rig.package.report import take_report  # matplotlib only when asked for
 
-        take_report(sess, ref.take.name, result, dataset / "reports" / f"{name}_{ref.take.name}.png", frames)
-    return result
+        try:
+            take_report(sess, ref.take.name, result, dataset / "reports" / f"{name}_{ref.take.name}.png", frames)
+        except (UserError, OSError) as exc:  # the clips are in: the take is packaged, only its page is missing
+            no_report = f"no quick-look page ({_error_text(exc)})"
+    return result, no_report
 
 
 def _no_clip_advice(result: TakeResult, config: PackageConfig, track_config: TrackConfig) -> str:

@@ -11,7 +11,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from nlos_core.errors import ConfigError, UserError
+from nlos_core.errors import ConfigError, MediaError, UserError, os_error_text
 from rig.groundtruth.track import TrackConfig
 from rig.package.take import PackageConfig
 from rig.pipeline.stages import Stage, ceiling_signal_stage, ceiling_stage, ensure, sync_stage, wall_stage
@@ -103,6 +103,9 @@ def prepare_take(ref: TakeRef, *, track_config: TrackConfig, size_px: int, progr
             return ensure(builders[name](), context=context)
         except UserError as exc:
             return exc
+        except OSError as exc:  # the environment (a full disk, a file gone), named like the writers' own errors
+            where = "" if exc.filename else f"{ref.paths.folder}: "
+            return MediaError(where + os_error_text(exc))
 
     # The passes over the two videos are independent: they run side by side (decoding, OpenCV and hashing let
     # go of the GIL), then sync, which needs both.

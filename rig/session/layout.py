@@ -3,7 +3,8 @@
 Per-take results (tracking, the pulse signals, the reduced wall frames, sync) go to
 ``SESSION/processed/<take>/`` when the session folder is writable. A session on a read-only archive
 (raw data on a shared mount) is processed all the same: its results go to ``--work DIR/<session>/``
-when given, else to ``DATASET/.work/<session>/``.
+when given, else to ``DATASET/.work/<session>/``. A *file* where one of these folders should be is a mistake,
+not a read-only session: it is refused, naming it, rather than results going elsewhere unnoticed.
 """
 
 from __future__ import annotations
@@ -60,9 +61,42 @@ class TakePaths:
         return self.folder / "sync_sync.png"
 
 
+def not_a_folder(path: Path) -> Path | None:
+    """The file (``path`` or one of its parents) that stands where ``path`` needs a folder, or None."""
+    for p in (path, *path.parents):
+        if p.exists():
+            return None if p.is_dir() else p
+    return None
+
+
+def check_output_folders(folders: dict[str, Path]) -> None:
+    """Refuse, before any work, output folders that cannot be: a file in the place of one, or a read-only folder.
+
+    ``folders``: how each is named in a message (e.g. ``--out``) -> the folder. Each is created only when none is a
+    file, and tried, as :func:`_writable` does (``os.access`` is wrong both ways on some file systems).
+    """
+    for what, path in folders.items():
+        blocker = not_a_folder(Path(path))
+        if blocker is not None:
+            where = "" if blocker == Path(path) else f"{blocker} "
+            raise UserError(f"{what} {path}: {where}is a file, expected a folder")
+    for what, path in folders.items():
+        try:
+            Path(path).mkdir(parents=True, exist_ok=True)
+            probe = Path(path) / f".write-probe-{os.getpid()}"
+            probe.write_bytes(b"")
+            probe.unlink()
+        except OSError as exc:
+            raise UserError(f"{what} {path}: cannot be written ({exc.strerror or exc})") from None
+
+
 def _writable(folder: Path) -> bool:
     """Whether files can be created in ``folder`` (created if missing): tried, since ``os.access`` says yes to root
     on a read-only mount's files and no on some network file systems that would accept the write."""
+    blocker = not_a_folder(folder)
+    if blocker is not None:
+        raise UserError(f"{blocker}: is a file, expected a folder (for per-take results: move the file away, or "
+                        "give --work DIR)")
     try:
         folder.mkdir(parents=True, exist_ok=True)
         probe = folder / f".write-probe-{os.getpid()}"
