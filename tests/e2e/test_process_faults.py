@@ -171,6 +171,31 @@ def test_a_file_named_processed_in_the_session_is_an_error_naming_it(example_ses
     assert (session / "processed").read_text() == "notes\n" and not (tmp_path / "ds" / ".work").exists()
 
 
+def test_a_read_only_session_is_processed_with_its_results_in_the_dataset(
+        processed_example: tuple[Path, Path], tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    session = _linked_copy(processed_example[0], tmp_path / "example")
+    dataset = tmp_path / "ds"
+    # Results of an earlier run into this dataset: reused (they record what they were made from, not where).
+    shutil.copytree(session / "processed", dataset / ".work" / "example", copy_function=os.link)
+    before = sorted(str(p.relative_to(session)) for p in session.rglob("*"))
+    if os.geteuid() == 0:  # root writes into a mode-0o555 folder: a read-only bind mount refuses root too
+        if subprocess.run(["mount", "--bind", "-o", "ro", str(session), str(session)], capture_output=True
+                          ).returncode != 0:
+            pytest.skip("cannot mount a read-only bind mount here")
+        undo = ["umount", "-l", str(session)]
+    else:
+        for folder in (session, session / "processed"):
+            folder.chmod(0o555)
+        undo = ["chmod", "-R", "u+w", str(session)]
+    try:
+        assert main(["process", str(session), "--out", str(dataset), *ARGS]) == 0
+    finally:
+        subprocess.run(undo, check=False)
+    assert f"{session} is read-only: its per-take results go to {dataset / '.work' / 'example'}" in caplog.text
+    assert sorted(str(p.relative_to(session)) for p in session.rglob("*")) == before
+    assert _claimed(dataset) == ["take01", "0000"] and verify(dataset) == []
+
+
 def test_an_os_error_no_writer_caught_is_one_line_and_the_traceback_is_a_debug_log(
         tmp_path: Path, capsys: pytest.CaptureFixture[str], caplog: pytest.LogCaptureFixture) -> None:
     a_file = tmp_path / "lab"
