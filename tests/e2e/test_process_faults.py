@@ -15,6 +15,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -65,14 +66,22 @@ limit, action = int(sys.argv[1]), sys.argv[2]
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN if action == "ignore" else signal.SIG_DFL)
 multiprocessing.set_start_method("fork")  # workers inherit the signal's disposition (a fresh interpreter ignores it)
 resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
-sys.exit(main(sys.argv[3:]))
+code = main(sys.argv[3:])
+peak_kb = max(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+print(f"peak_rss_kb={peak_kb}", file=sys.stderr)
+sys.exit(code)
 """
 
 
 def _rig_limited(limit_bytes: int, sigxfsz: str, *args: str) -> subprocess.CompletedProcess[str]:
-    """``rig ARGS`` in a second process whose files cannot grow past ``limit_bytes``."""
-    return subprocess.run([sys.executable, "-c", _LIMITED, str(limit_bytes), sigxfsz, *args], capture_output=True,
+    """``rig ARGS`` in a second process whose files cannot grow past ``limit_bytes``; within 10 s and 1 GB."""
+    start = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", _LIMITED, str(limit_bytes), sigxfsz, *args], capture_output=True,
                           text=True, cwd=REPO, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert time.monotonic() - start < 10.0
+    peak_kb = int(done.stderr.rsplit("peak_rss_kb=", 1)[1].split()[0])
+    assert peak_kb < 1024 * 1024, f"{peak_kb} kB"
+    return done
 
 
 @contextlib.contextmanager
