@@ -31,7 +31,7 @@ def open_camera(spec: CameraSpec, *, name: str, folder: Path = Path("."),
     (``rtsp://...``, ``http://...``) or a video file (relative to ``folder``; any format
     :func:`rig.media.video.open_video` reads, ``.rawv`` included). For files, ``replay`` paces frames at the
     file's frame rate on the monotonic clock (``"realtime"``) or delivers them as fast as they are read
-    (``"fast"``); ``timestamps`` (a timestamps CSV of the file) makes the replay carry its ``sensor_frame``
+    (``"fast"``); ``timestamps`` (a timestamps CSV of the file, a path as it is, not relative to ``folder``) makes the replay carry its ``sensor_frame``
     numbers, so dropped frames show; ``buffer_frames`` (realtime only) makes the replay drop frames, as a
     device with that many buffers does, when the reader falls more than that many frames behind
     (None: it never drops). ``replay``, ``timestamps`` and ``buffer_frames`` apply only to files.
@@ -40,9 +40,10 @@ def open_camera(spec: CameraSpec, *, name: str, folder: Path = Path("."),
     if kind == "file":
         src = Path(str(spec.source).removeprefix("file://"))
         path = src if src.is_absolute() else Path(folder) / src
-        ts = None if timestamps is None else (timestamps if timestamps.is_absolute() else Path(folder) / timestamps)
+        # ``timestamps`` is a path as the caller found it (rig.record.recorder.source_timestamps gives one already
+        # under ``folder``), not a manifest path: joining it to ``folder`` again broke a relative session path.
         return FileCamera(path, name=name, fps=spec.fps, resolution=spec.resolution, replay=replay,
-                          timestamps=ts, buffer_frames=buffer_frames)
+                          timestamps=timestamps, buffer_frames=buffer_frames)
     if timestamps is not None:
         raise CameraError(f"camera {name}: a timestamps CSV replays only with a video file source, "
                           f"not {spec.source!r}")

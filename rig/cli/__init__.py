@@ -76,7 +76,8 @@ def cmd_init(args: argparse.Namespace) -> int:
 def cmd_check(args: argparse.Namespace) -> int:
     from rig.session.check import check_session
 
-    report = check_session(Path(args.session))
+    # Decoding every video takes minutes on real takes: a bar on stderr, where it is a terminal and not -q.
+    report = check_session(Path(args.session), progress=not args.quiet and sys.stderr.isatty())
     print(report.format())
     return 0 if report.ok else 1
 
@@ -115,6 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("check", help="validate a session: manifest, referenced files, videos")
     p.add_argument("session", help="session folder or its session.yaml")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar while the videos are decoded")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("simulate", help="record a simulated session (with ground truth in OUT_DIR/truth)")

@@ -4,7 +4,22 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
+
+
+def _frames(hint: str = "") -> Callable[[str], int]:
+    """An argparse type: a whole number of frames >= 1; ``hint`` is added to the message for anything else."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number of frames >= 1, got {text!r}") from None
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"expected a whole number of frames >= 1, got {value}{hint}")
+        return value
+
+    return parse
 
 
 def cmd_process(args: argparse.Namespace) -> int:
@@ -44,8 +59,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "with OUT/manifest.json and a quick-look page per take in OUT/reports/. Re-running resumes.")
     p.add_argument("sessions", nargs="+", help="session folder(s)")
     p.add_argument("--out", required=True, help="dataset folder")
-    p.add_argument("--clip-frames", type=int, help="wall frames per clip (default 250)")
-    p.add_argument("--stride", type=int, help="frames between clip starts (default: the clip length)")
+    p.add_argument("--clip-frames", type=_frames(), help="wall frames per clip (default 250)")
+    p.add_argument("--stride", type=_frames(" (omit --stride for clips that follow one another)"),
+                   help="frames between clip starts, >= 1 (default: the clip length)")
     p.add_argument("--max-fill", type=int, help="fill runs of at most this many minus one missing frames (default 10)")
     p.add_argument("--min-markers", type=int,
                    help="tracking: accept a position from this many markers (default: all, the paper's rule)")

@@ -9,6 +9,7 @@ returns a :class:`~rig.media.rawvideo.RawVideoReader` for them, which offers the
 
 from __future__ import annotations
 
+import io
 import logging
 import queue
 import threading
@@ -56,6 +57,9 @@ class VideoInfo:
     width: int
     height: int
     fourcc: str
+    listed_frames: int = 0
+    """The frame count the container's header gives (0: it gives none); with ``count_frames``, ``frames`` is
+    the number that decoded, which is fewer in a file cut short."""
 
 
 def open_video(path: Path) -> VideoCapture:
@@ -71,9 +75,11 @@ def open_video(path: Path) -> VideoCapture:
     return cap
 
 
-def probe_video(path: Path, *, count_frames: bool = False) -> VideoInfo:
+def probe_video(path: Path, *, count_frames: bool = False, progress: bool = False, desc: str | None = None
+                ) -> VideoInfo:
     """Open a video and read its header; with ``count_frames`` decode it all to count frames exactly.
 
+    ``progress`` shows a bar on stderr while counting (decoding a real take takes minutes).
     Raises MediaError for a missing, unreadable or empty file.
     """
     cap = open_video(path)
@@ -83,16 +89,103 @@ def probe_video(path: Path, *, count_frames: bool = False) -> VideoInfo:
         fps = float(cap.get(cv2.CAP_PROP_FPS))
         width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
         height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
-        frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        listed = max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0)
+        frames = listed
         if count_frames:
+            from tqdm import tqdm
+
             frames = 0
-            while cap.grab():
-                frames += 1
+            with tqdm(total=listed or None, unit="frame", desc=desc or Path(path).name, disable=not progress,
+                      leave=False) as bar:
+                while cap.grab():
+                    frames += 1
+                    bar.update()
     finally:
         cap.release()
     if frames <= 0 or width <= 0:
         raise MediaError(f"{path}: video holds no frames")
-    return VideoInfo(Path(path), frames, fps, width, height, fourcc)
+    return VideoInfo(Path(path), frames, fps, width, height, fourcc, listed)
+
+
+CUT_SHORT = "the file is cut short (copied before the recording finished?)"
+
+FRAME_COUNT_SLACK = 1
+"""Frames a container's count may exceed what decodes without the file being cut: Matroska lists none, so
+OpenCV estimates the count from the duration, which can round up by one."""
+
+
+def missing_frames_problem(decoded: int, listed: int) -> str | None:
+    """Frames decoded vs the container's count (0: it gives none) -> what is wrong, or None."""
+    if listed <= 0 or decoded >= listed - FRAME_COUNT_SLACK:
+        return None
+    return f"decoded {decoded} of the {listed} frames the container lists: {CUT_SHORT}"
+
+
+_RIFF_UNFINISHED = 0xFFFFFFFF  # the size FFmpeg writes first and fills in when the file is closed
+_EBML_ID = b"\x1a\x45\xdf\xa3"
+_SEGMENT_ID = b"\x18\x53\x80\x67"
+
+
+def container_size_problem(path: Path) -> str | None:
+    """Compare a file's length with the one its container's header declares (AVI, Matroska) -> what is wrong, or None.
+
+    Catches a cut the frame count misses: one inside the index at the end, or inside the last frame.
+    Other containers, and Matroska written to a pipe (no size in its header), are not judged.
+    """
+    path = Path(path)
+    size = path.stat().st_size
+    with path.open("rb") as fh:
+        head = fh.read(64)
+        if head[:4] == b"RIFF":
+            return _riff_problem(fh, size)
+    if head[:4] == _EBML_ID:
+        declared = _matroska_size(head)
+        if declared is not None and declared > size:
+            return f"holds {size} bytes, but its Matroska header declares {declared}: {CUT_SHORT}"
+    return None
+
+
+def _riff_problem(fh: io.BufferedReader, size: int) -> str | None:
+    """Walk the top-level RIFF chunks (an AVI over 1 GB has several: RIFF AVI, RIFF AVIX, ...)."""
+    offset = 0
+    while offset + 8 <= size:
+        fh.seek(offset)
+        head = fh.read(8)
+        if head[:4] != b"RIFF":
+            break
+        length = int.from_bytes(head[4:8], "little")
+        if length == _RIFF_UNFINISHED:
+            return f"its AVI header was never completed (the writer did not close the file): {CUT_SHORT}"
+        end = offset + 8 + length
+        if end > size:
+            return f"holds {size} bytes, but its AVI header declares {end}: {CUT_SHORT}"
+        offset = end + (length & 1)
+    return None
+
+
+def _vint(data: bytes, at: int) -> tuple[int, int, bool] | None:
+    """An EBML variable-length size at ``data[at:]`` -> (value, bytes used, unknown size), None if unreadable."""
+    if at >= len(data) or data[at] == 0:
+        return None
+    width = 8 - data[at].bit_length() + 1
+    if at + width > len(data):
+        return None
+    value = int.from_bytes(data[at:at + width], "big") & ((1 << (7 * width)) - 1)
+    return value, width, value == (1 << (7 * width)) - 1
+
+
+def _matroska_size(head: bytes) -> int | None:
+    """-> the end of the first Segment as the header declares it (bytes), None where unknown or unreadable."""
+    ebml = _vint(head, 4)
+    if ebml is None or ebml[2]:
+        return None
+    at = 4 + ebml[1] + ebml[0]
+    if head[at:at + 4] != _SEGMENT_ID:
+        return None
+    seg = _vint(head, at + 4)
+    if seg is None or seg[2]:
+        return None
+    return at + 4 + seg[1] + seg[0]
 
 
 def iter_frames(path: Path, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, np.ndarray]]:

@@ -35,7 +35,7 @@ from nlos_core.provenance import digests, record_path, why_stale, write_record
 from rig.groundtruth.track import TrackConfig, run_track
 from rig.package.frames import wall_transform
 from rig.session.layout import TakePaths
-from rig.session.manifest import Session, Take
+from rig.session.manifest import FPS_TOLERANCE, Session, Take, fps_agrees
 from rig.sync.fit import sync_signals
 from rig.sync.pulses import PulseConfig
 from rig.sync.run import camera_source, write_sync_outputs
@@ -109,6 +109,23 @@ def _signal_source(sess: Session, take: Take, cam: str) -> SignalSource:
     video = take.wall if cam == "wall" else take.ceiling
     ts = take.wall_timestamps if cam == "wall" else take.ceiling_timestamps
     return camera_source(spec, sess.path(video), sess.path(ts) if ts else None)
+
+
+def check_video_fps(sess: Session, take: Take, cam: str) -> None:
+    """ConfigError where ``cam``'s video of ``take`` does not play at the manifest's ``cameras.<cam>.fps``.
+
+    Sync (the exposure as a share of the frame period) and packaging (the ceiling's frame times) use the
+    manifest's rate: one that is not the video's moves the route without any error (``rig check`` says so too).
+    """
+    from rig.media.video import probe_video
+
+    spec = sess.cameras.wall if cam == "wall" else sess.cameras.ceiling
+    video = sess.path(take.wall if cam == "wall" else take.ceiling)
+    fps = probe_video(video).fps
+    if not fps_agrees(spec.fps, fps):
+        raise ConfigError(sess.manifest, f"cameras.{cam}.fps",
+                          f"is {spec.fps:g}, but {video} plays at {fps:g} fps (they must agree within "
+                          f"{FPS_TOLERANCE:.0%}): set the camera's true rate")
 
 
 def _signal_settings(src: SignalSource) -> dict[str, Any]:

@@ -14,9 +14,17 @@ from pathlib import Path
 from nlos_core.errors import ConfigError, UserError
 from rig.groundtruth.track import TrackConfig
 from rig.package.take import PackageConfig
-from rig.pipeline.stages import Stage, ceiling_signal_stage, ceiling_stage, ensure, sync_stage, wall_stage
+from rig.pipeline.stages import (
+    Stage,
+    ceiling_signal_stage,
+    ceiling_stage,
+    check_video_fps,
+    ensure,
+    sync_stage,
+    wall_stage,
+)
 from rig.session.layout import SessionLayout, TakePaths, session_layout
-from rig.session.manifest import NAME_PATTERN, Session, Take, load_session
+from rig.session.manifest import Session, Take, load_session
 
 log = logging.getLogger(__name__)
 
@@ -55,17 +63,19 @@ class TakeOutcome:
 def session_takes(session: Path, *, takes: Sequence[str] | None = None, work: Path | None = None,
                   dataset: Path | None = None) -> list[TakeRef]:
     """A session's takes (or those named) with the folder their results go to."""
-    sess = load_session(Path(session))
+    sess = load_session(Path(session))  # refuses a name (or folder-name fallback) that cannot name a folder
     name = sess.label
-    if not NAME_PATTERN.match(name):
-        raise ConfigError(sess.manifest, "name", f"{name!r} cannot name a folder (letters, digits, '_', '-' or '.'; "
-                                                 "with no name, the session folder's name is used)")
     known = [t.name for t in sess.takes]
     unknown = sorted(set(takes or []) - set(known))
     if unknown:
         raise ConfigError(sess.manifest, "takes", f"no take called {unknown[0]!r} (takes: {', '.join(known)})")
     layout = session_layout(Path(session), name, work=work, dataset=dataset)
     return [TakeRef(sess, t, layout) for t in sess.takes if not takes or t.name in takes]
+
+
+_STAGE_CAMERAS = {"ceiling": ("ceiling",), "ceiling_signal": ("ceiling",), "wall": ("wall",),
+                  "sync": ("wall", "ceiling")}
+"""The cameras whose manifest settings (the frame rate) each stage's results depend on."""
 
 
 def _diagnostic(ref: TakeRef, stage: str) -> Path | None:
@@ -98,6 +108,17 @@ def prepare_take(ref: TakeRef, *, track_config: TrackConfig, size_px: int, progr
         "wall": lambda: wall_stage(ref.session, ref.take, ref.paths, size_px, progress=progress),
         "sync": lambda: sync_stage(ref.session, ref.take, ref.paths, max_drift_ppm=max_drift_ppm, plot=plot),
     }
+    # The manifest's frame rates are checked against the videos first: cheap (headers only), and a mismatch
+    # would fail the take after minutes of decoding or, for the ceiling, not at all.
+    for cam in sorted({cam for name in stages for cam in _STAGE_CAMERAS[name]}, reverse=True):
+        try:
+            check_video_fps(ref.session, ref.take, cam)
+        except UserError as exc:
+            if raise_errors:
+                raise
+            out.status, out.reason = "failed", f"{cam} video: {exc}"
+            return out
+
     def attempt(name: str) -> str | UserError | None:
         try:
             return ensure(builders[name](), context=context)

@@ -29,15 +29,21 @@ from nlos_core.config import read_yaml_mapping
 from nlos_core.errors import FormatError, UserError
 from rig.media.rawvideo import RawVideoReader, is_raw_video
 from rig.media.timestamps import FrameTimestamps, load_timestamps
-from rig.media.video import probe_video
-from rig.session.manifest import MANIFEST_NAME, CameraSpec, Session, Take, load_session, referenced_files
+from rig.media.video import container_size_problem, missing_frames_problem, probe_video
+from rig.session.manifest import (
+    FPS_TOLERANCE,
+    MANIFEST_NAME,
+    CameraSpec,
+    Session,
+    Take,
+    fps_agrees,
+    load_session,
+    referenced_files,
+)
 
 log = logging.getLogger(__name__)
 
 Severity = Literal["error", "warning"]
-
-FPS_TOLERANCE = 0.01
-"""Largest relative difference between a video's frame rate and the manifest's ``fps``."""
 
 MEASURED_FPS_TOLERANCE = 0.02
 """Largest relative difference between the frame rate the timestamps show and the manifest's ``fps``."""
@@ -264,11 +270,11 @@ class _Findings:
 _CHECK_ERRORS = (FormatError, UserError, OSError)
 
 
-def check_session(folder: Path) -> SessionReport:
+def check_session(folder: Path, *, progress: bool = False) -> SessionReport:
     """Session folder (or its session.yaml) -> a report of every problem found in it and its files.
 
     A manifest that does not load is one error and ends the check; past that, every check runs and
-    all problems are collected.
+    all problems are collected. ``progress`` shows a bar on stderr while each video is decoded.
     """
     folder = Path(folder)
     findings = _Findings()
@@ -282,7 +288,7 @@ def check_session(folder: Path) -> SessionReport:
     _check_cameras(sess, findings)
     _check_boards(sess, missing, findings)
     calibration = _check_calibration(sess, missing, findings)
-    takes = tuple(_check_take(sess, i, take, missing, findings) for i, take in enumerate(sess.takes))
+    takes = tuple(_check_take(sess, i, take, missing, findings, progress) for i, take in enumerate(sess.takes))
     _check_unfinished_recordings(sess, findings)
     report = SessionReport(sess.folder, tuple(findings.problems), sess, takes, calibration, todo_list(sess))
     log.debug("checked %s: %d errors, %d warnings", sess.manifest, len(report.errors), len(report.warnings))
@@ -457,14 +463,15 @@ def _check_yaml_file(sess: Session, path: Path, key: str, findings: _Findings) -
     return ""
 
 
-def _check_take(sess: Session, index: int, take: Take, missing: set[str], findings: _Findings) -> TakeReport:
-    wall = _check_stream(sess, index, take, "wall", missing, findings)
-    ceiling = _check_stream(sess, index, take, "ceiling", missing, findings)
+def _check_take(sess: Session, index: int, take: Take, missing: set[str], findings: _Findings,
+                progress: bool = False) -> TakeReport:
+    wall = _check_stream(sess, index, take, "wall", missing, findings, progress)
+    ceiling = _check_stream(sess, index, take, "ceiling", missing, findings, progress)
     return TakeReport(take.name, wall, ceiling)
 
 
 def _check_stream(sess: Session, index: int, take: Take, cam: str, missing: set[str],
-                  findings: _Findings) -> StreamReport:
+                  findings: _Findings, progress: bool = False) -> StreamReport:
     """Check one take's video of ``cam`` and its timestamps against each other and the manifest."""
     spec: CameraSpec = getattr(sess.cameras, cam)
     key = f"takes[{index}].{cam}"
@@ -475,27 +482,33 @@ def _check_stream(sess: Session, index: int, take: Take, cam: str, missing: set[
     report = StreamReport(cam, video, timestamps=ts_path, video_found=key not in missing,
                           timestamps_found=ts_path is not None and ts_key not in missing)
     if report.video_found:
-        report = _probe_stream(sess, key, spec, report, findings)
+        report = _probe_stream(sess, key, spec, report, findings, progress)
     if ts_path is not None and report.timestamps_found:
         report = _check_timestamps(sess, ts_key, spec, ts_path, report.frames, report, findings)
     return report
 
 
 def _probe_stream(sess: Session, key: str, spec: CameraSpec, report: StreamReport,
-                  findings: _Findings) -> StreamReport:
+                  findings: _Findings, progress: bool = False) -> StreamReport:
     path = report.video
     shown = _short(path, sess.folder)
     try:
-        info = probe_video(path, count_frames=True)
+        info = probe_video(path, count_frames=True, progress=progress, desc=f"checking {shown}")
+        # Without a timestamps CSV to count against, a cut file shows only here: fewer frames than its container
+        # lists, or fewer bytes than its header declares (a cut in the index at the end, or in the last frame).
+        cut = None if is_raw_video(path) else (missing_frames_problem(info.frames, info.listed_frames)
+                                                or container_size_problem(path))
     except _CHECK_ERRORS as exc:
         findings.from_exception(exc, path, key)
         return report
+    if cut is not None:
+        findings.error(path, "", cut, key)
     cam = key.rsplit(".", 1)[1]
     W, H = spec.resolution
     if (info.width, info.height) != (W, H):
         findings.error(sess.manifest, key, f"{shown} is {info.width}x{info.height}, expected "
                                            f"cameras.{cam}.resolution {W}x{H}")
-    if abs(info.fps - spec.fps) > FPS_TOLERANCE * spec.fps:
+    if not fps_agrees(spec.fps, info.fps):
         findings.error(sess.manifest, key, f"{shown} plays at {info.fps:g} fps, expected cameras.{cam}.fps "
                                            f"{spec.fps:g} (within {FPS_TOLERANCE:.0%})")
     if info.fourcc.upper() not in _FOURCCS.get(spec.codec, set()):

@@ -14,18 +14,34 @@ with a :class:`~nlos_core.errors.ConfigError` naming the file, the key and what 
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from nlos_core.config import check, load_dataclass, non_negative, positive, read_yaml_mapping
+from nlos_core.config import Check, check, load_dataclass, non_negative, positive, read_yaml_mapping
 from nlos_core.errors import ConfigError
 
 MANIFEST_NAME = "session.yaml"
 FORMAT_VERSION = 1
 CODECS = ("FFV1", "MJPG", "mp4v", "RAW")
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+NAME_RULE = "a name of letters, digits, '_', '-' or '.' that starts with a letter or digit (no spaces or slashes)"
+"""What :data:`NAME_PATTERN` allows, for messages: take and session names become folder and file names."""
+
+FPS_TOLERANCE = 0.01
+"""Largest relative difference between a video's frame rate and the manifest's ``fps`` (rig check, rig process)."""
+
+
+def fps_agrees(manifest_fps: float, video_fps: float) -> bool:
+    """Whether a video's frame rate is the manifest's, within :data:`FPS_TOLERANCE`."""
+    return abs(video_fps - manifest_fps) <= FPS_TOLERANCE * manifest_fps
+
+
+def _finite_positive(what: str) -> dict[str, Check]:
+    # YAML reads `.inf` and `1.0e+400` as infinity, which is > 0 but no frame rate or length.
+    return check(lambda v: math.isfinite(v) and v > 0, what)
 
 
 def _roi_ok(v: tuple[int, int, int, int]) -> bool:
@@ -37,7 +53,7 @@ class CameraSettings:
     """Fixed exposure settings applied to the camera (None: leave the device's value)."""
 
     auto_exposure: bool = False
-    exposure_ms: float | None = field(default=None, metadata=positive())
+    exposure_ms: float | None = field(default=None, metadata=_finite_positive("an exposure > 0 ms (finite)"))
     gain: float | None = field(default=None, metadata=non_negative())
     white_balance_k: float | None = field(default=None, metadata=check(lambda v: 1000 <= v <= 15000,
                                                                          "a colour temperature 1000..15000 K"))
@@ -63,7 +79,7 @@ class CameraSpec:
     """One camera of the rig (``cameras.wall`` or ``cameras.ceiling``)."""
 
     source: int | str
-    fps: float = field(metadata=positive("a frame rate > 0"))
+    fps: float = field(metadata=_finite_positive("a frame rate > 0 (finite)"))
     resolution: tuple[int, int] = field(metadata=check(lambda v: v[0] > 0 and v[1] > 0, "[width > 0, height > 0]"))
     codec: Literal["FFV1", "MJPG", "mp4v", "RAW"] = "FFV1"
     pixel_format: str | None = None
@@ -104,8 +120,8 @@ class CalibrationFiles:
 class PulseLight:
     port: str = "/dev/ttyACM0"
     baud: int = field(default=115200, metadata=positive())
-    pulse_s: float = field(default=0.2, metadata=positive("a pulse length > 0 s"))
-    gap_s: float = field(default=1.0, metadata=non_negative())
+    pulse_s: float = field(default=0.2, metadata=_finite_positive("a pulse length > 0 s (finite)"))
+    gap_s: float = field(default=1.0, metadata=check(lambda v: 0 <= v < math.inf, "a gap >= 0 s (finite)"))
     pulses: int = field(default=1, metadata=check(lambda v: 1 <= v <= 10, "1..10 pulses at each start and stop mark"))
 
 
@@ -113,8 +129,7 @@ class PulseLight:
 class Take:
     """One recorded take: its videos and (where recorded live) per-frame timestamps."""
 
-    name: str = field(metadata=check(lambda v: bool(NAME_PATTERN.match(v)),
-                                     "a name of letters, digits, '_', '-' or '.' (no spaces or slashes)"))
+    name: str = field(metadata=check(lambda v: bool(NAME_PATTERN.match(v)), NAME_RULE))
     wall: Path
     ceiling: Path
     wall_timestamps: Path | None = None
@@ -130,11 +145,14 @@ class Take:
 class Session:
     """A loaded, validated ``session.yaml``; ``folder`` is where its relative paths start."""
 
-    room_size_m: tuple[float, float] = field(metadata=check(lambda v: v[0] > 0 and v[1] > 0, "[W > 0, D > 0] metres"))
+    room_size_m: tuple[float, float] = field(metadata=check(lambda v: all(math.isfinite(x) and x > 0 for x in v),
+                                                             "[W > 0, D > 0] metres (finite)"))
     cameras: Cameras
     boards: Boards
     format_version: int = FORMAT_VERSION
-    name: str = ""
+    # Clips, work folders and reports are filed under the name: it must be a plain folder name (or empty).
+    name: str = field(default="", metadata=check(lambda v: not v or bool(NAME_PATTERN.match(v)),
+                                                 f"{NAME_RULE}, or empty for the folder's name"))
     subject: str = ""
     outfit: str = ""
     notes: str = ""
@@ -192,6 +210,10 @@ def load_session(session: Path, *, require_files: bool = True) -> Session:
     _reject_retired_codecs(data, path)
     sess = load_dataclass(Session, data, path)
     object.__setattr__(sess, "folder", path.parent)
+    if not NAME_PATTERN.match(sess.label):
+        raise ConfigError(path, "name", f"not set, and the session folder's name {sess.label!r} cannot name the "
+                                        f"session's clips and folders (expected {NAME_RULE}): "
+                                        "set `name:` in session.yaml")
     if require_files:
         for key, rel in referenced_files(sess):
             if not sess.path(rel).is_file():

@@ -174,7 +174,8 @@ def test_truncated_video_shows_as_a_frame_count_mismatch(tiny_session: Path, cam
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])  # a recording killed mid-write: the first frames still decode
     report = check_session(tiny_session)
-    [problem] = report.errors
+    cut, problem = report.errors  # the video against its container's count, then the timestamps against it
+    assert cut.file == path and cut.ref == f"takes[0].{camera}" and "the file is cut short" in cut.message
     assert problem.file == tiny_session / f"raw/walk01/{camera}_timestamps.csv"
     assert problem.ref == f"takes[0].{camera}_timestamps"
     assert f"holds {rows} rows, expected one per video frame: raw/walk01/{video} holds" in problem.message
