@@ -31,10 +31,11 @@ def open_camera(spec: CameraSpec, *, name: str, folder: Path = Path("."),
     (``rtsp://...``, ``http://...``) or a video file (relative to ``folder``; any format
     :func:`rig.media.video.open_video` reads, ``.rawv`` included). For files, ``replay`` paces frames at the
     file's frame rate on the monotonic clock (``"realtime"``) or delivers them as fast as they are read
-    (``"fast"``); ``timestamps`` (a timestamps CSV of the file, a path as it is, not relative to ``folder``) makes the replay carry its ``sensor_frame``
-    numbers, so dropped frames show; ``buffer_frames`` (realtime only) makes the replay drop frames, as a
-    device with that many buffers does, when the reader falls more than that many frames behind
-    (None: it never drops). ``replay``, ``timestamps`` and ``buffer_frames`` apply only to files.
+    (``"fast"``); ``timestamps`` (a timestamps CSV of the file; a path as it is, not relative to ``folder``)
+    makes the replay carry its ``sensor_frame`` numbers, so dropped frames show; ``buffer_frames`` (realtime
+    only) makes the replay drop frames, as a device with that many buffers does, when the reader falls more
+    than that many frames behind (None: it never drops). ``replay``, ``timestamps`` and ``buffer_frames``
+    apply only to files.
     """
     kind = source_kind(spec.source)
     if kind == "file":

@@ -496,13 +496,13 @@ def _probe_stream(sess: Session, key: str, spec: CameraSpec, report: StreamRepor
         info = probe_video(path, count_frames=True, progress=progress, desc=f"checking {shown}")
         # Without a timestamps CSV to count against, a cut file shows only here: fewer frames than its container
         # lists, or fewer bytes than its header declares (a cut in the index at the end, or in the last frame).
-        cut = None if is_raw_video(path) else (missing_frames_problem(info.frames, info.listed_frames)
-                                                or container_size_problem(path))
+        short = None if is_raw_video(path) else (missing_frames_problem(info.frames, info.listed_frames)
+                                                  or container_size_problem(path))
     except _CHECK_ERRORS as exc:
         findings.from_exception(exc, path, key)
         return report
-    if cut is not None:
-        findings.error(path, "", cut, key)
+    if short is not None:
+        findings.error(path, "", short, key)
     cam = key.rsplit(".", 1)[1]
     W, H = spec.resolution
     if (info.width, info.height) != (W, H):
