@@ -12,7 +12,7 @@ from pathlib import Path
 from calibration.boards import CharucoSpec, MarkerBoard, save_board, save_charuco, square_board
 from nlos_core.atomic import atomic_write
 from nlos_core.errors import UserError
-from rig.session.manifest import MANIFEST_NAME
+from rig.session.manifest import MANIFEST_NAME, NAME_PATTERN, NAME_RULE
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +55,10 @@ def init_session(folder: Path, *, name: str | None = None) -> Path:
     """
     folder = Path(folder)
     manifest = folder / MANIFEST_NAME
+    session_name = name if name is not None else (folder.name or folder.resolve().name)
+    if not NAME_PATTERN.match(session_name):  # refused now, not by every later command
+        option = "--name" if name is not None else "the folder's name (or give --name)"
+        raise UserError(f"{folder}: {option} {session_name!r} cannot name a session: expected {NAME_RULE}")
     if manifest.exists():
         raise UserError(f"{manifest} already exists: not overwriting it (edit it, or choose a new folder)")
     if folder.exists() and not folder.is_dir():
@@ -62,7 +66,6 @@ def init_session(folder: Path, *, name: str | None = None) -> Path:
     for sub in ("calibration", "raw"):
         (folder / sub).mkdir(parents=True, exist_ok=True)
     _write_default_boards(folder)
-    session_name = name if name is not None else (folder.name or folder.resolve().name)
     # The manifest is written last, so a failed init leaves no session.yaml and can simply be rerun.
     atomic_write(manifest, _fill_template(session_name))
     log.info("created session %s", manifest)

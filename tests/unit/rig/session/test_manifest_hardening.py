@@ -56,3 +56,15 @@ def test_an_infinite_frame_rate_is_refused(tiny_session: Path, text: str, expect
     with pytest.raises(ConfigError) as info:
         load_session(tiny_session)
     assert info.value.key == "cameras.wall.fps" and expected in info.value.problem, info.value.problem
+
+
+@pytest.mark.parametrize(("folder", "name", "said"), [("my lab", None, "the folder's name (or give --name)"),
+                                                      ("lab", "../x", "--name")])
+def test_rig_init_refuses_a_name_no_command_would_take(tmp_path: Path, folder: str, name: str | None, said: str,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    from rig.cli import main
+
+    assert main(["init", str(tmp_path / folder), *(["--name", name] if name else [])]) == 2
+    err = capsys.readouterr().err
+    assert f"{said} {name or folder!r} cannot name a session" in err and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []  # nothing created
