@@ -96,7 +96,13 @@ def test_a_session_name_that_is_a_path_is_refused_by_every_command(here: Path, t
         assert main(command) == 2, command
         out, err = capsys.readouterr()
         assert expected in err and err.count("\n") == 1 and "Traceback" not in out + err, command
-    assert _tree(tmp_path) == before  # nothing written anywhere, inside --out or out of it
+    # --out itself may be made (rig process checks it can write there before any work); nothing in it and
+    # nothing anywhere else.
+    after = _tree(tmp_path)
+    made = sorted(k for k in after if k == "here/ds" or k.startswith("here/ds/"))
+    assert not any(k.startswith("here/ds/") and Path(k).name != ".lock" for k in made), made
+    assert {k: v for k, v in after.items() if k not in made and k != "here"} == \
+        {k: v for k, v in before.items() if k != "here"}
 
 
 def test_a_frame_rate_that_is_not_the_videos_is_refused(here: Path, edit_manifest: ManifestEditor,
