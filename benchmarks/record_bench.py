@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from nlos_core.config import read_yaml_mapping
 from rig.capture.camera import Camera, Frame, SettingResult, SettingsReport
 from rig.record.config import RecordConfig
 from rig.record.recorder import record_take
@@ -107,7 +108,7 @@ class SimulatedCamera(Camera):
 def make_session(folder: Path) -> Path:
     init_session(folder)
     path = folder / "session.yaml"
-    data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    data = read_yaml_mapping(path)
     data["cameras"]["wall"].update(source=0, pixel_format=None, **WALL)
     data["cameras"]["ceiling"].update(source=1, **CEILING)
     path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")

@@ -26,10 +26,11 @@ from typing import Any
 import numpy as np
 import scipy.io
 import torch
-import yaml
 from torch.utils.data import Dataset
 
 from model.errors import ModelFileNotFoundError, ModelInputError
+from nlos_core.config import read_yaml
+from nlos_core.errors import FormatError
 
 log = logging.getLogger(__name__)
 
@@ -125,11 +126,16 @@ def _read_split_file(path: Path) -> dict[str, list[str]]:
     path = Path(path)
     if not path.is_file():
         raise ModelFileNotFoundError(f"{path}: split file not found")
-    text = path.read_text(encoding="utf-8")
-    try:
-        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as exc:
-        raise ModelInputError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {exc}") from None
+    if path.suffix != ".json":
+        try:
+            data = read_yaml(path)  # the project's one YAML loader: refuses aliases, duplicate keys, > 1 MiB
+        except FormatError as exc:  # a ModelInputError (a ValueError) for callers of the model package
+            raise ModelInputError(str(exc)) from None
+    else:
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ModelInputError(f"{path}: not valid JSON: {exc}") from None
     if not isinstance(data, Mapping):
         raise ModelInputError(f"{path}: expected a mapping {{train: [...], val: [...], test: [...]}}")
     unknown = sorted(set(map(str, data)) - set(SPLITS))

@@ -1,8 +1,9 @@
 """Strict loading of frozen dataclasses from YAML mappings, and the one ``KEY=VALUE`` override syntax.
 
 One loader for every configuration and manifest of the project: unknown keys are rejected, missing
-required keys and wrong types are reported with the file and the dotted key, and YAML is read with the
-safe loader. Field constraints live in the dataclass as ``metadata={"check": (predicate, text)}``.
+required keys and wrong types are reported with the file and the dotted key, and YAML is read with
+:class:`StrictLoader` (the safe loader without anchors, aliases or duplicate keys, at most 1 MiB).
+Field constraints live in the dataclass as ``metadata={"check": (predicate, text)}``.
 Overrides are dotted keys with YAML-typed values (``--set tracking.min_markers=3``), merged into the
 mapping before it is loaded, so an override is checked exactly like the file.
 """
@@ -181,21 +182,90 @@ def write_yaml(path: Path, data: Any, header: str = "") -> None:
     atomic_write(path, yaml_text(data, header))
 
 
-def read_yaml(path: Path) -> Any:
-    """Read one YAML document with the safe loader; errors name the file and the line."""
+MAX_YAML_BYTES = 1 << 20  # 1 MiB: the largest YAML of a session (a camera_info, session.yaml) is a few kB
+
+
+class _Refused(yaml.MarkedYAMLError):
+    """Valid YAML this project does not read (an alias, a duplicate key); carries the line in ``problem_mark``."""
+
+
+class StrictLoader(yaml.SafeLoader):
+    """PyYAML's safe loader that also refuses anchors and aliases and duplicate mapping keys.
+
+    Aliases are refused rather than expanded: nine levels of ``&a [*b, *b, ...]`` in 700 bytes ("billion
+    laughs") grow into a value of billions of items for every later step that walks it (51 s and 3 GB in
+    ``rig check`` before this loader). No file of this project needs them. A duplicate key would otherwise
+    silently keep the last value (``fps: 25`` ... ``fps: 12.5``).
+    """
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        event = self.peek_event()
+        anchor = getattr(event, "anchor", None)
+        if anchor is not None:
+            what = f"an alias (*{anchor})" if isinstance(event, yaml.AliasEvent) else f"an anchor (&{anchor})"
+            raise _Refused(problem=f"{what} is not accepted: write the values out in full (YAML anchors and "
+                                   "aliases are refused)", problem_mark=typing.cast(Any, event.start_mark))
+        return super().compose_node(parent, index)
+
+    def construct_mapping(self, node: Any, deep: bool = False) -> Any:
+        first_line: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = self.construct_object(key_node, deep=True)
+            try:
+                line = first_line.get(key)
+            except TypeError:  # an unhashable key: the safe constructor says so below
+                continue
+            if line is not None:
+                raise _Refused(problem=f"duplicate key {key!r} (first given at line {line}): each key may "
+                                       "appear only once in a mapping", problem_mark=key_node.start_mark)
+            first_line[key] = key_node.start_mark.line + 1
+        return super().construct_mapping(node, deep=deep)
+
+
+def parse_yaml(text: str, source: str | Path) -> Any:
+    """One YAML document (text) with :class:`StrictLoader` -> plain data; errors name ``source`` and the line.
+
+    THE one YAML parser of the project (a unit test keeps other ``yaml.*load`` calls out): documents over
+    :data:`MAX_YAML_BYTES`, anchors and aliases, and duplicate keys are refused with a :class:`FormatError`.
+    """
+    size = len(text.encode("utf-8", "surrogateescape"))
+    if size > MAX_YAML_BYTES:
+        raise FormatError(source, "", f"is {size} bytes of YAML, more than the {MAX_YAML_BYTES} bytes (1 MiB) "
+                                      "a YAML file of this project may hold")
     try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FormatError(path, "", "file does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FormatError(path, "", f"cannot be read ({exc})") from exc
-    try:
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=StrictLoader)  # StrictLoader is a SafeLoader
+    except _Refused as exc:
+        mark = exc.problem_mark
+        at = f"line {mark.line + 1}: " if mark is not None else ""
+        raise FormatError(source, "", f"{at}{exc.problem}") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
         problem = getattr(exc, "problem", None) or str(exc)
-        raise FormatError(path, "", f"is not valid YAML{at}: {problem}") from exc
+        raise FormatError(source, "", f"is not valid YAML{at}: {problem}") from None
+    except RecursionError:  # [[[[... nested thousands deep
+        raise FormatError(source, "", "is nested too deeply to be a YAML file of this project") from None
+
+
+def read_yaml(path: Path) -> Any:
+    """Read one YAML document with :func:`parse_yaml`; errors name the file and the line."""
+    try:
+        with Path(path).open("rb") as fh:
+            raw = fh.read(MAX_YAML_BYTES + 1)  # never more: a 10 GB file given as a YAML is not read whole
+    except FileNotFoundError:
+        raise FormatError(path, "", "file does not exist") from None
+    except OSError as exc:
+        raise FormatError(path, "", f"cannot be read ({exc})") from exc
+    if len(raw) > MAX_YAML_BYTES:
+        raise FormatError(path, "", f"is larger than the {MAX_YAML_BYTES} bytes (1 MiB) a YAML file of this "
+                                    "project may hold")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise FormatError(path, "", f"cannot be read as UTF-8 text (byte {exc.start}: {exc.reason})") from None
+    return parse_yaml(text, path)
 
 
 def read_yaml_mapping(path: Path) -> dict[str, Any]:
@@ -239,9 +309,9 @@ def parse_assignments(items: Iterable[str], source: str = "--set") -> dict[str, 
         if not sep or not key or any(not part for part in key.split(".")):
             raise ConfigError(source, item, "expected KEY=VALUE with a dotted key, e.g. tracking.min_markers=3")
         try:
-            value = yaml.safe_load(raw)
-        except yaml.YAMLError as exc:
-            raise ConfigError(source, key, f"the value {raw!r} is not valid YAML ({exc})") from None
+            value = parse_yaml(raw, source)
+        except FormatError as exc:
+            raise ConfigError(source, key, f"the value {raw!r} {exc.problem}") from None
         # YAML 1.1 (PyYAML) reads ``1e-3`` as a string: it wants a dot (``1.0e-3``). On a command line
         # nobody means that string (a quoted "1e-3" still is one), so it is taken as the number.
         out[key] = float(raw) if _EXPONENT_FLOAT.fullmatch(raw.strip()) else value
@@ -314,6 +384,6 @@ def _flat(data: Any, prefix: str) -> dict[str, Any]:
     return out
 
 
-__all__ = ["apply_overrides", "check", "describe", "differences", "differing_keys", "load_dataclass", "merge",
-           "non_negative", "parse_assignments", "positive", "read_yaml", "read_yaml_mapping", "to_plain", "write_yaml",
-           "yaml_text"]
+__all__ = ["MAX_YAML_BYTES", "StrictLoader", "apply_overrides", "check", "describe", "differences", "differing_keys",
+           "load_dataclass", "merge", "non_negative", "parse_assignments", "parse_yaml", "positive", "read_yaml",
+           "read_yaml_mapping", "to_plain", "write_yaml", "yaml_text"]

@@ -17,6 +17,7 @@ from typing import Any
 import yaml
 
 from nlos_core.atomic import atomic_path, partial_path
+from nlos_core.config import parse_yaml
 from nlos_core.errors import ConfigError
 from rig.session.manifest import Session, load_session, manifest_path
 
@@ -52,7 +53,7 @@ def append_take(session: Path, entry: dict[str, Any], *, replace: bool = False) 
     """
     path = manifest_path(Path(session))
     text = path.read_text(encoding="utf-8")
-    data = yaml.safe_load(text) or {}
+    data = parse_yaml(text, path) or {}
     takes = data.get("takes") or []
     if not isinstance(takes, list):
         raise ConfigError(path, "takes", f"expected a list of takes, got {type(takes).__name__}")
@@ -65,7 +66,7 @@ def append_take(session: Path, entry: dict[str, Any], *, replace: bool = False) 
         new_text = _rewrite_takes(text, [*kept, entry])
     else:
         new_text = _append_entry(text, entry)
-    check = yaml.safe_load(new_text) or {}
+    check = parse_yaml(new_text, path) or {}
     if [t.get("name") for t in check.get("takes") or []] != [*[n for n in names if n != entry["name"]],
                                                              entry["name"]]:
         raise RuntimeError(f"{path}: editing the takes list went wrong; session.yaml left unchanged")
@@ -108,7 +109,7 @@ def _append_entry(text: str, entry: dict[str, Any]) -> str:
             insert = match.end() + _last_content_end(body)
             return text[:insert].rstrip("\n") + "\n" + _entry_lines(entry, indent) + text[insert:].lstrip("\n")
         return text[:match.start()] + head + "\n" + _entry_lines(entry, "") + text[match.end():].lstrip("\n")
-    data = yaml.safe_load(text) or {}
+    data = parse_yaml(text, "session.yaml") or {}
     return _rewrite_takes(text, [*(data.get("takes") or []), entry])
 
 
