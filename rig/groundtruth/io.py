@@ -176,6 +176,11 @@ def load_track_csv(path: Path) -> TrackTable:
             rows = list(reader)
     except OSError as exc:
         raise ConfigError(path, "", f"cannot read the track CSV ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(path, "", f"is not a track CSV: not UTF-8 text (byte {exc.start}: {exc.reason}); expected "
+                                    f"the header {','.join(CONTRACT_COLUMNS)} and one row per frame") from None
+    except csv.Error as exc:
+        raise ConfigError(path, "", f"is not a track CSV ({exc})") from None
     n = len(rows)
     frame = np.zeros(n, np.int64)
     pos = np.full((n, 3), np.nan)

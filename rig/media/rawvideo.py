@@ -16,6 +16,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import logging
+import math
 import os
 import time
 from pathlib import Path
@@ -35,6 +36,8 @@ MAGIC = b"RIGRAWV1"
 HEADER_BYTES = 4096
 EXTENSION = ".rawv"
 FOURCC = "RAWV"
+MAX_SIDE_PX = 65535  # the largest frame side the container formats OpenCV writes can hold
+MAX_FPS = 10_000.0  # beyond any camera this rig records from; a header saying more is damaged
 _FOURCC_CODE = float(cv2.VideoWriter.fourcc(*FOURCC))
 # What read()/retrieve() return at the end. Like cv2.VideoCapture (whose stubs declare a frame there too) the
 # frame is None at runtime; callers check the flag first. Typed as an array so the two readers are interchangeable.
@@ -63,6 +66,14 @@ def encode_header(width: int, height: int, fps: float) -> bytes:
     return body + b"\0" * (HEADER_BYTES - len(body))
 
 
+def _whole(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def decode_header(path: Path, data: bytes) -> dict[str, Any]:
     """The header bytes of ``path`` -> its metadata; MediaError saying what was expected."""
     if len(data) < len(MAGIC) or data[: len(MAGIC)] != MAGIC:
@@ -77,10 +88,11 @@ def decode_header(path: Path, data: bytes) -> dict[str, Any]:
         raise MediaError(f"{path}: raw video header is not valid JSON after the magic ({exc})") from None
     if not isinstance(meta, dict):
         raise MediaError(f"{path}: raw video header: expected a JSON object, got {type(meta).__name__}")
+    # Bounds, not only types: JSON reads ``Infinity`` and ``NaN`` as numbers, and every later step computes with these.
     for key, ok, what in (
-        ("width", lambda v: isinstance(v, int) and not isinstance(v, bool) and v > 0, "a whole number > 0"),
-        ("height", lambda v: isinstance(v, int) and not isinstance(v, bool) and v > 0, "a whole number > 0"),
-        ("fps", lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0, "a number > 0"),
+        ("width", lambda v: _whole(v) and 0 < v <= MAX_SIDE_PX, f"a whole number of pixels in 1..{MAX_SIDE_PX}"),
+        ("height", lambda v: _whole(v) and 0 < v <= MAX_SIDE_PX, f"a whole number of pixels in 1..{MAX_SIDE_PX}"),
+        ("fps", lambda v: _number(v) and 0 < v <= MAX_FPS, f"a finite frame rate > 0 and <= {MAX_FPS:g}"),
         ("channels", lambda v: v == 3, "3"),
         ("dtype", lambda v: v == "uint8", "'uint8'"),
         ("pixel_order", lambda v: v == "BGR", "'BGR'"),

@@ -88,6 +88,25 @@ def _number(data: dict[str, Any], key: str, path: Path, where: str) -> float:
     return float(value)
 
 
+# Frame counts are checked for plausibility before anything is sized by them: ``frames: 1e15`` would otherwise
+# ask for an index of 7 PiB. Ten million frames is 46 h at 60 fps; a take is minutes.
+MAX_FRAMES = 10_000_000
+
+
+def _whole(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _frame_count(stream: dict[str, Any], path: Path, name: str) -> int:
+    raw = value = stream.get("frames")
+    if isinstance(value, float) and value.is_integer() and abs(value) < 2**63:  # 420.0 from another writer is 420
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_FRAMES:
+        raise ConfigError(path, f"{name}.frames", f"expected a whole number of frames from 1 to {MAX_FRAMES}, "
+                                                  f"got {raw!r:.40}")
+    return value
+
+
 def load_sync(path: Path) -> SyncMap:
     """Read a sync JSON (contract keys required; ``dropped_frames`` optional) -> its frame mapping."""
     path = Path(path)
@@ -97,6 +116,10 @@ def load_sync(path: Path) -> SyncMap:
         raise ConfigError(path, "", "sync file does not exist (run `rig sync`)") from None
     except json.JSONDecodeError as exc:
         raise ConfigError(path, "", f"not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(path, "", f"is not a sync JSON: not UTF-8 text (byte {exc.start})") from None
+    except OSError as exc:
+        raise ConfigError(path, "", f"cannot be read ({exc.strerror or exc})") from None
     if not isinstance(data, dict):
         raise ConfigError(path, "", "expected a JSON object with wall, ceiling and ceiling_frame_of_wall_frame")
     index = {}
@@ -104,11 +127,15 @@ def load_sync(path: Path) -> SyncMap:
         stream = data.get(name)
         if not isinstance(stream, dict):
             raise ConfigError(path, name, "missing (expected fps, frames, pulse_onsets)")
-        frames = _number(stream, "frames", path, f"{name}.")
+        frames = _frame_count(stream, path, name)
         dropped = stream.get("dropped_frames", [])
-        if not isinstance(dropped, list) or not all(isinstance(d, int) for d in dropped):
-            raise ConfigError(path, f"{name}.dropped_frames", f"expected a list of frame numbers, got {dropped!r}")
-        index[name] = FrameIndex.from_dropped(int(frames), dropped)
+        if not isinstance(dropped, list) or not all(_whole(d) for d in dropped):
+            raise ConfigError(path, f"{name}.dropped_frames", f"expected a list of frame numbers, got {dropped!r:.200}")
+        if len(dropped) > MAX_FRAMES or any(not 0 <= d < frames + len(dropped) for d in dropped) \
+                or len(set(dropped)) != len(dropped):
+            raise ConfigError(path, f"{name}.dropped_frames", f"expected distinct sensor frames between 0 and "
+                                                              f"{frames + len(dropped) - 1} (frames + dropped - 1)")
+        index[name] = FrameIndex.from_dropped(frames, dropped)
     mapping = data.get("ceiling_frame_of_wall_frame")
     if not isinstance(mapping, dict):
         raise ConfigError(path, "ceiling_frame_of_wall_frame", "missing (expected scale and offset)")
