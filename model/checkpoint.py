@@ -149,7 +149,28 @@ def read_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
     for key in ("model", "state_dict", "epoch", "step", "config"):
         if key not in ckpt:
             raise ModelInputError(f"{path}: key {key!r} is missing from the checkpoint")
+    _check_types(path, ckpt)
     return ckpt
+
+
+def _check_types(path: Path, ckpt: Mapping[str, Any]) -> None:
+    """Every part readers use is of the type :func:`save_checkpoint` writes (ModelInputError naming it otherwise)."""
+    for key in ("model", "state_dict", "config"):
+        if not isinstance(ckpt[key], Mapping):
+            raise ModelInputError(f"{path}: key {key!r}: expected a mapping, got {type(ckpt[key]).__name__}")
+    for key in ("metrics", "best", "dataset"):
+        if ckpt.get(key) is not None and not isinstance(ckpt[key], Mapping):
+            raise ModelInputError(f"{path}: key {key!r}: expected a mapping, got {type(ckpt[key]).__name__}")
+    for key in ("epoch", "step"):
+        if isinstance(ckpt[key], bool) or not isinstance(ckpt[key], int):
+            raise ModelInputError(f"{path}: key {key!r}: expected a whole number, got {type(ckpt[key]).__name__}")
+    for section in ("data", "model", "optim", "run"):  # the TrainConfig's sections, read by evaluate and live
+        value = ckpt["config"].get(section)
+        if value is not None and not isinstance(value, Mapping):
+            raise ModelInputError(f"{path}: key 'config.{section}': expected a mapping, got {type(value).__name__}")
+    bad = [k for k, v in ckpt["state_dict"].items() if not isinstance(k, str) or not isinstance(v, torch.Tensor)]
+    if bad:
+        raise ModelInputError(f"{path}: key 'state_dict': expected tensors by parameter name, got {bad[0]!r}")
 
 
 def load_model(path: Path, map_location: str | torch.device = "cpu") -> tuple[nn.Module, dict[str, Any]]:

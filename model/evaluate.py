@@ -196,6 +196,8 @@ def evaluate(checkpoint: Path, dataset: Path, *, split: str = "test", batch_size
             frames = torch.stack([to_frames(clips[c].video, data["image_size"]) for c in ids]).to(dev)
             route = torch.stack([torch.from_numpy(clips[c].route) for c in ids]).to(dev)
             out = predict_clips(net, frames, route).float().cpu().numpy()
+            if not np.isfinite(out).all():
+                raise ModelInputError(_not_finite(ckpt_path, net, ids, dataset / data["subset"]))
             for c, p in zip(ids, out, strict=True):
                 preds[c] = p
             if bar is not None:
@@ -219,6 +221,17 @@ def evaluate(checkpoint: Path, dataset: Path, *, split: str = "test", batch_size
     for note in notes:
         log.warning("%s", note)
     return EvaluationResult(results, mean, name, options, warmup, used, settings, notes)
+
+
+def _not_finite(ckpt_path: Path, net: nn.Module, ids: Sequence[str], clips: Path) -> str:
+    """-> why evaluation stops where the model returned NaN or inf: its weights (a diverged run) or the clips."""
+    weights = sum(int((~torch.isfinite(t)).sum()) for t in net.state_dict().values() if t.is_floating_point())
+    what = ", ".join(ids)
+    if weights:
+        return (f"{ckpt_path}: the model's outputs are not finite (NaN or inf) on clip {what}: {weights} of its "
+                "weights are NaN or inf (a diverged training run? evaluate an earlier checkpoint); nothing written")
+    return (f"{ckpt_path}: the model's outputs are not finite (NaN or inf) on clip {what} of {clips} (its weights "
+            "are finite: check the clip's video_128.npy and route.mat); nothing written")
 
 
 # -- outputs ---------------------------------------------------------------------------------------------------

@@ -11,6 +11,7 @@ ResNet (e.g. width 8: roughly 1/64 of the parameters and of the convolution work
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 
 import torch
@@ -153,9 +154,17 @@ def load_backbone_weights(net: ResNet, path: Path) -> None:
         raise ValueError(f"{path}: torchvision ResNet weights have base width 64, this backbone has width "
                          f"{net.width} (model option backbone_width); build the model with backbone_width=64 "
                          "to load them")
-    state = torch.load(Path(path), map_location="cpu", weights_only=True)
-    if not isinstance(state, dict):
-        raise ValueError(f"{path}: expected a state dict, got {type(state).__name__}")
+    try:
+        state = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError, TypeError) as exc:
+        # weights_only refuses pickled objects (UnpicklingError); files that are no torch.save at all fail in the
+        # zip or pickle reader (RuntimeError, EOFError, ...). Either way the file is not what the option asks for.
+        reason = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"{path}: not a file of plain weights (a state_dict saved with torch.save): "
+                         f"{reason}") from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"{path}: not a file of plain weights (a state_dict): it holds a {type(state).__name__}"
+                         f"{' of other things than tensors' if isinstance(state, dict) else ''}")
     state = {k: v for k, v in state.items() if not k.startswith("fc.")}
     own = {k: v for k, v in net.state_dict().items() if not k.startswith("fc.")}
     missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -167,17 +169,25 @@ def test_bad_headers_name_the_file_and_what_was_expected(tmp_path: Path) -> None
     with pytest.raises(MediaError, match=r"c\.rawv: raw video header is not valid JSON"):
         RawVideoReader(garbled)
     meta = json.loads(encode_header(W, H, 25.0)[len(MAGIC):].rstrip(b"\0"))
-    for key, value, expected in (("channels", 1, "expected 3"), ("pixel_order", "RGB", "expected 'BGR'"),
-                                 ("fps", 0, "a number > 0"), ("width", None, "lacks 'width'")):
+    # JSON reads Infinity, NaN and 1e400 (inf) as numbers: a header saying so is refused, not an OverflowError later.
+    for i, (key, value, expected) in enumerate((
+            ("channels", 1, "expected 3"), ("pixel_order", "RGB", "expected 'BGR'"),
+            ("fps", 0, "a finite frame rate > 0"), ("fps", math.inf, "<= 10000, got inf"),
+            ("fps", math.nan, "a finite frame rate > 0"), ("fps", 1e9, "<= 10000"), ("width", None, "lacks 'width'"),
+            ("height", 10**9, "a whole number of pixels in 1..65535"))):
         bad = dict(meta)
         if value is None:
             del bad[key]
         else:
             bad[key] = value
-        path = tmp_path / f"bad_{key}.rawv"
+        path = tmp_path / f"bad_{key}{i}.rawv"
         path.write_bytes((MAGIC + json.dumps(bad).encode()).ljust(HEADER_BYTES, b"\0"))
-        with pytest.raises(MediaError, match=rf"bad_{key}\.rawv: raw video header.*{expected}"):
+        with pytest.raises(MediaError, match=rf"bad_{key}{i}\.rawv: raw video header.*{re.escape(expected)}"):
             RawVideoReader(path)
+    inf = tmp_path / "inf.rawv"  # the header as a hostile tester wrote it: Infinity in place of 25.0
+    inf.write_bytes(encode_header(W, H, 25.0).replace(b'"fps": 25.0', b'"fps": Infinity'))
+    with pytest.raises(MediaError, match=r"inf\.rawv: raw video header fps: .* got inf"):
+        RawVideoReader(inf)
     with pytest.raises(MediaError, match="does not exist"):
         RawVideoReader(tmp_path / "missing.rawv")
 
