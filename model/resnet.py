@@ -11,7 +11,6 @@ ResNet (e.g. width 8: roughly 1/64 of the parameters and of the convolution work
 
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 
 import torch
@@ -156,9 +155,12 @@ def load_backbone_weights(net: ResNet, path: Path) -> None:
                          "to load them")
     try:
         state = torch.load(Path(path), map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError, TypeError) as exc:
-        # weights_only refuses pickled objects (UnpicklingError); files that are no torch.save at all fail in the
-        # zip or pickle reader (RuntimeError, EOFError, ...). Either way the file is not what the option asks for.
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    except Exception as exc:
+        # weights_only refuses pickled objects (pickle.UnpicklingError); a file that is no torch.save at all fails
+        # in the zip reader (RuntimeError) or anywhere in the restricted unpickler (EOFError, IndexError, KeyError,
+        # ... for a text file). Whatever the exception, the file is not what the option asks for.
         reason = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"{path}: not a file of plain weights (a state_dict saved with torch.save): "
                          f"{reason}") from None

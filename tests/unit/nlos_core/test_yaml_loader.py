@@ -61,7 +61,7 @@ def test_documents_over_one_mib_are_refused_without_reading_them_whole(tmp_path:
 def test_binary_deep_and_ordinary_documents(tmp_path: Path) -> None:
     path = tmp_path / "bin.yaml"
     path.write_bytes(b"a: \xff\xfe\x00\x01\n")
-    with pytest.raises(FormatError, match="bin.yaml: cannot be read as UTF-8 text"):
+    with pytest.raises(FormatError, match=r"bin\.yaml: cannot be read as UTF-8 text"):
         read_yaml(path)
     with pytest.raises(FormatError, match="nested too deeply"):
         parse_yaml("a: " + "[" * 20000 + "]" * 20000, "deep.yaml")
