@@ -16,7 +16,7 @@ import torch
 
 from rig.cli import main
 from rig.media.rawvideo import RawVideoWriter
-from rig.media.timestamps import format_row, header_line
+from rig.media.timestamps import format_row
 
 REPO = Path(__file__).resolve().parents[2]
 LIMIT_BYTES = 1 << 30
