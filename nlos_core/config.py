@@ -169,9 +169,16 @@ def to_plain(obj: Any) -> Any:
     return obj
 
 
+class _NoAliasDumper(yaml.SafeDumper):
+    """The safe dumper writing a value used twice out twice: :class:`StrictLoader` refuses anchors and aliases."""
+
+    def ignore_aliases(self, data: Any) -> bool:
+        return True
+
+
 def yaml_text(data: Any, header: str = "") -> str:
     """A dataclass (or plain data) as block YAML (short lists inline), with an optional # header."""
-    text = yaml.safe_dump(to_plain(data), sort_keys=False, default_flow_style=None, width=100)
+    text = yaml.dump(to_plain(data), Dumper=_NoAliasDumper, sort_keys=False, default_flow_style=None, width=100)
     if header:
         text = "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines()) + text
     return text

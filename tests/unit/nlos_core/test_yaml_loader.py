@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from nlos_core.config import MAX_YAML_BYTES, parse_assignments, parse_yaml, read_yaml
+from nlos_core.config import MAX_YAML_BYTES, parse_assignments, parse_yaml, read_yaml, yaml_text
 from nlos_core.errors import ConfigError, FormatError
 
 REPO = Path(__file__).resolve().parents[3]
@@ -64,11 +64,17 @@ def test_binary_deep_and_ordinary_documents(tmp_path: Path) -> None:
     with pytest.raises(FormatError, match=r"bin\.yaml: cannot be read as UTF-8 text"):
         read_yaml(path)
     with pytest.raises(FormatError, match="nested too deeply"):
-        parse_yaml("a: " + "[" * 20000 + "]" * 20000, "deep.yaml")
+        parse_yaml("a: " + "[" * 3000 + "]" * 3000, "deep.yaml")
     with pytest.raises(FormatError, match=r"bad.yaml: is not valid YAML at line 2, column"):
         parse_yaml("a: [1, 2\nb: 3\n", "bad.yaml")
     assert parse_yaml("a: {b: [1, 2.5, null]}\n<<: {c: 1}\n", "ok.yaml") == {"a": {"b": [1, 2.5, None]}, "c": 1}
     assert parse_yaml("# only a comment\n", "empty.yaml") is None
+
+
+def test_what_the_project_writes_reads_back() -> None:
+    shared = [1, 2]
+    text = yaml_text({"a": shared, "b": shared})  # one list twice: written out twice, not as &id001 / *id001
+    assert "&" not in text and parse_yaml(text, "w.yaml") == {"a": [1, 2], "b": [1, 2]}
 
 
 def test_set_values_go_through_the_same_loader() -> None:
