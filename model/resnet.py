@@ -153,9 +153,20 @@ def load_backbone_weights(net: ResNet, path: Path) -> None:
         raise ValueError(f"{path}: torchvision ResNet weights have base width 64, this backbone has width "
                          f"{net.width} (model option backbone_width); build the model with backbone_width=64 "
                          "to load them")
-    state = torch.load(Path(path), map_location="cpu", weights_only=True)
-    if not isinstance(state, dict):
-        raise ValueError(f"{path}: expected a state dict, got {type(state).__name__}")
+    try:
+        state = torch.load(Path(path), map_location="cpu", weights_only=True)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    except Exception as exc:
+        # weights_only refuses pickled objects (pickle.UnpicklingError); a file that is no torch.save at all fails
+        # in the zip reader (RuntimeError) or anywhere in the restricted unpickler (EOFError, IndexError, KeyError,
+        # ... for a text file). Whatever the exception, the file is not what the option asks for.
+        reason = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"{path}: not a file of plain weights (a state_dict saved with torch.save): "
+                         f"{reason}") from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"{path}: not a file of plain weights (a state_dict): it holds a {type(state).__name__}"
+                         f"{' of other things than tensors' if isinstance(state, dict) else ''}")
     state = {k: v for k, v in state.items() if not k.startswith("fc.")}
     own = {k: v for k, v in net.state_dict().items() if not k.startswith("fc.")}
     missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
