@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from pathlib import Path
 
@@ -25,7 +26,8 @@ def cmd_process(args: argparse.Namespace) -> int:
         TrackConfig, {"min_markers": args.min_markers}, "rig process options")
     summary = process([Path(s) for s in args.sessions], Path(args.out), config=config, force=args.force,
                       jobs=args.jobs, progress=not args.quiet, report=not args.no_report, track_config=track,
-                      skip=args.skip or (), work=Path(args.work) if args.work else None)
+                      skip=args.skip or (), work=Path(args.work) if args.work else None, verify=args.verify,
+                      wait_s=args.wait, command=shlex.join(["rig", "process", *args.sessions, "--out", args.out]))
     print(summary.format())
     print(f"dataset in {args.out} (manifest.json; quick-look pages in {Path(args.out) / 'reports'})")
     if summary.failed:
@@ -57,6 +59,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="leave this take out (repeatable; or `exclude: reason` on the take in session.yaml)")
     p.add_argument("--work", help="per-take results in WORK/<session>/<take>/ instead of SESSION/processed/ "
                                   "(default for a read-only session: OUT/.work/<session>/)")
+    p.add_argument("--verify", action="store_true",
+                   help="re-hash every byte of the clips a rerun keeps (default: their sizes are checked) and "
+                        "package again any take whose clips differ")
+    p.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
+                   help="wait up to SECONDS for another run writing OUT to end (default: refuse at once, exit 75)")
     p.add_argument("--no-report", action="store_true", help="skip the quick-look pages")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_process)

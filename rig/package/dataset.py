@@ -21,6 +21,7 @@ from __future__ import annotations
 import io
 import json
 import logging
+import re
 import shutil
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -30,6 +31,7 @@ from typing import Any
 import numpy as np
 import scipy.io
 
+from nlos_core import lock
 from nlos_core.atomic import atomic_write
 from nlos_core.config import differences
 from nlos_core.digest import file_digest, hash_bytes_of
@@ -121,7 +123,7 @@ def read_clip(folder: Path) -> tuple[np.ndarray, dict[str, Any]]:
 
 
 def load_manifest(dataset: Path) -> dict[str, Any] | None:
-    """The dataset's manifest.json, or None when there is none yet."""
+    """The dataset's manifest.json, checked (:func:`check_manifest`), or None when there is none yet."""
     path = Path(dataset) / MANIFEST
     if not path.is_file():
         return None
@@ -129,33 +131,156 @@ def load_manifest(dataset: Path) -> dict[str, Any] | None:
         data = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
         raise ConfigError(path, "", f"not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(path, "", f"cannot be read as UTF-8 text ({exc})") from None
+    check_manifest(path, data)
+    return data
+
+
+RUN_STATUSES = ("running", "complete", "partial", "interrupted")
+_CLIP_ID = re.compile(r"[0-9]{1,9}")
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+
+
+def is_file_name(name: Any) -> bool:
+    """Whether ``name`` is a plain file name (no folder part, not '.' or '..', no NUL): safe to join to a folder."""
+    return (isinstance(name, str) and name not in ("", ".", "..") and "/" not in name and "\\" not in name
+            and "\0" not in name)
+
+
+def check_manifest(path: Path, data: Any) -> None:
+    """Refuse a manifest whose ids, file names or fields could make a reader fail or a writer reach outside the
+    dataset: ConfigError naming manifest.json and the field (``clips[3].sha256``), before anything is read or
+    deleted. A manifest without ``takes`` (hand-made) gets an empty list."""
     if not isinstance(data, dict) or not isinstance(data.get("clips"), list):
         raise ConfigError(path, "clips", "expected a manifest with a list of clips")
-    return data
+    seen: dict[str, int] = {}
+    for i, clip in enumerate(data["clips"]):
+        where = f"clips[{i}]"
+        if not isinstance(clip, dict):
+            raise ConfigError(path, where, f"expected a mapping (id, split, session, take, sha256), got {clip!r:.60}")
+        cid = clip.get("id")
+        if not isinstance(cid, str) or not _CLIP_ID.fullmatch(cid):
+            raise ConfigError(path, f"{where}.id", f"expected a clip number like '0000', got {cid!r:.60}")
+        if cid in seen:
+            raise ConfigError(path, f"{where}.id", f"{cid!r} is also the id of clips[{seen[cid]}]")
+        seen[cid] = i
+        if clip.get("split") not in ("train", "val", "test"):
+            raise ConfigError(path, f"{where}.split", f"expected train, val or test, got {clip.get('split')!r:.60}")
+        for key in ("session", "take"):
+            if not isinstance(clip.get(key), str):
+                raise ConfigError(path, f"{where}.{key}", f"expected a name, got {clip.get(key)!r:.60}")
+        sums = clip.get("sha256")
+        if not isinstance(sums, dict) or not sums:
+            raise ConfigError(path, f"{where}.sha256", f"expected a mapping of file name -> SHA-256, got {sums!r:.60}")
+        for name, digest in sums.items():
+            if not is_file_name(name):
+                raise ConfigError(path, f"{where}.sha256", f"{name!r:.60} is not a plain file name in the clip folder")
+            if not isinstance(digest, str) or not _HEX64.fullmatch(digest):
+                raise ConfigError(path, f"{where}.sha256.{name}", f"expected 64 hex digits, got {digest!r:.80}")
+        sizes = clip.get("bytes")
+        if sizes is not None and (not isinstance(sizes, dict) or set(sizes) != set(sums) or not all(
+                isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in sizes.values())):
+            raise ConfigError(path, f"{where}.bytes", "expected a size in bytes for each file of sha256, got "
+                                                      f"{sizes!r:.80}")
+    takes = data.setdefault("takes", [])
+    if not isinstance(takes, list):
+        raise ConfigError(path, "takes", f"expected a list of takes, got {takes!r:.60}")
+    for i, take in enumerate(takes):
+        if not isinstance(take, dict) or not all(isinstance(take.get(k), str) for k in ("session", "take")):
+            raise ConfigError(path, f"takes[{i}]", f"expected a mapping with a session and a take name, got "
+                                                   f"{take!r:.60}")
+    run = data.get("run")
+    if run is not None:
+        if not isinstance(run, dict) or run.get("status") not in RUN_STATUSES:
+            raise ConfigError(path, "run.status", f"expected one of {', '.join(RUN_STATUSES)}, got "
+                                                  f"{(run.get('status') if isinstance(run, dict) else run)!r:.60}")
+        for key in ("asked", "failed", "excluded"):
+            if not isinstance(run.get(key, []), list):
+                raise ConfigError(path, f"run.{key}", f"expected a list, got {run.get(key)!r:.60}")
 
 
 def write_manifest(dataset: Path, manifest: dict[str, Any]) -> None:
     atomic_write(Path(dataset) / MANIFEST, json.dumps(manifest, indent=1) + "\n")
 
 
-def verify(dataset: Path) -> list[str]:
-    """Check every clip file against the manifest's checksums -> problems (empty when all verify)."""
+# What a dataset folder may hold besides its clips (contracts.md): the public loaders list real-shot/ only.
+_ALIAS = "real_shot"
+
+
+def verify(dataset: Path, wait_s: float = 0.0) -> list[str]:
+    """Check the dataset against its manifest -> problems (empty when all verify), under the dataset's shared lock.
+
+    Every clip file against its SHA-256 (every byte, no cache); clip folders or files in real-shot/ the manifest
+    does not list (a loader that lists folders would read them); a real_shot/ that is not an alias of real-shot/;
+    clips missing; no clips at all; and the last run: unfinished (killed, interrupted) or partial (takes failed).
+    """
+    dataset = Path(dataset)
+    with lock.shared(dataset, wait_s=wait_s, hint="verify it when that run has ended (or --wait SECONDS)"):
+        return _verify_unlocked(dataset)
+
+
+def _verify_unlocked(dataset: Path) -> list[str]:
     manifest = load_manifest(dataset)
     if manifest is None:
         return [f"{dataset}: no {MANIFEST}"]
-    problems = []
+    problems = run_problems(dataset, manifest.get("run"))
+    if not manifest["clips"]:
+        problems.append(f"{dataset / MANIFEST}: lists no clips: an empty dataset")
+    listed: dict[str, dict[str, Any]] = {c["id"]: c for c in manifest["clips"]}
     for clip in manifest["clips"]:
-        folder = clip_folder(dataset, clip.get("id"))
+        folder = clip_folder(dataset, clip["id"])
+        if not folder.is_dir():
+            problems.append(f"{folder}: missing (the manifest lists clip {clip['id']} of {clip['session']}/"
+                            f"{clip['take']})")
+            continue
         for name, digest in clip["sha256"].items():
-            if Path(str(name)).name != name:
-                problems.append(f"{folder}: the manifest names a file {name!r} outside the clip folder")
-                continue
             path = folder / name
             if not path.is_file():
                 problems.append(f"{path}: missing")
             elif hash_bytes_of(path) != digest:
                 problems.append(f"{path}: checksum differs from the manifest")
+        for extra in sorted(set(_names(folder)) - set(clip["sha256"])):
+            problems.append(f"{folder / extra}: not in the manifest (a loader would find it in the clip folder)")
+    clips_dir = dataset / SUBSET
+    for extra in sorted(set(_names(clips_dir)) - set(listed)):
+        problems.append(f"{clips_dir / extra}: not in the manifest (a loader listing {SUBSET}/ would read it)")
+    alias = dataset / _ALIAS
+    if (alias.exists() or alias.is_symlink()) and not (clips_dir.is_dir() and alias.resolve() == clips_dir.resolve()):
+        problems.append(f"{alias}: not an alias of {SUBSET}/ (the authors' loader opens {_ALIAS}/, and would read "
+                        "other clips): make it a link to it, or remove it")
     return problems
+
+
+def _names(folder: Path) -> list[str]:
+    try:
+        return [p.name for p in folder.iterdir()]
+    except OSError:
+        return []
+
+
+def run_problems(dataset: Path, run: dict[str, Any] | None) -> list[str]:
+    """What the manifest says about how the last ``rig process`` into ``dataset`` ended, as problems.
+
+    Called under the dataset's lock: a run still "running" has no live writer, so it was killed.
+    """
+    if run is None:  # a dataset from before runs were recorded
+        return []
+    where = dataset / MANIFEST
+    status = run["status"]
+    since = f"started {run.get('started_at')} by pid {run.get('pid')} on {run.get('host')}"
+    redo = "; run the same rig process command again to finish it"
+    if status == "running":
+        return [f"{where}: run: unfinished: the last rig process ({since}) ended without finishing (killed, or the "
+                f"machine stopped){redo}"]
+    if status == "interrupted":
+        why = f" ({run['reason']})" if run.get("reason") else ""
+        return [f"{where}: run: interrupted{why} at {run.get('ended_at')} ({since}){redo}"]
+    if status == "partial":
+        failed = [f"{f.get('take')} ({f.get('reason')})" if isinstance(f, dict) else str(f) for f in run["failed"]]
+        return [f"{where}: run: partial: {len(failed)} take(s) failed: " + "; ".join(failed)]
+    return []
+
 
 def open_manifest(dataset: Path, plain: dict[str, Any], force: bool) -> dict[str, Any]:
     """The dataset's manifest for a run with settings ``plain`` (a new one when there is none).
@@ -186,8 +311,8 @@ def open_manifest(dataset: Path, plain: dict[str, Any], force: bool) -> dict[str
 
 
 def clip_folder(dataset: Path, clip_id: Any) -> Path:
-    """A manifest's clip id -> its folder, refusing any id that is not a plain folder name inside the dataset."""
-    if not isinstance(clip_id, str) or not clip_id.isdigit():
+    """A manifest's clip id -> its folder, refusing any id that is not a plain clip number inside the dataset."""
+    if not isinstance(clip_id, str) or not _CLIP_ID.fullmatch(clip_id):
         raise ConfigError(Path(dataset) / MANIFEST, "clips.id", f"expected a clip number like '0000', got {clip_id!r}")
     return Path(dataset) / SUBSET / clip_id
 
@@ -197,35 +322,51 @@ def remove_clips(dataset: Path, clips: list[dict[str, Any]]) -> None:
         shutil.rmtree(clip_folder(dataset, c.get("id")), ignore_errors=True)
 
 
-def kept_prefix(dataset: Path, manifest: dict[str, Any], wanted: list[tuple[str, str, str]]) -> int:
+def kept_prefix(dataset: Path, manifest: dict[str, Any], wanted: list[tuple[str, str, str]], *,
+                rehash: bool = False) -> int:
     """How many of the manifest's takes are the first of ``wanted`` (session, take, digest), unchanged and with
-    every clip file in place as the manifest's checksums say (a run killed while moving clips in leaves some out)."""
+    every clip file in place (:func:`clip_intact`: sizes, or every byte with ``rehash``); a run killed while
+    moving clips in leaves some out, a truncated or replaced file has another size."""
     n = 0
     for entry, (session, take, digest) in zip(manifest["takes"], wanted, strict=False):
         if (entry.get("session"), entry.get("take"), entry.get("provenance")) != (session, take, digest):
             break
         clips = [c for c in manifest["clips"] if (c.get("session"), c.get("take")) == (session, take)]
-        if not all(clip_intact(dataset, c) for c in clips):
+        if not all(clip_intact(dataset, c, rehash=rehash) for c in clips):
             log.warning("%s/%s: clip files missing or changed in %s: packaging it again", session, take, dataset)
             break
         n += 1
     return n
 
 
-def clip_intact(dataset: Path, clip: dict[str, Any]) -> bool:
+def clip_intact(dataset: Path, clip: dict[str, Any], *, rehash: bool = False) -> bool:
+    """Whether every file of a (checked) manifest clip is in place as the manifest says.
+
+    Cheap by default: each file's size against ``bytes`` (a truncated or replaced file; a same-size change is
+    found by ``rehash``, which reads every byte, not trusting nlos_core.digest's memory: on NFS a client's
+    attribute cache can show a stale stat). A clip from before ``bytes`` was recorded is hashed once (through
+    that memory, as before) and gets its ``bytes``.
+    """
     folder = clip_folder(dataset, clip.get("id"))
-    sums = clip.get("sha256")
-    if not isinstance(sums, dict) or not sums:
-        return False
+    sums: dict[str, str] = clip["sha256"]
+    sizes: dict[str, int] | None = clip.get("bytes")
     for name, digest in sums.items():
-        path = folder / str(name)
-        if Path(str(name)).name != name or not path.is_file():
+        path = folder / name
+        try:
+            size = path.stat().st_size if path.is_file() else -1
+        except OSError:
+            size = -1
+        if size < 0 or (sizes is not None and size != sizes[name]):
             return False
         try:
-            if file_digest(path) != f"sha256:{digest}":
+            if rehash and hash_bytes_of(path) != digest:
+                return False
+            if not rehash and sizes is None and file_digest(path) != f"sha256:{digest}":
                 return False
         except MediaError:
             return False
+    if sizes is None:
+        clip["bytes"] = {name: (folder / name).stat().st_size for name in sums}
     return True
 
 

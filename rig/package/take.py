@@ -172,5 +172,6 @@ def write_take_clips(result: TakeResult, staging: Path) -> list[dict[str, Any]]:
     out = []
     for i, entry in enumerate(result.entries):
         sums = write_clip(staging / str(i), result.clip(i))
-        out.append({**entry, "sha256": sums})
+        sizes = {name: (staging / str(i) / name).stat().st_size for name in sums}  # a rerun's cheap check
+        out.append({**entry, "sha256": sums, "bytes": sizes})
     return out

@@ -7,17 +7,26 @@ packaged again, so the dataset equals one made from scratch. A failing take is r
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
+import shlex
 import shutil
-from collections.abc import Sequence
+import signal
+import socket
+import sys
+import threading
+from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from nlos_core import lock
 from nlos_core.config import read_yaml_mapping, to_plain
 from nlos_core.digest import data_digest, source_digest
 from nlos_core.errors import ConfigError, MediaError, UserError
@@ -25,9 +34,11 @@ from nlos_core.provenance import read_record
 from rig.groundtruth.io import TrackTable, load_track_csv
 from rig.groundtruth.track import TrackConfig
 from rig.package.dataset import (
+    MANIFEST,
     SUBSET,
     drop_takes_after,
     kept_prefix,
+    load_manifest,
     next_clip_id,
     open_manifest,
     refresh_manifest,
@@ -114,15 +125,98 @@ def _package_digest(ref: TakeRef, config: PackageConfig) -> str:
 
 def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None = None, force: bool = False,
             jobs: int = 1, progress: bool = False, report: bool = True, track_config: TrackConfig | None = None,
-            skip: Sequence[str] = (), work: Path | None = None) -> ProcessSummary:
+            skip: Sequence[str] = (), work: Path | None = None, verify: bool = False, wait_s: float = 0.0,
+            command: str = "") -> ProcessSummary:
     """Process every take of every session into ``dataset``; a failing take is reported, the others go on.
 
     ``skip`` names takes to leave out (``SESSION/TAKE``, the session as typed or by name); ``work`` is where
-    per-take results go instead of ``SESSION/processed/``.
+    per-take results go instead of ``SESSION/processed/``; ``verify`` re-hashes every byte of the clips of the
+    takes a rerun keeps (otherwise their files' sizes are checked). The dataset is locked for the whole run
+    (nlos_core.lock: a second writer is refused, naming this one, unless it waits ``wait_s``), and the manifest's
+    ``run`` records what was asked and how the run ended (running, complete, partial, interrupted).
     """
+    dataset = Path(dataset)
+    run = RunRecord([str(s) for s in sessions], {"force": force, "verify": verify, "skip": list(skip),
+                                                 "work": None if work is None else str(work), "jobs": jobs})
+    with lock.exclusive(dataset, command=command or shlex.join(sys.argv), wait_s=wait_s,
+                        hint="wait for it to end (or --wait SECONDS)"), _sigterm_as_interrupt():
+        try:
+            summary = _process_locked(sessions, dataset, run, config=config, force=force, jobs=jobs,
+                                      progress=progress, report=report, track_config=track_config, skip=skip,
+                                      work=work, verify=verify)
+        except BaseException as exc:  # recorded, then re-raised: Ctrl-C, SIGTERM, a full disk, a bug
+            run.end(dataset, "interrupted", reason=str(exc) or type(exc).__name__)
+            raise
+        run.end(dataset, "partial" if run.failed else "complete")
+    return summary
+
+
+@dataclass
+class RunRecord:
+    """The manifest's ``run``: what a ``rig process`` run was asked to do and how it ended.
+
+    ``{status: running|complete|partial|interrupted, sessions, options, asked: [SESSION/TAKE], excluded, failed:
+    [{take, reason}], started_at, ended_at, host, pid}``: "running" is written before any take is worked on, so a
+    run killed with -9 leaves "running" with nobody holding the dataset's lock, which ``rig verify`` reports.
+    """
+
+    sessions: list[str]
+    options: dict[str, Any]
+    record: dict[str, Any] = field(default_factory=dict)
+    failed: list[dict[str, str]] = field(default_factory=list)
+
+    def start(self, dataset: Path, manifest: dict[str, Any], asked: list[str], excluded: list[dict[str, str]]
+              ) -> None:
+        self.record = {"status": "running", "sessions": self.sessions, "options": self.options, "asked": asked,
+                       "excluded": excluded, "failed": [], "started_at": _now(), "ended_at": None,
+                       "host": socket.gethostname(), "pid": os.getpid()}
+        manifest["run"] = self.record
+        refresh_manifest(manifest)
+        write_manifest(dataset, manifest)
+
+    def end(self, dataset: Path, status: str, reason: str = "") -> None:
+        """Write the run's end into the manifest as it is on disk (what the clips in place agree with)."""
+        if not self.record:  # refused before it started: the manifest is left as it was
+            return
+        try:
+            manifest = load_manifest(dataset)
+            if manifest is None:
+                return
+            manifest["run"] = {**self.record, "status": status, "failed": self.failed, "ended_at": _now(),
+                               **({"reason": reason} if reason else {})}
+            write_manifest(dataset, manifest)
+        except UserError as exc:  # e.g. the disk is full: the manifest keeps "running", which verify reports
+            log.error("%s: could not record how the run ended (%s)", dataset / MANIFEST, exc)
+            if status != "interrupted":
+                raise
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM (a scheduler's stop, `kill`) ends the run like Ctrl-C, so the manifest says it was interrupted."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
+
+    before = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
+def _process_locked(sessions: list[Path], dataset: Path, run: RunRecord, *, config: PackageConfig | None,
+                    force: bool, jobs: int, progress: bool, report: bool, track_config: TrackConfig | None,
+                    skip: Sequence[str], work: Path | None, verify: bool) -> ProcessSummary:
     config = config or PackageConfig()
     track_config = track_config or TrackConfig()
-    dataset = Path(dataset)
     plain = dataset_config(config, track_config)
     manifest = open_manifest(dataset, plain, force)  # refuse other settings before any heavy work
     refs_by_session: list[list[TakeRef]] = []
@@ -153,13 +247,16 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
             else:
                 keep.append(r)
         todo.append(keep)
+    run.start(dataset, manifest, [f"{r.session.label}/{r.take.name}" for refs in refs_by_session for r in refs],
+              [{"take": f"{k[0]}/{k[1]}", "reason": o.reason} for k, o in outcomes.items()])
     prepared = _prepare_all(todo, track_config, config.size_px, progress, jobs)
     for o, r in prepared:
         outcomes[(r.session.label, r.take.name)] = o
     good = [r for o, r in prepared if o.status == "ok"]
     wanted = [(r.session.label, r.take.name, _package_digest(r, config)) for r in good]
-    kept = kept_prefix(dataset, manifest, wanted)
+    kept = kept_prefix(dataset, manifest, wanted, rehash=verify)
     drop_takes_after(dataset, manifest, kept)
+    write_manifest(dataset, manifest)  # kept clips of an older manifest have their sizes now
     written = 0
     staging = dataset / ".staging"
     shutil.rmtree(staging, ignore_errors=True)
@@ -180,6 +277,8 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
         o.notes.append("already in the dataset")
     shutil.rmtree(staging, ignore_errors=True)
     ordered = [outcomes[(r.session.label, r.take.name)] for refs in refs_by_session for r in refs]
+    run.failed = [{"take": f"{o.session}/*", "reason": o.reason} for o in broken]
+    run.failed += [{"take": f"{s}/{t}", "reason": o.reason} for (s, t), o in outcomes.items() if o.status == "failed"]
     return ProcessSummary(len(sessions), broken + ordered, written, kept)
 
 

@@ -40,6 +40,7 @@ def _copy(processed: tuple[Path, Path], where: Path, *, results: bool = True) ->
 def _content(dataset: Path) -> tuple[dict[str, object], dict[str, bytes]]:
     manifest = json.loads((dataset / "manifest.json").read_text())
     manifest.pop("updated_at")
+    manifest.pop("run")  # when, where, and the paths as typed
     files = {str(p.relative_to(dataset)): p.read_bytes() for p in sorted((dataset / SUBSET).rglob("*")) if p.is_file()}
     return manifest, files
 
@@ -128,10 +129,13 @@ def test_one_bad_take_never_sinks_the_run(processed: tuple[Path, Path], tmp_path
     assert "1 failed" in out.out and "1 take(s) failed" in out.err
     manifest = json.loads((dataset / "manifest.json").read_text())
     assert [t["take"] for t in manifest["takes"]] == ["take01"]
-    assert manifest["clips"] and verify(dataset) == []
+    assert manifest["run"]["status"] == "partial"
+    problems = verify(dataset)  # the clips in place verify; the run says what it could not do
+    assert manifest["clips"] and len(problems) == 1 and "partial" in problems[0] and "take02" in problems[0]
     # Left out on purpose, the take is reported as such and the run succeeds.
     assert main(["process", str(session), "--out", str(dataset), "--skip", f"{session}/take02", *CLIP]) == 0
     assert "excluded" in next(line for line in capsys.readouterr().out.splitlines() if "take02" in line)
+    assert verify(dataset) == []
 
 
 def test_settings_change_names_only_what_differs(processed: tuple[Path, Path], tmp_path: Path,
