@@ -30,6 +30,7 @@ import yaml
 from torch.utils.data import Dataset
 
 from model.errors import ModelFileNotFoundError, ModelInputError
+from nlos_core import lock
 
 log = logging.getLogger(__name__)
 
@@ -138,13 +139,39 @@ def _read_split_file(path: Path) -> dict[str, list[str]]:
     return {s: _expand(data.get(s) or [], path, s) for s in SPLITS}
 
 
-def splits(root: Path, split_file: Path | None = None, subset: str = "real-shot") -> dict[str, list[str]]:
+def _check_id(cid: Any, source: Path, where: str) -> str:
+    """A clip id from a manifest or split file -> itself, if it names a folder inside the subset (no '/', '..')."""
+    if not isinstance(cid, str) or cid in ("", ".", "..") or any(c in cid for c in "/\\\0"):
+        raise ModelInputError(f"{source}: {where}: expected a clip folder name like '0003', got {cid!r:.60}")
+    return cid
+
+
+def _run_warning(root: Path, manifest: Mapping[str, Any]) -> None:
+    """Say when the last ``rig process`` run into this dataset did not end well (``rig verify`` says what)."""
+    run = manifest.get("run")
+    status = run.get("status") if isinstance(run, Mapping) else None
+    if status in ("running", "interrupted"):
+        log.warning("%s: the last rig process run into it did not finish (%s): some clips may be missing; "
+                    "`rig verify %s` says what", root, status, root)
+    elif status == "partial":
+        log.warning("%s: the last rig process run into it had takes that failed: `rig verify %s` lists them",
+                    root, root)
+
+
+def splits(root: Path, split_file: Path | None = None, subset: str = "real-shot", *, wait_s: float = 0.0
+           ) -> dict[str, list[str]]:
     """Dataset folder -> ``{"train": [clip ids], "val": [...], "test": [...]}``, the same on every process.
 
     From ``split_file`` if given, else DATASET/manifest.json (each clip's ``split``), else contiguous ranges of
     the sorted clip folders under ``subset`` (80 % / 10 % / 10 %). Ids are clip folder names, e.g. ``"0003"``.
+    Read under the dataset's shared lock (nlos_core.lock): refused while ``rig process`` writes it, unless that
+    ends within ``wait_s``.
     """
-    root = Path(root)
+    with lock.shared(Path(root), wait_s=wait_s, hint="open it when that run has ended"):
+        return _splits(Path(root), split_file, subset)
+
+
+def _splits(root: Path, split_file: Path | None, subset: str) -> dict[str, list[str]]:
     clips_dir = root / subset
     if not clips_dir.is_dir():
         raise ModelFileNotFoundError(f"{clips_dir}: no clip folder (expected DATASET/{subset}/NNNN/)")
@@ -158,16 +185,19 @@ def splits(root: Path, split_file: Path | None = None, subset: str = "real-shot"
             manifest = json.loads(source.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
             raise ModelInputError(f"{source}: not valid JSON: {exc}") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ModelInputError(f"{source}: cannot be read as UTF-8 text ({exc})") from None
         clips = manifest.get("clips") if isinstance(manifest, dict) else None
         if not isinstance(clips, list):
             raise ModelInputError(f"{source}: key 'clips': expected a list of clips")
+        _run_warning(root, manifest)
         out = {s: [] for s in SPLITS}
         for i, clip in enumerate(clips):
             if not isinstance(clip, dict) or "id" not in clip or "split" not in clip:
                 raise ModelInputError(f"{source}: clips[{i}]: expected a mapping with 'id' and 'split'")
             if clip["split"] not in SPLITS:
                 raise ModelInputError(f"{source}: clips[{i}].split: expected train, val or test, got {clip['split']!r}")
-            out[clip["split"]].append(str(clip["id"]))
+            out[clip["split"]].append(_check_id(clip["id"], source, f"clips[{i}].id"))
     else:
         ids = _sorted_ids(list(present))
         if not ids:
@@ -180,6 +210,7 @@ def splits(root: Path, split_file: Path | None = None, subset: str = "real-shot"
     seen: dict[str, str] = {}
     for split in SPLITS:
         for cid in out[split]:
+            _check_id(cid, source, split)
             if cid in seen:
                 raise ModelInputError(f"{source}: clip {cid} is in both {seen[cid]} and {split}")
             seen[cid] = split
@@ -210,12 +241,20 @@ class ClipWindows(Dataset):
     def __init__(self, root: Path, split: str | None = "train", window: int = 128, image_size: int | None = None,
                  *, clip_ids: Sequence[str] | None = None, seed: int = 0, random: bool = True,
                  subset: str = "real-shot", video_file: str = VIDEO_FILE, split_file: Path | None = None,
-                 windows_per_clip: int = 1) -> None:
+                 windows_per_clip: int = 1, wait_s: float = 0.0) -> None:
         self.root = Path(root)
+        # Opened under the dataset's shared lock: never while rig process moves clips in (see :func:`splits`).
+        with lock.shared(self.root, wait_s=wait_s, hint="open it when that run has ended"):
+            self._open(split, clip_ids, window, image_size, seed, random, subset, video_file, split_file,
+                       windows_per_clip)
+
+    def _open(self, split: str | None, clip_ids: Sequence[str] | None, window: int, image_size: int | None,
+              seed: int, random: bool, subset: str, video_file: str, split_file: Path | None,
+              windows_per_clip: int) -> None:
         if clip_ids is None:
             if split not in SPLITS:
                 raise ModelInputError(f"split: expected train, val or test, got {split!r}")
-            clip_ids = splits(self.root, split_file, subset)[split]
+            clip_ids = _splits(self.root, split_file, subset)[split]
         self.clip_ids = list(clip_ids)
         self.window, self.image_size, self.seed, self.random = int(window), image_size, int(seed), bool(random)
         self.video_file = video_file

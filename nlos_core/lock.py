@@ -54,36 +54,34 @@ def lock_path(folder: Path) -> Path:
     return Path(folder) / LOCK_FILE
 
 
-def _try_lock(fd: int, shared: bool) -> bool:
-    """One non-blocking attempt -> whether the lock is now held; flock first, then fcntl.lockf where flock is
-    not supported; LockUnsupportedError (errno kept as the cause) where neither is."""
+def _try_lock(fd: int, shared: bool) -> str | None:
+    """One non-blocking attempt -> how the lock is now held ("flock", or "lockf" where flock is not supported),
+    or None when another process holds it; LockUnsupportedError (errno kept as the cause) where neither works."""
     op = (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB
     try:
         fcntl.flock(fd, op)
-        return True
+        return "flock"
     except OSError as exc:
         if exc.errno in _BUSY:
-            return False
+            return None
         if exc.errno not in _UNSUPPORTED:
             raise
         first = exc
     try:
         fcntl.lockf(fd, op)
-        return True
+        return "lockf"
     except OSError as exc:
         if exc.errno in _BUSY:
-            return False
+            return None
         if exc.errno not in _UNSUPPORTED:
             raise
         why = f"flock: {os.strerror(first.errno or 0)}; fcntl: {os.strerror(exc.errno or 0)}"
         raise LockUnsupportedError(why) from exc
 
 
-def _unlock(fd: int) -> None:
+def _unlock(fd: int, how: str) -> None:
     with contextlib.suppress(OSError):
-        fcntl.flock(fd, fcntl.LOCK_UN)
-    with contextlib.suppress(OSError):
-        fcntl.lockf(fd, fcntl.LOCK_UN)
+        (fcntl.flock if how == "flock" else fcntl.lockf)(fd, fcntl.LOCK_UN)
 
 
 def read_holder(folder: Path) -> dict[str, object]:
@@ -119,25 +117,27 @@ def _alive(pid: int) -> bool:
 def _who_blocks(fd: int, folder: Path) -> str:
     """Why a lock could not be had: a writer (named from the lock file) or only readers."""
     try:
-        readers_only = _try_lock(fd, shared=True)
+        how = _try_lock(fd, shared=True)
     except (OSError, LockUnsupportedError):
-        readers_only = False
-    if readers_only:
-        _unlock(fd)
+        how = None
+    if how is not None:
+        _unlock(fd, how)
         return "it is being read (by rig verify or a trainer opening it)"
     return "it is being written by " + describe_holder(read_holder(folder))
 
 
-def _acquire(fd: int, folder: Path, shared: bool, wait_s: float, what: str, hint: str) -> None:
+def _acquire(fd: int, folder: Path, shared: bool, wait_s: float, what: str, hint: str) -> str:
+    """Take the lock, polling until ``wait_s`` has passed -> how it is held (see :func:`_try_lock`)."""
     if not wait_s >= 0:  # NaN too; inf is "as long as it takes"
         raise UserError(f"{folder}: wait: expected seconds >= 0, got {wait_s}")
     deadline = time.monotonic() + wait_s
-    while not _try_lock(fd, shared):
+    while (how := _try_lock(fd, shared)) is None:
         if time.monotonic() >= deadline:
             waited = f" (waited {wait_s:g} s)" if wait_s > 0 else ""
             tail = f"; {hint}" if hint else ""
             raise LockBusyError(f"{folder}: cannot {what}: {_who_blocks(fd, folder)}{waited}{tail}")
         time.sleep(_POLL_S)
+    return how
 
 
 @contextlib.contextmanager
@@ -149,6 +149,8 @@ def exclusive(folder: Path, *, command: str, wait_s: float = 0.0, hint: str = ""
     """
     folder = Path(folder)
     path = lock_path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise MediaError(f"{folder}: not a folder (a dataset is a folder: name another one)")
     try:
         folder.mkdir(parents=True, exist_ok=True)
         fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
@@ -156,8 +158,7 @@ def exclusive(folder: Path, *, command: str, wait_s: float = 0.0, hint: str = ""
         raise MediaError(f"{path}: cannot create the lock file ({exc.strerror or exc})") from exc
     try:
         try:
-            _acquire(fd, folder, shared=False, wait_s=wait_s, what="write it", hint=hint)
-            locked = True
+            how: str | None = _acquire(fd, folder, shared=False, wait_s=wait_s, what="write it", hint=hint)
         except LockUnsupportedError as exc:
             if os.environ.get("NLOS_RIG_UNLOCKED") != "1":
                 raise LockUnsupportedError(
@@ -165,8 +166,8 @@ def exclusive(folder: Path, *, command: str, wait_s: float = 0.0, hint: str = ""
                     "write the dataset on a local disk, or set NLOS_RIG_UNLOCKED=1 to write without a lock "
                     "(then make sure only one writer runs)") from None
             log.warning("%s: no file locks here (%s): writing without a lock (NLOS_RIG_UNLOCKED=1)", path, exc)
-            locked = False
-        if locked:
+            how = None
+        if how is not None:
             me = {"host": socket.gethostname(), "pid": os.getpid(), "command": command,
                   "started_at": datetime.now(timezone.utc).isoformat(timespec="seconds")}
             with contextlib.suppress(OSError):  # the record is for messages only; the lock itself is held
@@ -175,10 +176,10 @@ def exclusive(folder: Path, *, command: str, wait_s: float = 0.0, hint: str = ""
         try:
             yield path
         finally:
-            if locked:
+            if how is not None:
                 with contextlib.suppress(OSError):
                     os.ftruncate(fd, 0)  # nobody holds it any more: a later refusal must not name this run
-                _unlock(fd)
+                _unlock(fd, how)
     finally:
         os.close(fd)
 
@@ -205,15 +206,14 @@ def shared(folder: Path, *, wait_s: float = 0.0, hint: str = "") -> Iterator[Pat
         return
     try:
         try:
-            _acquire(fd, folder, shared=True, wait_s=wait_s, what="read it", hint=hint)
-            locked = True
+            how: str | None = _acquire(fd, folder, shared=True, wait_s=wait_s, what="read it", hint=hint)
         except LockUnsupportedError as exc:
             log.warning("%s: no file locks here (%s): reading without a lock", path, exc)
-            locked = False
+            how = None
         try:
-            yield path if locked else None
+            yield None if how is None else path
         finally:
-            if locked:
-                _unlock(fd)
+            if how is not None:
+                _unlock(fd, how)
     finally:
         os.close(fd)

@@ -12,8 +12,10 @@ A clip folder is written as ``NNNN.partial`` and renamed when every file in it i
 interrupted run never leaves a clip that looks whole. manifest.json is rewritten (atomically) after
 every take; a clip folder not in it is not part of the dataset. Each take's entry holds the content digest
 of what its clips were made from: :func:`kept_prefix` and :func:`drop_takes_after` keep the takes that are
-unchanged and intact, and forget the rest. Clip ids read from a manifest are checked (:func:`clip_folder`)
-before any file is read or deleted, so a crafted manifest cannot reach outside ``real-shot/``.
+unchanged and intact (clip file sizes, ``bytes``; every byte when asked), and forget the rest. A manifest is
+checked as it is read (:func:`check_manifest`: ids, file names, fields), before any file is read or deleted, so
+a crafted one cannot reach outside ``real-shot/``; :func:`verify` also reports what the manifest does not list and
+how the last run ended (its ``run``).
 """
 
 from __future__ import annotations
@@ -318,8 +320,9 @@ def clip_folder(dataset: Path, clip_id: Any) -> Path:
 
 
 def remove_clips(dataset: Path, clips: list[dict[str, Any]]) -> None:
-    for c in clips:
-        shutil.rmtree(clip_folder(dataset, c.get("id")), ignore_errors=True)
+    """Delete these clips' folders: every id is checked before the first folder goes."""
+    for folder in [clip_folder(dataset, c.get("id") if isinstance(c, dict) else c) for c in clips]:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def kept_prefix(dataset: Path, manifest: dict[str, Any], wanted: list[tuple[str, str, str]], *,

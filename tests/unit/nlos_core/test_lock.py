@@ -1,0 +1,85 @@
+"""The dataset lock against a real second process: refused naming the holder, shared readers, released by a crash."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+from nlos_core import lock
+from nlos_core.errors import MediaError, UserError
+
+REPO = Path(__file__).resolve().parents[3]
+HOLD = """
+import sys, time
+from nlos_core import lock
+mode, folder, hold_s = sys.argv[1], sys.argv[2], float(sys.argv[3])
+ctx = lock.exclusive(folder, command="rig process lab-b --out ds") if mode == "ex" else lock.shared(folder)
+with ctx:
+    print("held", flush=True)
+    time.sleep(hold_s)
+"""
+
+
+@contextmanager
+def holder(folder: Path, mode: str = "ex", hold_s: float = 60.0) -> Iterator[subprocess.Popen[str]]:
+    """A second process holding ``folder``'s lock (``ex`` or ``sh``) until it is killed or ``hold_s`` passed."""
+    proc = subprocess.Popen([sys.executable, "-c", HOLD, mode, str(folder), str(hold_s)], stdout=subprocess.PIPE,
+                            text=True, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "held"
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=10)
+
+
+def test_a_second_writer_is_refused_naming_the_holder_and_a_crash_frees_the_lock(tmp_path: Path) -> None:
+    with holder(tmp_path) as proc:
+        with pytest.raises(lock.LockBusyError) as exc, lock.exclusive(tmp_path, command="rig process lab-a"):
+            pass
+        message = str(exc.value)
+        assert str(tmp_path) in message and f"pid {proc.pid}" in message
+        assert "`rig process lab-b --out ds`" in message and exc.value.exit_code == 75
+        with pytest.raises(lock.LockBusyError, match="being written by `rig process lab-b"), lock.shared(tmp_path):
+            pass
+        proc.send_signal(signal.SIGKILL)  # no cleanup runs: the kernel releases the lock
+        proc.wait(timeout=10)
+    with lock.exclusive(tmp_path, command="rig process lab-a") as path:
+        assert lock.read_holder(tmp_path)["command"] == "rig process lab-a"
+        assert path == tmp_path / ".lock"
+    assert lock.read_holder(tmp_path) == {}  # released: a later refusal names nobody stale
+
+
+def test_readers_share_and_keep_a_writer_out(tmp_path: Path) -> None:
+    with holder(tmp_path, "sh"), lock.shared(tmp_path) as path:
+        assert path == tmp_path / ".lock"
+        with pytest.raises(lock.LockBusyError, match="being read"), lock.exclusive(tmp_path, command="w"):
+            pass
+
+
+def test_a_writer_waits_when_asked(tmp_path: Path) -> None:
+    with holder(tmp_path, hold_s=0.5):
+        start = time.monotonic()
+        with lock.exclusive(tmp_path, command="w", wait_s=20):
+            assert time.monotonic() - start < 15
+    with pytest.raises(UserError, match="wait: expected seconds >= 0"), lock.exclusive(tmp_path, command="w",
+                                                                                        wait_s=float("nan")):
+        pass
+
+
+def test_a_file_where_the_folder_should_be_and_a_missing_folder_for_a_reader(tmp_path: Path) -> None:
+    (tmp_path / "ds").write_text("not a folder")
+    with pytest.raises(MediaError, match="ds: not a folder"), lock.exclusive(tmp_path / "ds", command="w"):
+        pass
+    with lock.shared(tmp_path / "missing") as path:  # the reader says what is missing itself
+        assert path is None
+    assert not (tmp_path / "missing").exists()
