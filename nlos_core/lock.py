@@ -37,6 +37,30 @@ _POLL_S = 0.2
 # errno values of a file system without (flock) locks: Lustre without -o flock, some FUSE and SMB mounts.
 _UNSUPPORTED = {errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP, errno.ENOLCK}
 _BUSY = {errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK}
+# Lock files this process has open. A forked child (a --jobs worker) closes its copies at once: a flock belongs
+# to the open file, which a child would otherwise keep locked after this process died.
+_OPEN_FDS: set[int] = set()
+
+
+def _close_in_child() -> None:
+    for fd in _OPEN_FDS:
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    _OPEN_FDS.clear()
+
+
+os.register_at_fork(after_in_child=_close_in_child)
+
+
+def _open(path: Path, flags: int) -> int:
+    fd = os.open(path, flags | os.O_CLOEXEC, 0o666)
+    _OPEN_FDS.add(fd)
+    return fd
+
+
+def _close(fd: int) -> None:
+    _OPEN_FDS.discard(fd)
+    os.close(fd)
 
 
 class LockBusyError(UserError):
@@ -153,7 +177,7 @@ def exclusive(folder: Path, *, command: str, wait_s: float = 0.0, hint: str = ""
         raise MediaError(f"{folder}: not a folder (a dataset is a folder: name another one)")
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
+        fd = _open(path, os.O_RDWR | os.O_CREAT)
     except OSError as exc:
         raise MediaError(f"{path}: cannot create the lock file ({exc.strerror or exc})") from exc
     try:
@@ -181,7 +205,7 @@ def exclusive(folder: Path, *, command: str, wait_s: float = 0.0, hint: str = ""
                     os.ftruncate(fd, 0)  # nobody holds it any more: a later refusal must not name this run
                 _unlock(fd, how)
     finally:
-        os.close(fd)
+        _close(fd)
 
 
 @contextlib.contextmanager
@@ -197,7 +221,7 @@ def shared(folder: Path, *, wait_s: float = 0.0, hint: str = "") -> Iterator[Pat
     fd = None
     for flags in (os.O_RDWR | os.O_CREAT, os.O_RDONLY):
         try:
-            fd = os.open(path, flags | os.O_CLOEXEC, 0o666)
+            fd = _open(path, flags)
             break
         except OSError as exc:
             log.debug("%s: cannot open (%s)", path, exc.strerror or exc)
@@ -216,4 +240,4 @@ def shared(folder: Path, *, wait_s: float = 0.0, hint: str = "") -> Iterator[Pat
             if how is not None:
                 _unlock(fd, how)
     finally:
-        os.close(fd)
+        _close(fd)

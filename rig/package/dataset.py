@@ -279,7 +279,8 @@ def run_problems(dataset: Path, run: dict[str, Any] | None) -> list[str]:
         why = f" ({run['reason']})" if run.get("reason") else ""
         return [f"{where}: run: interrupted{why} at {run.get('ended_at')} ({since}){redo}"]
     if status == "partial":
-        failed = [f"{f.get('take')} ({f.get('reason')})" if isinstance(f, dict) else str(f) for f in run["failed"]]
+        failed = [f"{f.get('take')} ({f.get('reason')})" if isinstance(f, dict) else str(f)
+                  for f in run.get("failed", [])]
         return [f"{where}: run: partial: {len(failed)} take(s) failed: " + "; ".join(failed)]
     return []
 

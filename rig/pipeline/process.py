@@ -167,6 +167,10 @@ class RunRecord:
 
     def start(self, dataset: Path, manifest: dict[str, Any], asked: list[str], excluded: list[dict[str, str]]
               ) -> None:
+        last = manifest.get("run") or {}
+        if last.get("status") in ("running", "interrupted"):
+            log.warning("%s: the last run (started %s by pid %s on %s) did not finish (%s): this one takes over",
+                        dataset, last.get("started_at"), last.get("pid"), last.get("host"), last["status"])
         self.record = {"status": "running", "sessions": self.sessions, "options": self.options, "asked": asked,
                        "excluded": excluded, "failed": [], "started_at": _now(), "ended_at": None,
                        "host": socket.gethostname(), "pid": os.getpid()}

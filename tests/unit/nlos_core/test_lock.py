@@ -18,11 +18,15 @@ from nlos_core.errors import MediaError, UserError
 
 REPO = Path(__file__).resolve().parents[3]
 HOLD = """
-import sys, time
+import os, sys, time
 from nlos_core import lock
 mode, folder, hold_s = sys.argv[1], sys.argv[2], float(sys.argv[3])
-ctx = lock.exclusive(folder, command="rig process lab-b --out ds") if mode == "ex" else lock.shared(folder)
+ctx = lock.shared(folder) if mode == "sh" else lock.exclusive(folder, command="rig process lab-b --out ds")
 with ctx:
+    if mode == "fork" and os.fork() == 0:  # a worker process (rig process --jobs) outliving its parent
+        open(os.path.join(folder, "child.pid"), "w").write(str(os.getpid()))
+        time.sleep(hold_s)
+        os._exit(0)
     print("held", flush=True)
     time.sleep(hold_s)
 """
@@ -83,3 +87,20 @@ def test_a_file_where_the_folder_should_be_and_a_missing_folder_for_a_reader(tmp
     with lock.shared(tmp_path / "missing") as path:  # the reader says what is missing itself
         assert path is None
     assert not (tmp_path / "missing").exists()
+
+
+def test_a_forked_worker_does_not_keep_a_dead_writers_lock(tmp_path: Path) -> None:
+    with holder(tmp_path, "fork", hold_s=30) as proc:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while not (tmp_path / "child.pid").is_file() or not (tmp_path / "child.pid").read_text():
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        child = int((tmp_path / "child.pid").read_text())
+        try:
+            os.kill(child, 0)  # still there
+            with lock.exclusive(tmp_path, command="w"):
+                pass
+        finally:
+            os.kill(child, signal.SIGKILL)
