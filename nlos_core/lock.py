@@ -58,9 +58,16 @@ def _open(path: Path, flags: int) -> int:
     return fd
 
 
+def _mine(fd: int) -> bool:
+    """Whether ``fd`` is still this process's lock file (not in a forked child, which closed it: the number may
+    name another file there by now)."""
+    return fd in _OPEN_FDS
+
+
 def _close(fd: int) -> None:
-    _OPEN_FDS.discard(fd)
-    os.close(fd)
+    if _mine(fd):
+        _OPEN_FDS.discard(fd)
+        os.close(fd)
 
 
 class LockBusyError(UserError):
@@ -200,7 +207,7 @@ def exclusive(folder: Path, *, command: str, wait_s: float = 0.0, hint: str = ""
         try:
             yield path
         finally:
-            if how is not None:
+            if how is not None and _mine(fd):
                 with contextlib.suppress(OSError):
                     os.ftruncate(fd, 0)  # nobody holds it any more: a later refusal must not name this run
                 _unlock(fd, how)
@@ -237,7 +244,7 @@ def shared(folder: Path, *, wait_s: float = 0.0, hint: str = "") -> Iterator[Pat
         try:
             yield None if how is None else path
         finally:
-            if how is not None:
+            if how is not None and _mine(fd):
                 _unlock(fd, how)
     finally:
         _close(fd)
