@@ -96,11 +96,13 @@ def test_a_session_name_that_is_a_path_is_refused_by_every_command(here: Path, t
         assert main(command) == 2, command
         out, err = capsys.readouterr()
         assert expected in err and err.count("\n") == 1 and "Traceback" not in out + err, command
-    # --out itself may be made (rig process checks it can write there before any work); nothing in it and
-    # nothing anywhere else.
+    # --out itself may be made (rig process checks it can write there before any work); nothing else anywhere...
     after = _tree(tmp_path)
     made = sorted(k for k in after if k == "here/ds" or k.startswith("here/ds/"))
-    assert not any(k.startswith("here/ds/") and Path(k).name != ".lock" for k in made), made
+    # ... with its lock and a manifest that records the failed run and lists no clip.
+    assert made == ["here/ds", "here/ds/.lock", "here/ds/manifest.json"], made
+    manifest = json.loads((here / "ds" / "manifest.json").read_text())
+    assert manifest["clips"] == [] and manifest["run"]["status"] == "partial"
     assert {k: v for k, v in after.items() if k not in made and k != "here"} == \
         {k: v for k, v in before.items() if k != "here"}
 

@@ -230,7 +230,8 @@ def test_jobs_with_a_bad_session_reports_its_takes_and_packages_the_good_one(
     rows = {line.split()[0]: line for line in out.out.splitlines() if "take01" in line}
     assert "1 clip(s)" in rows[f"{good}/take01"]
     assert "failed" in rows[f"{bad}/take01"] and str(info) in rows[f"{bad}/take01"]
-    assert _claimed(dataset) == ["take01", "0000"] and verify(dataset) == [] and _leftovers(dataset) == []
+    assert _claimed(dataset) == ["take01", "0000"] and _leftovers(dataset) == []
+    assert [p.split(": run: ")[1][:30] for p in verify(dataset)] == ["partial: 1 take(s) failed: lab"]
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="RLIMIT_FSIZE and SIGXFSZ as on Linux; fork")
@@ -250,5 +251,6 @@ def test_jobs_with_a_worker_that_dies_reports_that_session_failed(processed_exam
     assert "failed" in rows[f"{bad}/take01"] and "worker process died" in rows[f"{bad}/take01"]
     assert "clip(s)" in rows[f"{good}/take01"] and "failed" not in rows[f"{good}/take01"]
     manifest = json.loads((dataset / "manifest.json").read_text())
-    assert {c["session"] for c in manifest["clips"]} == {"example"} and verify(dataset) == []
+    assert {c["session"] for c in manifest["clips"]} == {"example"}
+    assert [p.split(": run: ")[1][:30] for p in verify(dataset)] == ["partial: 1 take(s) failed: lab"]
     assert _leftovers(dataset) == []
