@@ -61,3 +61,8 @@ def os_error_text(exc: OSError) -> str:
     why = exc.strerror or str(exc)
     names = [str(n) for n in (exc.filename, exc.filename2) if n is not None]
     return f"{' -> '.join(names)}: {why}" if names else why
+
+
+def error_text(exc: UserError | OSError) -> str:
+    """A user error's message, or an OSError as :func:`os_error_text` (one line naming the file)."""
+    return os_error_text(exc) if isinstance(exc, OSError) and not isinstance(exc, UserError) else str(exc)

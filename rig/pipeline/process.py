@@ -10,18 +10,11 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import os
 import shlex
 import shutil
-import signal
-import socket
 import sys
-import threading
-from collections.abc import Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,24 +23,24 @@ import numpy as np
 from nlos_core import lock
 from nlos_core.config import read_yaml_mapping, to_plain
 from nlos_core.digest import data_digest, source_digest
-from nlos_core.errors import ConfigError, MediaError, UserError, os_error_text
+from nlos_core.errors import ConfigError, MediaError, UserError, error_text
 from nlos_core.provenance import read_record
 from rig.groundtruth.io import TrackTable, load_track_csv
 from rig.groundtruth.track import TrackConfig
 from rig.package.dataset import (
-    MANIFEST,
     SUBSET,
     drop_takes_after,
     kept_prefix,
-    load_manifest,
     next_clip_id,
     open_manifest,
     refresh_manifest,
     write_manifest,
 )
 from rig.package.take import PackageConfig, TakeInfo, TakeResult, package_take, split_of, write_take_clips
+from rig.pipeline.runrecord import RunRecord, sigterm_as_interrupt
 from rig.pipeline.stages import CODE, load_wall_frames
-from rig.pipeline.takes import TakeOutcome, TakeRef, prepare_session, session_takes
+from rig.pipeline.takes import TakeOutcome, TakeRef, session_takes
+from rig.pipeline.workers import prepare_all
 from rig.session.manifest import Session, load_session
 from rig.sync.io import load_sync
 
@@ -140,7 +133,7 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
     run = RunRecord([str(s) for s in sessions], {"force": force, "verify": verify, "skip": list(skip),
                                                  "work": None if work is None else str(work), "jobs": jobs})
     with lock.exclusive(dataset, command=command or shlex.join(sys.argv), wait_s=wait_s,
-                        hint="wait for it to end (or --wait SECONDS)"), _sigterm_as_interrupt():
+                        hint="wait for it to end (or --wait SECONDS)"), sigterm_as_interrupt():
         try:
             summary = _process_locked(sessions, dataset, run, config=config, force=force, jobs=jobs,
                                       progress=progress, report=report, track_config=track_config, skip=skip,
@@ -150,71 +143,6 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
             raise
         run.end(dataset, "partial" if run.failed else "complete")
     return summary
-
-
-@dataclass
-class RunRecord:
-    """The manifest's ``run``: what a ``rig process`` run was asked to do and how it ended.
-
-    ``{status: running|complete|partial|interrupted, sessions, options, asked: [SESSION/TAKE], excluded, failed:
-    [{take, reason}], started_at, ended_at, host, pid}``: "running" is written before any take is worked on, so a
-    run killed with -9 leaves "running" with nobody holding the dataset's lock, which ``rig verify`` reports.
-    """
-
-    sessions: list[str]
-    options: dict[str, Any]
-    record: dict[str, Any] = field(default_factory=dict)
-    failed: list[dict[str, str]] = field(default_factory=list)
-
-    def start(self, dataset: Path, manifest: dict[str, Any], asked: list[str], excluded: list[dict[str, str]]
-              ) -> None:
-        last = manifest.get("run") or {}
-        if last.get("status") in ("running", "interrupted"):
-            log.warning("%s: the last run (started %s by pid %s on %s) did not finish (%s): this one takes over",
-                        dataset, last.get("started_at"), last.get("pid"), last.get("host"), last["status"])
-        self.record = {"status": "running", "sessions": self.sessions, "options": self.options, "asked": asked,
-                       "excluded": excluded, "failed": [], "started_at": _now(), "ended_at": None,
-                       "host": socket.gethostname(), "pid": os.getpid()}
-        manifest["run"] = self.record
-        refresh_manifest(manifest)
-        write_manifest(dataset, manifest)
-
-    def end(self, dataset: Path, status: str, reason: str = "") -> None:
-        """Write the run's end into the manifest as it is on disk (what the clips in place agree with)."""
-        if not self.record:  # refused before it started: the manifest is left as it was
-            return
-        try:
-            manifest = load_manifest(dataset)
-            if manifest is None:
-                return
-            manifest["run"] = {**self.record, "status": status, "failed": self.failed, "ended_at": _now(),
-                               **({"reason": reason} if reason else {})}
-            write_manifest(dataset, manifest)
-        except UserError as exc:  # e.g. the disk is full: the manifest keeps "running", which verify reports
-            log.error("%s: could not record how the run ended (%s)", dataset / MANIFEST, exc)
-            if status != "interrupted":
-                raise
-
-
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
-@contextlib.contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """SIGTERM (a scheduler's stop, `kill`) ends the run like Ctrl-C, so the manifest says it was interrupted."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def stop(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
-
-    before = signal.signal(signal.SIGTERM, stop)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, before)
 
 
 def _process_locked(sessions: list[Path], dataset: Path, run: RunRecord, *, config: PackageConfig | None,
@@ -254,7 +182,7 @@ def _process_locked(sessions: list[Path], dataset: Path, run: RunRecord, *, conf
         todo.append(keep)
     run.start(dataset, manifest, [f"{r.session.label}/{r.take.name}" for refs in refs_by_session for r in refs],
               [{"take": f"{k[0]}/{k[1]}", "reason": o.reason} for k, o in outcomes.items()])
-    prepared = _prepare_all(todo, track_config, config.size_px, progress, jobs)
+    prepared = prepare_all(todo, track_config, config.size_px, progress, jobs)
     for o, r in prepared:
         outcomes[(r.session.label, r.take.name)] = o
     good = [r for o, r in prepared if o.status == "ok"]
@@ -271,7 +199,7 @@ def _process_locked(sessions: list[Path], dataset: Path, run: RunRecord, *, conf
             try:
                 result, no_report = _package_one(r, digest, manifest, dataset, staging, config, report)
             except (UserError, OSError) as exc:  # a full disk fails this take; the manifest does not claim it
-                o.status, o.reason = "failed", f"package: {_error_text(exc)}"
+                o.status, o.reason = "failed", f"package: {error_text(exc)}"
                 continue
             o.clips = len(result.entries)
             written += len(result.entries)
@@ -298,62 +226,6 @@ def _skipped(ref: TakeRef, skip: Sequence[str]) -> str:
                                                  str(ref.layout.session).rstrip("/")):
             return "--skip"
     return ""
-
-
-def _error_text(exc: UserError | OSError) -> str:
-    return os_error_text(exc) if isinstance(exc, OSError) and not isinstance(exc, UserError) else str(exc)
-
-
-def _prepare_all(todo: list[list[TakeRef]], track_config: TrackConfig, size_px: int, progress: bool, jobs: int
-                 ) -> list[tuple[TakeOutcome, TakeRef]]:
-    """Tracking, the wall pass and sync of every take: the heavy, independent part (worker processes if asked)."""
-    if jobs > 1 and len(todo) > 1:
-        results = _prepare_in_workers(todo, track_config, size_px, jobs)
-    else:
-        results = [prepare_session(refs, track_config, size_px, progress) for refs in todo]
-    return [(o, r) for refs, outs in zip(todo, results, strict=True) for o, r in zip(outs, refs, strict=True)]
-
-
-WORKER_DIED = "worker process died (killed, e.g. by the out-of-memory killer or a signal)"
-
-
-def _failed_session(refs: list[TakeRef], reason: str) -> list[TakeOutcome]:
-    return [TakeOutcome(str(r.layout.session), r.take.name, "failed", reason, paths=r.paths) for r in refs]
-
-
-def _prepare_in_workers(todo: list[list[TakeRef]], track_config: TrackConfig, size_px: int, jobs: int
-                        ) -> list[list[TakeOutcome]]:
-    """:func:`prepare_session` of each session in worker processes -> each session's outcomes, in order.
-
-    An error a worker raises fails only its session's takes. A worker that dies breaks the whole pool, and every
-    session not finished by then with it: those are run again, each in a worker of its own, so that only the
-    sessions whose own worker dies are reported failed (a bug still raises, with the worker's traceback).
-    """
-    results: dict[int, list[TakeOutcome]] = {}
-    broken: list[int] = []
-
-    def run(pool: ProcessPoolExecutor, indices: list[int]) -> None:
-        futures = {i: pool.submit(prepare_session, todo[i], track_config, size_px, False) for i in indices}
-        for i, future in futures.items():
-            try:
-                results[i] = future.result()
-            except BrokenProcessPool:
-                broken.append(i)
-            except (UserError, OSError) as exc:
-                results[i] = _failed_session(todo[i], _error_text(exc))
-
-    with ProcessPoolExecutor(max_workers=min(jobs, len(todo))) as pool:
-        run(pool, list(range(len(todo))))
-    if broken:
-        again, broken[:] = list(broken), []
-        log.warning("a worker process died: running the %d session(s) it left unfinished again, one per worker",
-                    len(again))
-        for i in again:
-            with ProcessPoolExecutor(max_workers=1) as pool:
-                run(pool, [i])
-        for i in broken:
-            results[i] = _failed_session(todo[i], WORKER_DIED)
-    return [results[i] for i in range(len(todo))]
 
 
 def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: Path, staging: Path,
@@ -412,7 +284,7 @@ def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: P
         try:
             take_report(sess, ref.take.name, result, dataset / "reports" / f"{name}_{ref.take.name}.png", frames)
         except (UserError, OSError) as exc:  # the clips are in: the take is packaged, only its page is missing
-            no_report = f"no quick-look page ({_error_text(exc)})"
+            no_report = f"no quick-look page ({error_text(exc)})"
     return result, no_report
 
 
