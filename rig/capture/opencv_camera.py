@@ -87,6 +87,11 @@ class ThreadedCamera(Camera):
         """How the source is named in messages."""
         return f"camera {self.name}"
 
+    def worker_thread_ids(self) -> tuple[int, ...]:
+        """-> the OS thread id of the worker that blocks in the device's grab (the recorder raises its priority)."""
+        tid = None if self._thread is None else self._thread.native_id
+        return () if tid is None else (tid,)
+
     # --- the Camera interface --------------------------------------------------------------------
 
     @property

@@ -16,7 +16,8 @@ def _config(args: argparse.Namespace) -> Any:
     from rig.record.config import RecordConfig
 
     overrides = parse_assignments(args.set or [], "--set")
-    for key in ("lead_s", "trail_s", "stall_timeout_s", "disk_reserve_mb", "queue_frames", "replay"):
+    for key in ("lead_s", "trail_s", "stall_timeout_s", "disk_reserve_mb", "queue_frames", "queue_memory_mb",
+                "replay"):
         value = getattr(args, key)
         if value is not None:
             overrides[key] = value
@@ -98,7 +99,11 @@ def register(sub: Any) -> None:
     p.add_argument("--trail-s", type=float, help="seconds recorded after the stop mark (1.0)")
     p.add_argument("--stall-timeout-s", type=float, help="stop when a camera delivers nothing this long (2.0)")
     p.add_argument("--disk-reserve-mb", type=float, help="stop before free disk space falls below this (2048)")
-    p.add_argument("--queue-frames", type=int, help="frames buffered per camera between grab and write (48)")
+    p.add_argument("--queue-frames", type=int,
+                   help="frames buffered per camera between grab and write (default: sized by --queue-memory-mb)")
+    p.add_argument("--queue-memory-mb", type=float, metavar="MB",
+                   help="memory both frame queues may hold, shared so each rides out the same seconds of writer "
+                        "stall (default: min(25%% of RAM, 4096); the take summary says how many seconds)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="any recorder setting (see rig.record.config.RecordConfig), e.g. --set fsync_every_s=0.5")
     _take_args(p)

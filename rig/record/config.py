@@ -17,8 +17,14 @@ class RecordConfig:
     """Recorder settings (``rig record --set KEY=VALUE`` overrides any of them).
 
     Attributes:
-        queue_frames: frames buffered between each camera's grab thread and its writer; a full queue
-            drops the newest frame (with a warning) rather than slow the grab down.
+        queue_frames: frames buffered between each camera's grab thread and its writer, set by hand; a full
+            queue drops the newest frame (with a warning) rather than slow the grab down. None (the default):
+            sized by ``queue_memory_mb``.
+        queue_memory_mb: memory both queues may hold together, shared so that each absorbs the same seconds
+            of writer stall (rig.record.memory.queue_sizes; the take summary says how many). None (the
+            default): min(25 % of RAM, 4 GB), e.g. 17 s of stall at 1080p25 RAW + 720p30.
+        priority: ``realtime`` runs the grab threads at SCHED_RR and the writers at nice -10 where the OS
+            permits (rig.record.priority; a warning where not), ``nice`` both at nice -10, ``normal`` neither.
         lead_s: recording time after both cameras deliver, before the start mark is fired.
         trail_s: recording time after the stop mark, before the cameras stop.
         stall_timeout_s: a camera that delivers no frame for this long stops the take (named in the error).
@@ -37,7 +43,11 @@ class RecordConfig:
             thread, which made the grab come up to 4+ frame periods late on the 2-core test machine.
     """
 
-    queue_frames: int = field(default=48, metadata=check(lambda v: v >= 2, "a queue of at least 2 frames"))
+    queue_frames: int | None = field(default=None, metadata=check(lambda v: v is None or v >= 2,
+                                                                  "a queue of at least 2 frames"))
+    queue_memory_mb: float | None = field(default=None, metadata=check(lambda v: v is None or v > 0,
+                                                                       "megabytes > 0"))
+    priority: Literal["realtime", "nice", "normal"] = "realtime"
     lead_s: float = field(default=1.0, metadata=non_negative())
     trail_s: float = field(default=1.0, metadata=non_negative())
     stall_timeout_s: float = field(default=2.0, metadata=positive())
@@ -52,6 +62,14 @@ class RecordConfig:
     stop_pulse: bool = True
     replay: Literal["realtime", "fast"] = "realtime"
     keep_frame_memory: bool = True
+
+    def queue_budget_bytes(self, ram_bytes: int | None) -> int:
+        """-> the memory both frame queues may hold (``queue_memory_mb``, else min(25 % of RAM, 4 GB))."""
+        from rig.record.memory import default_budget_bytes
+
+        if self.queue_memory_mb is not None:
+            return int(self.queue_memory_mb * 1024 * 1024)
+        return default_budget_bytes(ram_bytes)
 
     @property
     def disk_reserve_bytes(self) -> int:

@@ -15,6 +15,9 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import logging
+import math
+import os
+from dataclasses import dataclass
 
 log = logging.getLogger(__name__)
 
@@ -50,4 +53,61 @@ def keep_frame_memory() -> bool:
     return ok
 
 
-__all__ = ["keep_frame_memory"]
+DEFAULT_BUDGET_FRACTION = 0.25
+"""The frame queues may take this fraction of the machine's RAM by default ..."""
+DEFAULT_BUDGET_CAP_BYTES = 4 << 30
+"""... but never more than 4 GB (26 s of stall at 1080p25 RAW + 720p30 alone)."""
+MIN_QUEUE_FRAMES = 2
+
+
+def total_ram_bytes() -> int | None:
+    """-> the machine's physical memory, bytes (None where the OS does not say)."""
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def default_budget_bytes(ram_bytes: int | None) -> int:
+    """-> min(25 % of ``ram_bytes``, 4 GB): what the frame queues of one take may hold together."""
+    if ram_bytes is None or ram_bytes <= 0:
+        return DEFAULT_BUDGET_CAP_BYTES // 4  # unknown RAM: a modest 1 GB
+    return int(min(ram_bytes * DEFAULT_BUDGET_FRACTION, DEFAULT_BUDGET_CAP_BYTES))
+
+
+def frame_bytes(resolution: tuple[int, int]) -> int:
+    """(width, height) -> bytes of one grabbed frame: (H, W, 3) uint8 BGR."""
+    return int(resolution[0]) * int(resolution[1]) * 3
+
+
+@dataclass(frozen=True)
+class QueueSize:
+    """One stream's queue: frames it holds, the seconds of writer stall that is, and the memory it may take."""
+
+    frames: int
+    seconds: float
+    bytes: int
+
+
+def queue_sizes(streams: dict[str, tuple[int, float]], budget_bytes: int,
+                fixed_frames: int | None = None) -> dict[str, QueueSize]:
+    """``{name: (frame bytes, fps)}`` and a memory budget -> each stream's queue.
+
+    The budget is shared so that every queue absorbs the same seconds of stall (a disk that stalls
+    stalls both writers): ``seconds = budget / sum(frame bytes x fps)``, ``frames = seconds x fps``
+    (at least 2). ``fixed_frames`` (``queue_frames`` set by hand) gives every queue that many instead.
+    """
+    if fixed_frames is not None:
+        return {name: QueueSize(fixed_frames, fixed_frames / fps if fps > 0 else 0.0, fixed_frames * size)
+                for name, (size, fps) in streams.items()}
+    rate = sum(size * fps for size, fps in streams.values())
+    seconds = budget_bytes / rate if rate > 0 else 0.0
+    out = {}
+    for name, (size, fps) in streams.items():
+        frames = max(MIN_QUEUE_FRAMES, math.floor(seconds * fps))
+        out[name] = QueueSize(frames, frames / fps if fps > 0 else 0.0, frames * size)
+    return out
+
+
+__all__ = ["DEFAULT_BUDGET_CAP_BYTES", "DEFAULT_BUDGET_FRACTION", "QueueSize", "default_budget_bytes",
+           "frame_bytes", "keep_frame_memory", "queue_sizes", "total_ram_bytes"]

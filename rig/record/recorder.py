@@ -9,7 +9,12 @@ session.yaml. ``take.json`` (:mod:`rig.session.take`) says at every moment what 
 Stops: ``--duration`` reached; Ctrl-C (the stop mark is fired and the take finalized; a second
 Ctrl-C skips the mark); free disk space below ``disk_reserve_mb`` (a clean stop, the take is kept);
 a camera that stalls or a write that fails (the take is kept but marked failed, see
-:func:`rig.record.recover.recover_take` to register it anyway); every file source at its end.
+:func:`rig.record.recover.recover_take` to register it anyway); every file source at its end (a
+warning: no stop mark was fired).
+
+After the take, each stream's delivered rate and the time its frames cover are checked
+(:mod:`rig.session.timing`): a stream below 0.98 x its asked rate, or covering more than 0.5 s more or
+less than the other, fails the take (kept on disk, not registered; ``--recover`` registers it anyway).
 """
 
 from __future__ import annotations
@@ -30,9 +35,10 @@ from nlos_core.atomic import atomic_write
 from nlos_core.config import to_plain
 from nlos_core.errors import ConfigError, MediaError, UserError
 from rig.record.config import LIVE_CODECS, RecordConfig
+from rig.record.memory import frame_bytes, queue_sizes, total_ram_bytes
 from rig.record.preflight import CAMERAS, Preflight, run_preflight
 from rig.record.status import StatusDisplay, disk_free, format_summary, status_line
-from rig.record.stream import CameraStream, TimestampLog, open_sink, video_name
+from rig.record.stream import CameraStream, TimestampLog, WriteHook, open_sink, video_name
 from rig.session.edit import append_take, take_entry
 from rig.session.manifest import CameraSpec, PulseLight, Session, load_session
 from rig.session.take import (
@@ -122,11 +128,13 @@ def record_take(session: Path, take: str, *, duration_s: float | None = None, co
                 pulses: bool = True, skip: frozenset[str] = frozenset(), skip_preflight: bool = False,
                 overwrite: bool = False, subject: str | None = None, outfit: str | None = None, notes: str = "",
                 status_out: TextIO | None = None, echo: TextIO | None = None,
-                camera_factory: CameraFactory | None = None) -> TakeResult:
+                camera_factory: CameraFactory | None = None, before_write: WriteHook | None = None) -> TakeResult:
     """Record take ``take`` of the session at ``session``; -> its result (also printed to ``echo``).
 
     ``camera_factory(name, spec)`` -> an unopened rig.capture Camera replaces :func:`rig.capture.open_camera`
     for the take itself (benchmarks use it for simulated cameras; the preflight still opens the real ones).
+    ``before_write(camera, frame number)`` runs in each writer thread before each frame is written (benchmarks
+    and tests stall the writer with it).
 
     Raises UserError before anything is written for a refused take name, a failed preflight or a camera
     that cannot be opened; once recording, problems end the take and show in the result's ``state``.
@@ -157,7 +165,8 @@ def record_take(session: Path, take: str, *, duration_s: float | None = None, co
         from rig.record.memory import keep_frame_memory
 
         keep_frame_memory()
-    recorder = _Recorder(sess, take, folder, cfg, duration_s=duration_s, pulses=use_pulses, status_out=status_out)
+    recorder = _Recorder(sess, take, folder, cfg, duration_s=duration_s, pulses=use_pulses, status_out=status_out,
+                         before_write=before_write)
     recorder.open(overwrite=overwrite, camera_factory=camera_factory)
     try:
         recorder.run(pre)
@@ -187,8 +196,10 @@ class _Recorder:
     """The running take: cameras, streams, pulse light, the manifest (one instance per take)."""
 
     def __init__(self, sess: Session, take: str, folder: Path, cfg: RecordConfig, *, duration_s: float | None,
-                 pulses: bool, status_out: TextIO | None) -> None:
+                 pulses: bool, status_out: TextIO | None, before_write: WriteHook | None = None) -> None:
         self.sess, self.take, self.folder, self.cfg = sess, take, folder, cfg
+        self.before_write = before_write
+        self.warnings: list[str] = []
         self.duration_s = duration_s
         self.pulses = pulses
         self.display = StatusDisplay(status_out)
@@ -241,6 +252,11 @@ class _Recorder:
                                      duration_s_planned=self.duration_s, pulses_enabled=self.pulses,
                                      settings=reports, settings_warnings=warnings,
                                      pulse_light=to_plain(self.sess.pulse_light) if self.pulses else None)
+        budget = self.cfg.queue_budget_bytes(total_ram_bytes())
+        # The frame size is the camera's own (after open: what it delivers), the rate the one asked.
+        sizes = queue_sizes({cam: (frame_bytes(self.cameras[cam].resolution), getattr(self.sess.cameras, cam).fps)
+                             for cam in CAMERAS}, budget, self.cfg.queue_frames)
+        self.manifest["queue_budget_bytes"] = None if self.cfg.queue_frames is not None else budget
         try:
             for cam in CAMERAS:
                 spec = getattr(self.sess.cameras, cam)
@@ -248,14 +264,19 @@ class _Recorder:
                 name = video_name(cam, spec.codec)
                 sink = open_sink(self.folder / name, spec.codec, spec.fps, spec.resolution, self.cfg.fsync_every_s)
                 ts_name = f"{cam}_timestamps.csv"
+                fast = self._is_fast_file(spec)
                 self.streams[cam] = CameraStream(
-                    cam, camera, sink, TimestampLog(self.folder / ts_name), queue_frames=self.cfg.queue_frames,
+                    cam, camera, sink, TimestampLog(self.folder / ts_name), queue_frames=sizes[cam].frames,
                     stall_timeout_s=self.cfg.stall_timeout_s, fsync_every_s=self.cfg.fsync_every_s,
-                    wait_when_full=self._is_fast_file(spec))
+                    wait_when_full=fast, priority="normal" if fast else self.cfg.priority,
+                    before_write=self.before_write)
                 self.manifest["streams"][cam] = {
                     "video": name, "codec": spec.codec, "timestamps": ts_name, "fps": spec.fps,
                     "resolution": list(spec.resolution), "source": str(spec.source), "finalized": False,
-                    "properties": _plain_properties(camera)}
+                    "properties": _plain_properties(camera), "queue_frames": sizes[cam].frames,
+                    "queue_s": round(sizes[cam].seconds, 2), "queue_bytes": sizes[cam].bytes,
+                    # A file replayed as fast as it decodes is not paced: its host times say nothing of a rate.
+                    "paced": not fast}
             write_manifest(self.folder, self.manifest)
         except (MediaError, OSError) as exc:
             self._abort_open(exc)
@@ -335,7 +356,9 @@ class _Recorder:
                 self.stop_reason = "; ".join(_failure_text(s) for s in failed)
                 break
             if all(s.ended.is_set() for s in self.streams.values()):
-                self.stop_reason = self.stop_reason or "every source reached its end"
+                if self.stop_reason is None:
+                    self.stop_reason = "every source reached its end"
+                    self.warnings.append(self._sources_ended_warning(elapsed, stop_mark is not None))
                 break
             if stop.count >= 2:
                 self.stop_reason = "stopped by a second Ctrl-C"
@@ -378,6 +401,16 @@ class _Recorder:
                 except concurrent.futures.TimeoutError:
                     self.pulse_errors.append("a pulse command did not return within 30 s")
 
+    def _sources_ended_warning(self, elapsed_s: float, stop_fired: bool) -> str:
+        """-> what to say when the take ended because every source did (file cameras running out)."""
+        text = f"the take ended at {elapsed_s:.2f} s because its sources ended, not by --duration or Ctrl-C"
+        if self.duration_s is not None and elapsed_s < self.duration_s:
+            text += f" ({self.duration_s - elapsed_s:.2f} s short of --duration {self.duration_s:g} s)"
+        if self.pulses and self.cfg.stop_pulse and not stop_fired:
+            text += ": no stop mark was fired, so the take has no end mark (mark its end by hand, or re-record)"
+        log.warning("%s: %s", self.take, text)
+        return text
+
     def _fire(self, mark: str) -> list[Any]:
         from rig.pulselight.client import PulseLightError, fire_mark
 
@@ -397,9 +430,11 @@ class _Recorder:
         self.display.update([status_line(s, free, elapsed) for s in self.streams.values()], force=force)
 
     def _drain(self) -> None:
+        # A writer may be as far behind as its queue holds (seconds of stall): give it that, and a minute more.
+        wait_s = 60.0 + max((float(m.get("queue_s") or 0.0) for m in self.manifest["streams"].values()), default=0.0)
         for s in self.streams.values():
-            if not s.join(timeout_s=60.0):
-                s.error = s.error or UserError(f"camera {s.name}: the writer did not finish within 60 s")
+            if not s.join(timeout_s=wait_s):
+                s.error = s.error or UserError(f"camera {s.name}: the writer did not finish within {wait_s:.0f} s")
                 s.error_kind = s.error_kind or "write"
 
     # --- after -------------------------------------------------------------------------------------
@@ -427,9 +462,13 @@ class _Recorder:
         m["finished_utc"] = utc_now()
         if self.t0_ns is not None and self.t_end_ns is not None:
             m["recorded_s"] = round((self.t_end_ns - self.t0_ns) / 1e9, 3)
-        m["state"] = "failed" if failed or any(s.stats.written == 0 for s in self.streams.values()) else "complete"
+        m["warnings"] = list(self.warnings)
+        m["timing_errors"] = self._timing_errors()
+        m["state"] = "failed" if failed or m["timing_errors"] or any(s.stats.written == 0
+                                                                     for s in self.streams.values()) else "complete"
         if m["state"] == "failed":
-            m["error"] = "; ".join(_failure_text(s) for s in failed) or "a camera recorded no frames"
+            m["error"] = "; ".join([_failure_text(s) for s in failed] + m["timing_errors"]) \
+                or "a camera recorded no frames"
         if self.pulse_records:
             from rig.pulselight.client import write_pulse_log
 
@@ -439,6 +478,22 @@ class _Recorder:
             self._register(m, replace=replace, subject=subject, outfit=outfit, notes=notes)
         atomic_write(self.folder / SUMMARY_NAME, format_summary(m) + "\n")
         return m
+
+    def _timing_errors(self) -> list[str]:
+        """-> the streams' rate and duration errors (rig.session.timing); none for files replayed fast."""
+        from rig.session.timing import StreamTiming, timing_errors
+
+        if any(not self.manifest["streams"][cam].get("paced", True) for cam in self.streams):
+            return []
+        timings = []
+        for cam, s in self.streams.items():
+            asked = float(getattr(self.sess.cameras, cam).fps)
+            fit = s.stats.fit
+            timings.append(StreamTiming(cam, asked, fit.fps(), fit.covered_s(asked), fit.span_s))
+        errors = timing_errors(timings)
+        for e in errors:
+            log.error("%s: %s", self.take, e)
+        return errors
 
     def _register(self, m: dict[str, Any], *, replace: bool, subject: str | None, outfit: str | None,
                   notes: str) -> None:

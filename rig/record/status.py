@@ -102,12 +102,22 @@ def disk_free(folder: Path) -> int:
     return shutil.disk_usage(folder).free
 
 
+def _queue_text(stream: dict[str, Any]) -> str:
+    """-> e.g. `` of 412 (absorbs a 16.5 s writer stall, 2.6 GB)``, or "" for a take.json without the numbers."""
+    if stream.get("queue_frames") is None or stream.get("queue_s") is None:
+        return ""
+    return (f" of {stream['queue_frames']} (absorbs a {stream['queue_s']:.1f} s writer stall, "
+            f"{(stream.get('queue_bytes') or 0) / 1e9:.2g} GB)")
+
+
 def format_summary(manifest: dict[str, Any]) -> str:
     """take.json -> the human summary: state, duration, per stream frames/rate/drops/size, pulses."""
     lines = [f"Take {manifest['take']!r}: {manifest['state']}"
              + (f" ({manifest['stop_reason']})" if manifest.get("stop_reason") else "")]
     if manifest.get("error"):
         lines.append(f"  error: {manifest['error']}")
+    for warning in manifest.get("warnings") or []:
+        lines.append(f"  warning: {warning}")
     if manifest.get("recorded_s") is not None:
         lines.append(f"  recorded {manifest['recorded_s']:.2f} s, started {manifest['started_utc']}")
     for cam, s in manifest.get("streams", {}).items():
@@ -125,7 +135,7 @@ def format_summary(manifest: dict[str, Any]) -> str:
             lines.append(f"           ... and {len(s['drops']) - 10} more drop events (take.json)")
         if s.get("writer_busy_s") is not None and manifest.get("recorded_s"):
             lines.append(f"           writer busy {s['writer_busy_s'] / manifest['recorded_s']:.0%} of the time, "
-                         f"largest queue {s.get('max_queue', 0)}")
+                         f"largest queue {s.get('max_queue', 0)}{_queue_text(s)}")
     pulses = manifest.get("pulses") or []
     if pulses:
         t0 = manifest.get("t0_ns")

@@ -1,7 +1,9 @@
 """One camera's recording pipeline: a grab thread, a bounded queue and a writer thread.
 
 The grab thread reads frames as the camera delivers them and puts them on the queue without ever
-waiting (a full queue drops the frame, counted and warned about); the writer thread appends each
+waiting (a full queue drops the frame, counted and warned about; the queue is sized by a memory
+budget, rig.record.memory.queue_sizes, to ride out seconds of writer stall); both threads raise their
+own priority where permitted (rig.record.priority). The writer thread appends each
 frame to the video and its row to the timestamps CSV, and forces both to disk every
 ``fsync_every_s``. The video is written under its final name so that a killed recorder leaves a
 file that reads back up to about the last sync: ``.rawv`` (rig.media.rawvideo), MJPG in AVI and FFV1 in
@@ -15,6 +17,7 @@ import os
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -26,6 +29,8 @@ from nlos_core.errors import MediaError
 from rig.media.rawvideo import RawVideoWriter
 from rig.media.timestamps import format_row, header_line
 from rig.media.video import CODECS
+from rig.record.priority import Priority, raise_thread
+from rig.session.timing import RateFit
 
 log = logging.getLogger(__name__)
 
@@ -175,16 +180,25 @@ class StreamStats:
     first_t_ns: int | None = None
     last_t_ns: int | None = None
     max_queue: int = 0
+    fit: RateFit = field(default_factory=RateFit)  # host time against sensor frame: the delivered rate
+
+
+WriteHook = Callable[[str, int], None]
+"""``(camera name, frame number)``, called by the writer before it writes each frame (benchmarks and tests
+inject a writer stall with it: a real sleep in the real writer thread)."""
 
 
 class CameraStream:
     """Grab thread + bounded queue + writer thread for one camera (``camera`` is an open rig.capture Camera).
 
     ``wait_when_full``: the grab waits for room instead of dropping (for file sources replayed fast).
+    ``priority``: what :func:`rig.record.priority.raise_thread` makes of the grab and writer threads (and of
+    the camera's own grab worker, where it has one).
     """
 
     def __init__(self, name: str, camera: Any, sink: FrameSink, timestamps: TimestampLog, *, queue_frames: int,
-                 stall_timeout_s: float, fsync_every_s: float, wait_when_full: bool = False) -> None:
+                 stall_timeout_s: float, fsync_every_s: float, wait_when_full: bool = False,
+                 priority: Priority = "normal", before_write: WriteHook | None = None) -> None:
         self.name = name
         self.camera = camera
         self.sink = sink
@@ -192,6 +206,9 @@ class CameraStream:
         self.stall_timeout_s = stall_timeout_s
         self.fsync_every_s = fsync_every_s
         self.wait_when_full = wait_when_full
+        self.priority: Priority = priority
+        self.before_write = before_write
+        self.priorities: dict[str, str] = {}
         self.queue: queue.Queue[Any] = queue.Queue(maxsize=queue_frames)
         self.stats = StreamStats()
         self.error: Exception | None = None
@@ -227,6 +244,9 @@ class CameraStream:
     def _grab_loop(self) -> None:
         from rig.capture import CameraError, CameraStalled
 
+        self.priorities["grab"] = raise_thread("grab", self.priority)
+        for tid in getattr(self.camera, "worker_thread_ids", lambda: ())():
+            self.priorities["camera worker"] = raise_thread("grab", self.priority, tid)
         try:
             while not self._stop.is_set():
                 try:
@@ -260,6 +280,7 @@ class CameraStream:
             st.first_t_ns = t_ns
         st.last_t_ns = t_ns
         sensor = int(frame.sensor_frame)
+        st.fit.add(sensor, t_ns)
         if self._last_sensor is not None and sensor - self._last_sensor > 1:
             lost = sensor - self._last_sensor - 1
             st.dropped_sensor += lost
@@ -305,6 +326,7 @@ class CameraStream:
 
     def _write_loop(self) -> None:
         failed = False
+        self.priorities["write"] = raise_thread("write", self.priority)
         last_sync = time.monotonic()
         try:
             while True:
@@ -313,6 +335,8 @@ class CameraStream:
                     break
                 if failed:
                     continue  # keep draining so the grab thread never blocks on a full queue
+                if self.before_write is not None:
+                    self.before_write(self.name, self.stats.written)
                 t0 = time.perf_counter()
                 try:
                     self.sink.write(frame.image)
@@ -343,7 +367,11 @@ class CameraStream:
     # --- status ----------------------------------------------------------------------------------
 
     def measured_fps(self) -> float | None:
+        """-> sensor frames per host second (a least-squares fit; first to last with under 3 frames)."""
         st = self.stats
+        fitted = st.fit.fps()
+        if fitted is not None:
+            return fitted
         if st.first_t_ns is None or st.last_t_ns is None or st.grabbed < 2 or st.last_t_ns <= st.first_t_ns:
             return None
         return (st.grabbed + st.dropped_sensor - 1) * 1e9 / (st.last_t_ns - st.first_t_ns)
@@ -356,8 +384,10 @@ class CameraStream:
                 "dropped_camera": st.dropped_sensor, "drops": list(st.drop_events),
                 "measured_fps": None if fps is None else round(fps, 3), "max_queue": st.max_queue,
                 "writer_busy_s": round(st.writer_busy_s, 3), "bytes": self.sink.bytes_written,
+                "span_s": round(st.fit.span_s, 3), "first_sensor_frame": st.fit.first_sensor,
+                "last_sensor_frame": st.fit.last_sensor, "priority": dict(self.priorities),
                 "error": None if self.error is None else str(self.error), "error_kind": self.error_kind}
 
 
-__all__ = ["CameraStream", "EncodedSink", "FrameSink", "RawSink", "StreamStats", "TimestampLog", "open_sink",
-           "video_name"]
+__all__ = ["CameraStream", "EncodedSink", "FrameSink", "RawSink", "StreamStats", "TimestampLog", "WriteHook",
+           "open_sink", "video_name"]

@@ -460,7 +460,60 @@ def _check_yaml_file(sess: Session, path: Path, key: str, findings: _Findings) -
 def _check_take(sess: Session, index: int, take: Take, missing: set[str], findings: _Findings) -> TakeReport:
     wall = _check_stream(sess, index, take, "wall", missing, findings)
     ceiling = _check_stream(sess, index, take, "ceiling", missing, findings)
+    _check_recorded_timing(sess, index, take, findings)
     return TakeReport(take.name, wall, ceiling)
+
+
+def _check_recorded_timing(sess: Session, index: int, take: Take, findings: _Findings) -> None:
+    """Errors for a stream whose host times show it ran below 0.98 x its fps (rig.session.timing), and for a take
+    recorded by ``rig record`` whose two streams' frames cover times more than 0.5 s apart.
+
+    The duration check needs both streams started and stopped together, as ``rig record`` does (its take.json
+    beside the videos); streams of separate devices (imported, simulated) may start seconds apart. A file
+    replayed as fast as it decodes has no rate. A take recovered after a crash may lose different tails.
+    """
+    from rig.session.take import TAKE_MANIFEST, read_manifest
+    from rig.session.timing import DURATION_TOLERANCE_S, StreamTiming, duration_error, fit_timestamps, rate_error
+
+    folder = sess.path(take.wall).parent
+    recorded: dict[str, Any] = {}
+    if (folder / TAKE_MANIFEST).is_file():
+        try:
+            data = read_manifest(folder)
+        except _CHECK_ERRORS:  # reported by the unfinished-recordings check
+            data = {}
+        if not data.get("imported") and isinstance(data.get("streams"), dict):
+            recorded = data
+    timings: dict[str, tuple[StreamTiming, int]] = {}
+    for cam in ("wall", "ceiling"):
+        ts_rel: Path | None = getattr(take, f"{cam}_timestamps")
+        paced = (recorded.get("streams", {}).get(cam) or {}).get("paced", True)
+        if ts_rel is None or not paced:
+            continue
+        path = sess.path(ts_rel)
+        try:
+            ts = load_timestamps(path)
+        except _CHECK_ERRORS:  # reported by _check_timestamps
+            continue
+        asked = float(getattr(sess.cameras, cam).fps)
+        fit = fit_timestamps(ts.sensor_frame, ts.t_host_after_ns)
+        timing = StreamTiming(cam, asked, fit.fps(), fit.covered_s(asked), fit.span_s)
+        timings[cam] = (timing, fit.last_t_ns or 0)
+        problem = rate_error(timing)
+        if problem:
+            findings.error(path, "", f"take {take.name}: {problem} (host times; cameras.{cam}.fps {asked:g})",
+                           f"takes[{index}].{cam}_timestamps")
+    if not recorded or len(timings) < 2:
+        return
+    (wall, wall_end), (ceiling, ceiling_end) = timings["wall"], timings["ceiling"]
+    tolerance = DURATION_TOLERANCE_S
+    if recorded.get("recovered"):  # a crash cuts each stream where its last write reached the disk
+        fsync_s = float((recorded.get("config") or {}).get("fsync_every_s") or 1.0)
+        tolerance += min(abs(wall_end - ceiling_end) / 1e9, fsync_s)
+    problem = duration_error(wall, ceiling, tolerance)
+    if problem:
+        findings.error(sess.manifest, f"takes[{index}]", f"take {take.name}: {problem} (timestamps of both "
+                                                         f"cameras, recorded together by rig record)")
 
 
 def _check_stream(sess: Session, index: int, take: Take, cam: str, missing: set[str],

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import resource
 import shutil
 import signal
@@ -275,3 +276,69 @@ def test_ctrl_c_stops_cleanly_fires_the_stop_mark_and_registers(pulse_session: t
     assert manifest["state"] == "complete" and [p["mark"] for p in manifest["pulses"]] == ["start", "stop"]
     assert len(dev.pulses) == 2
     assert check_session(folder).ok
+
+
+def test_a_source_slower_than_asked_fails_the_take_and_rig_check_names_it(rec_session: Path,
+                                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    from rig.cli import main
+
+    # The ceiling asks 50 fps of a file that plays at 25: a real source that cannot keep up.
+    _edit(rec_session, lambda d: d["cameras"]["ceiling"].update(fps=50.0))
+    before = (rec_session / "session.yaml").read_text()
+    assert main(["record", str(rec_session), "--take", "slow", "--duration", "2.2", "--no-pulses",
+                 "--skip-preflight", "--lead-s", "0", "--trail-s", "0"]) == 1
+    out, err = capsys.readouterr()
+    assert "Traceback" not in out + err
+    rate = r"camera ceiling delivered 2[45]\.\d\d fps, below 0.98 x the asked 50 fps"
+    durations = r"camera wall's frames cover 2\.\d\d s at 25 fps but camera ceiling's 1\.\d\d s at 50 fps"
+    assert re.search(rf"error: {rate}.*{durations}", out), out  # the summary
+    assert re.search(rf"rig record: error: take slow failed: {rate}", err) and "--recover slow" in err
+    manifest = read_manifest(rec_session / "raw/slow")
+    assert manifest["state"] == "failed" and not manifest["registered"] and len(manifest["timing_errors"]) == 2
+    assert (rec_session / "session.yaml").read_text() == before  # not registered as if it were fine
+    # Registered anyway (--recover), rig check says what is wrong with it, from the timestamps.
+    assert main(["record", str(rec_session), "--recover", "slow"]) == 0
+    capsys.readouterr()
+    assert main(["check", str(rec_session)]) == 1
+    out, err = capsys.readouterr()
+    assert "No problems found" not in out and "Traceback" not in out + err
+    assert re.search(rf"error +raw/slow/ceiling_timestamps.csv: take slow: {rate}", out), out
+    assert re.search(rf"error +session.yaml: takes\[1\]: take slow: {durations}", out), out
+
+
+def test_sources_that_end_say_so_and_that_no_stop_mark_was_fired(pulse_session: tuple[Path, Any]) -> None:
+    folder, dev = pulse_session
+    # Both cameras from the small wall file, replayed as fast as it decodes: the sources end within a second.
+    _edit(folder, lambda d: d["cameras"]["ceiling"].update(source=WALL_SRC, resolution=[160, 120]))
+    result = record_take(folder, "ended", duration_s=30.0, config=FAST, skip_preflight=True)
+    assert result.ok, result.summary  # everything is on disk; the warning says what is missing
+    [warning] = result.manifest["warnings"]
+    assert "ended at" in warning and "because its sources ended" in warning and "short of --duration 30 s" in warning
+    assert "no stop mark was fired" in warning
+    assert [p["mark"] for p in result.manifest["pulses"]] == ["start"] and len(dev.pulses) == 1
+    assert f"warning: {warning}" in result.summary
+    assert f"warning: {warning}" in (folder / "raw/ended/summary.txt").read_text()
+
+
+def test_a_writer_stall_longer_than_the_old_queue_drops_nothing(rec_session: Path) -> None:
+    stalled: list[str] = []
+
+    def stall(camera: str, frame: int) -> None:
+        if frame == 5:  # a disk stall: both writers stop for 2.4 s, in the real writer threads
+            stalled.append(camera)
+            time.sleep(2.4)
+
+    cfg = RecordConfig(lead_s=0.0, trail_s=0.0, disk_reserve_mb=10.0)
+    result = record_take(rec_session, "stall", duration_s=3.0, config=cfg, pulses=False, skip_preflight=True,
+                         before_write=stall)
+    assert result.ok, result.summary
+    assert sorted(stalled) == ["ceiling", "wall"]
+    for cam in ("wall", "ceiling"):
+        s = result.manifest["streams"][cam]
+        assert s["dropped_queue"] == s["dropped_camera"] == 0, s
+        assert s["frames"] == s["grabbed"] == s["last_sensor_frame"] - s["first_sensor_frame"] + 1
+        assert s["max_queue"] > 48  # more than the old fixed queue held: it would have dropped frames
+        assert s["queue_s"] > 2.4
+    ts = load_timestamps(rec_session / "raw/stall/wall_timestamps.csv")
+    assert np.array_equal(np.diff(ts.sensor_frame), np.ones(len(ts) - 1))
+    assert re.search(r"largest queue \d+ of \d+ \(absorbs a \d+\.\d s writer stall", result.summary)
