@@ -10,13 +10,23 @@ the real recorder (rig.record.recorder.record_take, its threads, queues, writers
 Measured: frames dropped (target 0), the writer's headroom = its throughput while busy / the camera's
 rate (target >= 1.5 for the wall), the process's CPU use, the disk write rate.
 
+Faults on purpose: ``--stall-s S`` stalls both writers for S seconds (a disk that stops answering: a real
+sleep in the real writer threads, through record_take's ``before_write`` hook) ``--stall-at-s`` into the
+take; ``--load N`` runs N busy processes (a synthetic CPU load of N) during every take. ``--compare``
+alternates, run by run, the recorder as it was (``--set`` ``queue_frames=48 priority=normal``) and as it is
+(defaults: queues sized by the memory budget, grab threads at real-time priority where permitted).
+``--scale 0.5`` records at half the resolution (960x540 + 640x360), so a comparison fits in a minute on
+a small machine; the results say which resolution they were measured at.
+
     python benchmarks/record_bench.py [--duration 60] [--runs 1] [--out DIR] [--keep] [--no-keep-frame-memory]
+        [--scale 1.0] [--stall-s 0] [--stall-at-s 3] [--load 0] [--compare] [--set KEY=VALUE ...]
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import multiprocessing
 import resource
 import shutil
 import statistics
@@ -29,6 +39,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from nlos_core.config import apply_overrides, load_dataclass, parse_assignments, to_plain
 from rig.capture.camera import Camera, Frame, SettingResult, SettingsReport
 from rig.record.config import RecordConfig
 from rig.record.recorder import record_take
@@ -39,6 +50,8 @@ WALL = {"resolution": [1920, 1080], "fps": 25.0, "codec": "RAW"}
 CEILING = {"resolution": [1280, 720], "fps": 30.0, "codec": "MJPG"}
 _IMAGES = 16
 _DEVICE_BUFFERS = 4
+BEFORE = {"queue_frames": 48, "priority": "normal"}
+"""The recorder before issue 13: a fixed 48-frame queue (1.9 s at 25 fps), threads at normal priority."""
 
 
 def _images(size: tuple[int, int], seed: int) -> np.ndarray:
@@ -104,29 +117,71 @@ class SimulatedCamera(Camera):
         return self._open
 
 
-def make_session(folder: Path) -> Path:
+def scaled(camera: dict[str, Any], scale: float) -> dict[str, Any]:
+    """-> the camera's settings with its resolution scaled by ``scale`` (even sizes, for MJPG)."""
+    w, h = camera["resolution"]
+    return {**camera, "resolution": [max(2, round(w * scale / 2) * 2), max(2, round(h * scale / 2) * 2)]}
+
+
+def make_session(folder: Path, scale: float = 1.0) -> Path:
     init_session(folder)
     path = folder / "session.yaml"
     data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    data["cameras"]["wall"].update(source=0, pixel_format=None, **WALL)
-    data["cameras"]["ceiling"].update(source=1, **CEILING)
+    data["cameras"]["wall"].update(source=0, pixel_format=None, **scaled(WALL, scale))
+    data["cameras"]["ceiling"].update(source=1, **scaled(CEILING, scale))
     path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
     return folder
 
 
+def _spin() -> None:
+    while True:
+        pass
+
+
+def start_load(n: int) -> list[Any]:
+    """Start ``n`` busy processes (a CPU load of n); stop them with :func:`stop_load`."""
+    ctx = multiprocessing.get_context("fork")
+    procs = [ctx.Process(target=_spin, daemon=True) for _ in range(n)]
+    for p in procs:
+        p.start()
+    return procs
+
+
+def stop_load(procs: list[Any]) -> None:
+    for p in procs:
+        p.kill()
+        p.join()
+
+
+def writer_stall(stall_s: float, at_s: float, fps: dict[str, float]) -> Any:
+    """-> a ``before_write`` hook that sleeps ``stall_s`` in each writer when it reaches ``at_s`` of frames."""
+    def hook(camera: str, frame: int) -> None:
+        if stall_s > 0 and frame == round(at_s * fps[camera]):
+            time.sleep(stall_s)
+
+    return hook
+
+
 def run_once(session: Path, take: str, duration_s: float, images: dict[str, np.ndarray],
-             config: RecordConfig) -> dict[str, Any]:
+             config: RecordConfig, *, stall_s: float = 0.0, stall_at_s: float = 3.0, load: int = 0
+             ) -> dict[str, Any]:
     cams: dict[str, SimulatedCamera] = {}
 
     def factory(name: str, spec: CameraSpec) -> SimulatedCamera:
         cams[name] = SimulatedCamera(name, spec, images[name])
         return cams[name]
 
-    usage0 = resource.getrusage(resource.RUSAGE_SELF)
-    t0 = time.monotonic()
-    result = record_take(session, take, duration_s=duration_s, config=config, pulses=False,
-                         skip_preflight=True, camera_factory=factory, status_out=sys.stderr)
-    wall_s = time.monotonic() - t0
+    fps = {"wall": float(WALL["fps"]), "ceiling": float(CEILING["fps"])}  # type: ignore[arg-type]
+    procs = start_load(load)
+    try:
+        usage0 = resource.getrusage(resource.RUSAGE_SELF)
+        t0 = time.monotonic()
+        result = record_take(session, take, duration_s=duration_s, config=config, pulses=False,
+                             skip_preflight=True, camera_factory=factory, status_out=sys.stderr,
+                             before_write=writer_stall(stall_s, stall_at_s, fps))
+        wall_s = time.monotonic() - t0
+    finally:
+        stop_load(procs)
     usage1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu_s = (usage1.ru_utime - usage0.ru_utime) + (usage1.ru_stime - usage0.ru_stime)
     m = result.manifest
@@ -141,6 +196,8 @@ def run_once(session: Path, take: str, duration_s: float, images: dict[str, np.n
                     "grab_late_p99_ms": float(np.percentile(cams[cam].late_ms, 99)),
                     "grab_late_max_ms": float(np.max(cams[cam].late_ms)),
                     "measured_fps": s["measured_fps"], "max_queue": s["max_queue"],
+                    "queue_frames": s["queue_frames"], "queue_s": s["queue_s"],
+                    "priority": s.get("priority", {}).get("grab", "?"),
                     "writer_busy": busy / m["recorded_s"], "headroom": (s["frames"] / busy) / fps if busy else None,
                     "mb_per_s": s["bytes"] / m["recorded_s"] / 1e6}
         total_bytes += s["bytes"]
@@ -156,38 +213,64 @@ def main() -> int:
     ap.add_argument("--keep", action="store_true", help="keep the recorded takes (several GB per minute)")
     ap.add_argument("--no-keep-frame-memory", action="store_true",
                     help="leave glibc's malloc thresholds alone (RecordConfig.keep_frame_memory=False), to compare")
+    ap.add_argument("--scale", type=float, default=1.0,
+                    help="resolution scale of both cameras (default 1: 1920x1080 + 1280x720; 0.5 for a quick run)")
+    ap.add_argument("--stall-s", type=float, default=0.0, help="stall both writers this long once (default 0)")
+    ap.add_argument("--stall-at-s", type=float, default=3.0, help="when the stall starts, seconds of frames (3)")
+    ap.add_argument("--load", type=int, default=0, help="busy processes running during each take (default 0)")
+    ap.add_argument("--compare", action="store_true",
+                    help=f"alternate the recorder before issue 13 ({BEFORE}) and now, run by run")
+    ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="any RecordConfig setting, for every run")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     base = args.out or Path(tempfile.mkdtemp(prefix="record_bench_"))
     if (base / "session.yaml").exists():
         shutil.rmtree(base)
-    session = make_session(base)
+    session = make_session(base, args.scale)
     manifest = (session / "session.yaml").read_text(encoding="utf-8")
-    images = {"wall": _images((1920, 1080), 1), "ceiling": _images((1280, 720), 2)}
-    rows = []
+    wall_res, ceiling_res = scaled(WALL, args.scale)["resolution"], scaled(CEILING, args.scale)["resolution"]
+    images = {"wall": _images(tuple(wall_res), 1), "ceiling": _images(tuple(ceiling_res), 2)}
+    variants = ["before", "now"] if args.compare else ["now"]
+    base_cfg = {**to_plain(RecordConfig(keep_frame_memory=not args.no_keep_frame_memory)),
+                **parse_assignments(args.set or [], "--set")}
+    configs = {v: load_dataclass(RecordConfig, apply_overrides(base_cfg, BEFORE if v == "before" else {}, "bench"),
+                                 "bench") for v in variants}
+    rows: dict[str, list[dict[str, Any]]] = {v: [] for v in variants}
+    print(f"wall {wall_res[0]}x{wall_res[1]} at {WALL['fps']} fps RAW, ceiling {ceiling_res[0]}x{ceiling_res[1]} "
+          f"at {CEILING['fps']} fps MJPG (scale {args.scale:g}); {args.duration:g} s takes; writer stall "
+          f"{args.stall_s:g} s at {args.stall_at_s:g} s; CPU load {args.load}", flush=True)
     try:
-        for i in range(args.runs):
-            cfg = RecordConfig(keep_frame_memory=not args.no_keep_frame_memory)
-            row = run_once(session, f"bench{i:02d}", args.duration, images, cfg)
-            rows.append(row)
-            print(f"run {i}: {row}", flush=True)
+        for i in range(args.runs * len(variants)):
+            variant = variants[i % len(variants)]
+            row = run_once(session, f"bench{i:02d}", args.duration, images, configs[variant], stall_s=args.stall_s,
+                           stall_at_s=args.stall_at_s, load=args.load)
+            rows[variant].append(row)
+            print(f"run {i} ({variant}): {row}", flush=True)
             if not args.keep:  # free the disk and forget the take again
                 shutil.rmtree(session / "raw" / f"bench{i:02d}", ignore_errors=True)
                 (session / "session.yaml").write_text(manifest, encoding="utf-8")
     finally:
         if not args.keep and args.out is None:
             shutil.rmtree(base, ignore_errors=True)
-    print(f"\n{args.runs} run(s) of {args.duration:g} s, medians:")
-    print("| stream | frames | dropped | measured fps | writer busy | headroom | MB/s | largest queue |")
-    print("|---|---|---|---|---|---|---|---|")
-    for cam in ("wall", "ceiling"):
-        def med(key: str, cam: str = cam) -> float:
-            return statistics.median(float(r[cam][key]) for r in rows)
+    print(f"\n{args.runs} run(s) of {args.duration:g} s per variant, medians (scale {args.scale:g}: wall "
+          f"{wall_res[0]}x{wall_res[1]}, ceiling {ceiling_res[0]}x{ceiling_res[1]}; stall {args.stall_s:g} s; "
+          f"load {args.load}):")
+    print("| variant | stream | frames | dropped (queue + device) | grab late p99 / max ms | measured fps | "
+          "writer busy | headroom | largest queue | queue (s of stall) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for variant in variants:
+        vr = rows[variant]
+        for cam in ("wall", "ceiling"):
+            def med(key: str, cam: str = cam, vr: list[dict[str, Any]] = vr) -> float:
+                return statistics.median(float(r[cam][key]) for r in vr)
 
-        print(f"| {cam} | {med('frames'):.0f} | {med('dropped'):.0f} | {med('measured_fps'):.2f} | "
-              f"{med('writer_busy'):.1%} | {med('headroom'):.2f} | {med('mb_per_s'):.1f} | {med('max_queue'):.0f} |")
-    print(f"process CPU: {statistics.median(r['cpu_cores'] for r in rows):.2f} cores; disk "
-          f"{statistics.median(r['disk_mb_per_s'] for r in rows):.1f} MB/s")
+            print(f"| {variant} | {cam} | {med('frames'):.0f} | {med('dropped'):.0f} ({med('dropped_queue'):.0f} + "
+                  f"{med('lost_at_device'):.0f}) | {med('grab_late_p99_ms'):.0f} / {med('grab_late_max_ms'):.0f} | "
+                  f"{med('measured_fps'):.2f} | {med('writer_busy'):.1%} | {med('headroom'):.2f} | "
+                  f"{med('max_queue'):.0f} | {vr[0][cam]['queue_frames']} ({vr[0][cam]['queue_s']:.1f} s) |")
+        print(f"{variant}: process CPU {statistics.median(r['cpu_cores'] for r in vr):.2f} cores; disk "
+              f"{statistics.median(r['disk_mb_per_s'] for r in vr):.1f} MB/s; grab priority "
+              f"{vr[0]['wall']['priority']}")
     return 0
 
 

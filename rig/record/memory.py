@@ -1,4 +1,11 @@
-"""Keeping frame-sized memory allocated while recording (glibc malloc tuning; a no-op elsewhere).
+"""Frame memory while recording: the budget that sizes the frame queues, and glibc malloc tuning.
+
+The queues between each grab thread and its writer are sized by a memory budget (:func:`queue_sizes`,
+default min(25 % of RAM, 4 GB)) rather than a frame count: a fixed 48 frames rode out 1.9 s of writer
+stall at 1080p25, less than a disk stall lasts. The budget is shared so that both queues absorb the same
+seconds (18 s at 1080p25 RAW + 720p30 with 4 GB); the memory is only taken while the writer is behind.
+
+Malloc tuning (a no-op outside glibc):
 
 A 1920x1080 BGR frame is 6.2 MB. By default glibc serves such a block with its own mmap, or returns
 freed heap memory to the system once 2 x that is free at the top; either way the next frame's buffer

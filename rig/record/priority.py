@@ -15,9 +15,12 @@ priority and one warning says so.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import sys
 import threading
+from collections.abc import Iterator
 from typing import Literal
 
 log = logging.getLogger(__name__)
@@ -28,6 +31,8 @@ RT_PRIORITY = 10
 """SCHED_RR priority of the grab threads (1-99; low: above every normal task, below the kernel's own)."""
 NICE = -10
 """Nice value of the writer threads (and of the grab threads where real-time is refused)."""
+SWITCH_INTERVAL_S = 0.001
+"""Python's GIL switch interval while recording (default 5 ms): a grab thread waiting for the GIL gets it sooner."""
 
 _warned: set[str] = set()
 _lock = threading.Lock()
@@ -66,6 +71,36 @@ def raise_thread(role: Literal["grab", "write"], mode: Priority, tid: int | None
     return f"normal ({why})"
 
 
+@contextlib.contextmanager
+def recording_thread(mode: Priority) -> Iterator[None]:
+    """While active: the calling thread (the recorder's main loop) at nice -10 and a 1 ms GIL switch interval.
+
+    Every thread of the process needs the GIL now and then; one at normal priority that is preempted while
+    holding it keeps a real-time grab thread waiting (under a load of 6 the grab still came up to 265 ms
+    late with only the grab and writer threads raised). Both are put back on exit.
+    """
+    if mode == "normal":
+        yield
+        return
+    tid = threading.get_native_id()
+    old_interval = sys.getswitchinterval()
+    old_nice: int | None = None
+    try:
+        old_nice = os.getpriority(os.PRIO_PROCESS, tid)
+        os.setpriority(os.PRIO_PROCESS, tid, min(old_nice, NICE))
+    except (OSError, AttributeError) as exc:  # not permitted, or not this OS: the grab threads warn already
+        log.debug("the recorder's main thread keeps its priority (%s)", exc)
+        old_nice = None
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(old_interval)
+        if old_nice is not None:
+            with contextlib.suppress(OSError):
+                os.setpriority(os.PRIO_PROCESS, tid, old_nice)
+
+
 def _warn_once(why: str) -> None:
     with _lock:
         if why in _warned:
@@ -76,4 +111,4 @@ def _warn_once(why: str) -> None:
                 "record on a quiet machine", why)
 
 
-__all__ = ["NICE", "RT_PRIORITY", "Priority", "raise_thread"]
+__all__ = ["NICE", "RT_PRIORITY", "SWITCH_INTERVAL_S", "Priority", "raise_thread", "recording_thread"]

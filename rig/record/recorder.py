@@ -315,8 +315,11 @@ class _Recorder:
     def run(self, pre: Preflight | None) -> None:
         if pre is not None:
             self.manifest["preflight"] = pre.as_dict()
-        with _StopRequest() as stop, concurrent.futures.ThreadPoolExecutor(1, "pulse") as pool, \
-                self.display.logging_above():
+        from rig.record.priority import recording_thread
+
+        paced = any(m.get("paced", True) for m in self.manifest["streams"].values())
+        with _StopRequest() as stop, recording_thread(self.cfg.priority if paced else "normal"), \
+                concurrent.futures.ThreadPoolExecutor(1, "pulse") as pool, self.display.logging_above():
             for s in self.streams.values():
                 s.start()
             self._wait_first_frames(stop)
@@ -463,7 +466,7 @@ class _Recorder:
         if self.t0_ns is not None and self.t_end_ns is not None:
             m["recorded_s"] = round((self.t_end_ns - self.t0_ns) / 1e9, 3)
         m["warnings"] = list(self.warnings)
-        m["timing_errors"] = self._timing_errors()
+        m["timing_errors"] = [] if failed else self._timing_errors()  # a stalled camera says so already
         m["state"] = "failed" if failed or m["timing_errors"] or any(s.stats.written == 0
                                                                      for s in self.streams.values()) else "complete"
         if m["state"] == "failed":
