@@ -4,9 +4,12 @@ Why: under CPU load the grab threads came late and frames were lost at the devic
 test machine with 4 busy processes (benchmarks/record_bench.py, 1080p25 RAW + 720p30 MJPG, 20 s), the
 grab at normal priority came up to 616 ms late (99th percentile 203 ms) and lost 23 wall and 8
 ceiling frames at the device, and the MJPG writer fell behind and dropped 86 at the queue; with the grab
-threads at SCHED_RR and the writers at nice -10 nothing was lost (worst 31 ms late, 99th percentile 0 ms).
+threads at SCHED_RR and the writers at nice -10 nothing was lost (worst 51 ms late, 99th percentile 0 ms;
+benchmarks/README.md has the runs with the load and a writer stall).
 A grab thread mostly sleeps, waiting for the next frame: real-time priority costs the machine nothing but
 lets it run the moment its frame is due. Linux applies both per thread (a thread id is a task id).
+Files replayed as fast as they decode are left at normal priority: that grab never waits, and at
+real-time priority it would starve the machine.
 
 Raising needs CAP_SYS_NICE, an ``rtprio`` / ``nice`` limit (``/etc/security/limits.conf``:
 ``@video - rtprio 20`` and ``@video - nice -10``) or root; where it is refused, the thread keeps its
