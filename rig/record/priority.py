@@ -54,6 +54,9 @@ def raise_thread(role: Literal["grab", "write"], mode: Priority, tid: int | None
     """
     if mode == "normal":
         return "normal"
+    if not sys.platform.startswith("linux"):  # elsewhere a thread id is not a process id setpriority takes
+        _warn_once("per-thread priority is set on Linux only")
+        return "normal (per-thread priority is set on Linux only)"
     tid = threading.get_native_id() if tid is None else tid
     refused: list[str] = []
     if mode == "realtime" and role == "grab" and hasattr(os, "sched_setscheduler"):
@@ -82,7 +85,7 @@ def recording_thread(mode: Priority) -> Iterator[None]:
     holding it keeps a real-time grab thread waiting (under a load of 6 the grab still came up to 265 ms
     late with only the grab and writer threads raised). Both are put back on exit.
     """
-    if mode == "normal":
+    if mode == "normal" or not sys.platform.startswith("linux"):
         yield
         return
     tid = threading.get_native_id()
