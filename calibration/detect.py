@@ -71,6 +71,59 @@ class DetectorConfig:
         return p
 
 
+MIN_MODULE_PX = 2.5
+"""Smallest module (one bit cell, or the black border's width) in px that :class:`MarkerDetector` reads.
+
+Not a setting: what OpenCV's contour search and bit sampling manage with these parameters, measured on
+rendered DICT_4X4 markers (area-sampled, 0.6 px blur, 1.5 grey levels of noise): every marker found from
+2.5 px per module at any rotation, about 2.2 px axis-aligned, none below 1.7 px. Pinned by
+tests/unit/calibration/test_coverage.py, which renders markers just above and below it.
+"""
+
+
+@dataclass(frozen=True)
+class MarkerSizeLimit:
+    """The smallest marker side, px, the detector finds in an image, and what sets it.
+
+    Attributes:
+        side_px: the binding minimum, the larger of the two below.
+        perimeter_side_px: ``minMarkerPerimeterRate`` x the image's larger side / 4 (OpenCV drops contours
+            whose perimeter is shorter).
+        module_side_px: :data:`MIN_MODULE_PX` x the modules across a marker (its bits plus
+            ``markerBorderBits`` on each side): smaller, the bits cannot be read.
+        modules: modules across one marker.
+    """
+
+    side_px: float
+    perimeter_side_px: float
+    module_side_px: float
+    modules: int
+    min_perimeter_rate: float
+    image_side_px: int
+
+    def describe(self) -> str:
+        """-> e.g. ``15.0 px (2.5 px per module x 6 modules; minMarkerPerimeterRate 0.02 x 640 px / 4 = 3.2 px)``."""
+        return (f"{self.side_px:.1f} px ({MIN_MODULE_PX:g} px per module x {self.modules} modules; "
+                f"minMarkerPerimeterRate {self.min_perimeter_rate:g} x {self.image_side_px} px / 4 = "
+                f"{self.perimeter_side_px:.1f} px)")
+
+
+def min_marker_side_px(config: DetectorConfig, image_size_px: tuple[int, int], dictionary: str) -> MarkerSizeLimit:
+    """Detector settings, ``(width, height)`` px, a board's dictionary -> the smallest marker side it finds.
+
+    OpenCV applies ``minMarkerPerimeterRate`` to the image it searches: a whole frame here, the tracker's
+    first search of every take (a search window round the last pose has a smaller limit, but only after the
+    board was found in a whole frame).
+    """
+    params = config.parameters()
+    side = max(int(image_size_px[0]), int(image_size_px[1]))
+    perimeter_side = float(params.minMarkerPerimeterRate) * side / 4.0
+    modules = int(aruco_dictionary(dictionary).markerSize) + 2 * int(params.markerBorderBits)
+    module_side = MIN_MODULE_PX * modules
+    return MarkerSizeLimit(max(perimeter_side, module_side), perimeter_side, module_side, modules,
+                           float(params.minMarkerPerimeterRate), side)
+
+
 @dataclass(frozen=True)
 class MarkerDetections:
     """Markers found in one image.

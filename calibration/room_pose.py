@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from calibration.boards import MarkerBoard
-from calibration.camera import CameraIntrinsics
+from calibration.camera import CameraIntrinsics, radial_fold
 from calibration.detect import MarkerDetections, board_object_points
 from calibration.room import RigidTransform, rotation_angle_deg
 
@@ -224,9 +224,18 @@ def camera_tilt_deg(T_room_from_cam: RigidTransform) -> float:
 
 def project_room_points(cam: CameraIntrinsics, T_room_from_cam: RigidTransform, points_room_m: np.ndarray
                         ) -> np.ndarray:
-    """(N, 3) m in the room frame -> (N, 2) px (NaN for points behind the camera)."""
+    """(N, 3) m in the room frame -> (N, 2) px, with distortion (NaN for points the camera cannot see).
+
+    NaN rows: points behind the camera, and points beyond the radius where the lens model folds back
+    (:func:`calibration.camera.radial_fold`), whose pixels would land back inside the image.
+    """
     pts_cam = T_room_from_cam.inverse().apply(points_room_m)
     front = pts_cam[:, 2] > 1e-6
+    r_fold = radial_fold(cam.dist)[0]
+    if math.isfinite(r_fold):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.hypot(pts_cam[:, 0], pts_cam[:, 1]) / pts_cam[:, 2]
+        front &= r < r_fold
     out = np.full((len(pts_cam), 2), np.nan)
     if np.any(front):
         out[front] = cam.project(pts_cam[front])

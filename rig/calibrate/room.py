@@ -29,6 +29,11 @@ corner, which beats down sensor noise; the camera and board must not move. Nothi
 unless the calibration succeeds; then room.yaml (contract keys plus ``residual_px``,
 ``residual_max_px``, ``points_used``, ``markers_used``, ``method``, ``source``, ``intrinsics``,
 ``calibrated_at`` and more) and, with ``plot``, ``<out stem>_check.png`` beside it.
+
+Set-up check (:class:`WalkingArea`, with the head board): whether the walking area at head height is all
+in the new pose's view and the head board's markers there large enough for the detector
+(:func:`calibration.coverage.walking_area_coverage`); each shortfall is a warning, and the check image
+draws the walking area at floor and head height, green where the board is measurable, red where not.
 """
 
 from __future__ import annotations
@@ -47,6 +52,7 @@ import numpy as np
 
 from calibration.boards import MarkerBoard, load_board
 from calibration.camera import CameraIntrinsics, load_camera_info
+from calibration.coverage import Coverage, board_in_view, board_radius_m, in_image, marker_side_px, walking_area_coverage
 from calibration.detect import DetectorConfig, MarkerDetections, MarkerDetector, board_object_points, to_gray
 from calibration.room import RigidTransform, RoomCalibration, load_transform, rotation_from_rpy, save_room
 from calibration.room_pose import (
@@ -60,7 +66,9 @@ from calibration.room_pose import (
 from nlos_core.atomic import atomic_write
 from nlos_core.config import describe, read_yaml_mapping
 from nlos_core.errors import FormatError, MediaError, UserError
+from rig.groundtruth.track import TrackConfig
 from rig.media.video import iter_frames, probe_video
+from rig.session.manifest import DEFAULT_HEAD_HEIGHT_M, default_walking_area_m, load_session
 
 log = logging.getLogger(__name__)
 
@@ -74,6 +82,30 @@ _SURVEY_DICTIONARIES = ("DICT_4X4_1000", "DICT_5X5_1000", "DICT_6X6_1000", "DICT
 
 
 @dataclass(frozen=True)
+class WalkingArea:
+    """Where people walk and how high their head boards are, for the set-up check.
+
+    Attributes:
+        area_m: ``(x0, y0, x1, y1)`` room m; None: the room less ``WALKING_MARGIN_M``.
+        head_heights_m: the subjects' head-board heights (the highest decides the view, the lowest the markers).
+        head_board: the head board YAML.
+        source: where these came from, for messages (a session.yaml or the options).
+    """
+
+    head_board: Path
+    area_m: tuple[float, float, float, float] | None = None
+    head_heights_m: tuple[float, ...] = (DEFAULT_HEAD_HEIGHT_M,)
+    source: str = "the options"
+
+    @staticmethod
+    def from_session(session: Path) -> WalkingArea:
+        """A session folder (or its session.yaml) -> its walking_area_m, subjects' head heights and head board."""
+        sess = load_session(session, require_files=False)
+        return WalkingArea(sess.path(sess.boards.head), sess.walking_area(),
+                           tuple(sorted(set(sess.head_heights_m().values()))), str(sess.manifest))
+
+
+@dataclass(frozen=True)
 class RoomCalibReport:
     """What :func:`calibrate_room` did.
 
@@ -84,6 +116,9 @@ class RoomCalibReport:
         out_path: the room.yaml written.
         check_path: the overlay PNG written, or None without ``plot``.
         frames_used: frames whose detections were averaged (1 for an image).
+        coverage: the set-up check at the highest and the lowest head (one where they agree); empty without
+            a :class:`WalkingArea`.
+        setup_warnings: the set-up check's findings, one line each.
     """
 
     room: RoomCalibration
@@ -92,6 +127,8 @@ class RoomCalibReport:
     out_path: Path
     check_path: Path | None
     frames_used: int
+    coverage: tuple[Coverage, ...] = ()
+    setup_warnings: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -115,13 +152,15 @@ def calibrate_room(source: Path, intrinsics_path: Path, *, board_path: Path | No
                    board_pose_path: Path | None = None, board_pose: RigidTransform | None = None,
                    points_path: Path | None = None, room_size_m: tuple[float, float], out_path: Path,
                    plot: bool = True, detector_config: DetectorConfig | None = None,
-                   pose_config: RoomPoseConfig | None = None, max_video_frames: int = 30) -> RoomCalibReport:
+                   pose_config: RoomPoseConfig | None = None, max_video_frames: int = 30,
+                   walking_area: WalkingArea | None = None) -> RoomCalibReport:
     """Ceiling image or video + intrinsics + (floor board and its pose | measured points) -> room.yaml.
 
     Exactly one reference: ``board_path`` with exactly one of ``board_pose_path`` / ``board_pose``
     (T_room_from_board), or ``points_path``. Raises UserError (or FormatError for a malformed file) for
     every user mistake: unreadable source, image size not that of the intrinsics, board not found,
-    too few or degenerate points, an ambiguous pose. Nothing is written then.
+    too few or degenerate points, an ambiguous pose. Nothing is written then. ``walking_area`` adds the
+    set-up check (warnings only).
     """
     source, intrinsics_path, out_path = Path(source), Path(intrinsics_path), Path(out_path)
     W, D = _check_room_size(room_size_m)
@@ -138,6 +177,7 @@ def calibrate_room(source: Path, intrinsics_path: Path, *, board_path: Path | No
     if max_video_frames < 1:
         raise ValueError(f"max_video_frames must be >= 1, got {max_video_frames}")
     cam = load_camera_info(intrinsics_path)
+    head_board = None if walking_area is None else load_board(walking_area.head_board)
     extra: dict[str, Any] = {}
 
     if points_path is not None:
@@ -196,11 +236,19 @@ def calibrate_room(source: Path, intrinsics_path: Path, *, board_path: Path | No
         "warnings": list(pose.warnings),
     }
     room = RoomCalibration((W, D), pose.T_room_from_cam, extra)
+    coverage: tuple[Coverage, ...] = ()
+    setup_warnings: list[str] = []
+    if walking_area is not None and head_board is not None:
+        coverage, setup_warnings = _setup_check(cam, pose.T_room_from_cam, (W, D), walking_area, head_board)
+        for w in setup_warnings:
+            log.warning("%s", w)
 
     png: bytes | None = None
     check_path: Path | None = None
     if plot:
         overlay = draw_check_image(image, cam, pose, (W, D), observed_px, model_room_m, method)
+        if coverage and head_board is not None:
+            draw_walking_area(overlay, image.shape[1], cam, pose.T_room_from_cam, coverage, head_board)
         ok, buf = cv2.imencode(".png", overlay)
         if not ok:
             raise MediaError("cannot encode the check image as PNG")
@@ -210,7 +258,28 @@ def calibrate_room(source: Path, intrinsics_path: Path, *, board_path: Path | No
     if png is not None and check_path is not None:
         atomic_write(check_path, png)
     log.info("room calibration written to %s (%s, residual %.3f px)", out_path, method, pose.residual_rms_px)
-    return RoomCalibReport(room, pose, method, out_path, check_path, frames_used)
+    return RoomCalibReport(room, pose, method, out_path, check_path, frames_used, coverage, tuple(setup_warnings))
+
+
+def _setup_check(cam: CameraIntrinsics, T_room_from_cam: RigidTransform, room_size_m: tuple[float, float],
+                 walking: WalkingArea, board: MarkerBoard) -> tuple[tuple[Coverage, ...], list[str]]:
+    """-> (coverage at the highest head and, where lower, at the lowest; the warnings to give)."""
+    W, D = room_size_m
+    area = walking.area_m if walking.area_m is not None else default_walking_area_m((W, D))
+    x0, y0, x1, y1 = area
+    if not (0 <= x0 < x1 <= W and 0 <= y0 < y1 <= D):
+        raise UserError(f"the walking area {list(area)} (from {walking.source}) is not a rectangle inside the "
+                        f"{W:g} x {D:g} m room (0 <= x0 < x1 <= {W:g}, 0 <= y0 < y1 <= {D:g})")
+    detector = TrackConfig().detector()
+    high, low = max(walking.head_heights_m), min(walking.head_heights_m)
+    top = walking_area_coverage(cam, T_room_from_cam, area, high, board, detector)
+    bottom = top if low == high else walking_area_coverage(cam, T_room_from_cam, area, low, board, detector)
+    warnings = []
+    if not top.fully_in_view:
+        warnings.append(top.problems()[0])
+    if bottom.marker_side_px is not None and not bottom.markers_large_enough:
+        warnings.append(bottom.problems()[-1])
+    return ((top,) if bottom is top else (top, bottom)), warnings
 
 
 # ---------------------------------------------------------------------------------------------
@@ -502,5 +571,59 @@ def draw_check_image(image: np.ndarray, cam: CameraIntrinsics, pose: RoomPoseRes
     return canvas
 
 
-__all__ = ["FloorPoints", "RoomCalibReport", "board_pose_at", "calibrate_room", "draw_check_image",
-           "load_floor_points", "survey_markers"]
+def draw_walking_area(canvas: np.ndarray, image_width_px: int, cam: CameraIntrinsics, T_room_from_cam: RigidTransform,
+                      coverage: tuple[Coverage, ...], board: MarkerBoard) -> None:
+    """Draw onto the check image (in place) the walking area's outline on the floor (thin, white) and at each
+    checked head height (thick): green where a head board there is in view with markers large enough, red
+    where not; and one line of text per head height at the bottom."""
+    scale = canvas.shape[1] // image_width_px
+    shift = 4
+    h_img = canvas.shape[0] // scale
+    radius = board_radius_m(board)
+    border = float(TrackConfig().detector().parameters().minDistanceToBorder)
+
+    def outline(area: tuple[float, float, float, float], z_m: float) -> np.ndarray:
+        x0, y0, x1, y1 = area
+        corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1), (x0, y0)]
+        pts = []
+        for (ax, ay), (bx, by) in zip(corners[:-1], corners[1:], strict=True):
+            n = max(2, int(math.hypot(bx - ax, by - ay) / 0.02))
+            t = np.linspace(0.0, 1.0, n, endpoint=False)
+            pts.append(np.column_stack([ax + t * (bx - ax), ay + t * (by - ay), np.full(n, z_m)]))
+        pts.append(np.array([[x0, y0, z_m]]))
+        return np.concatenate(pts)
+
+    def to_canvas(px: np.ndarray) -> np.ndarray:
+        return np.rint(((px + 0.5) * scale - 0.5) * (1 << shift)).astype(np.int32)
+
+    def segments(points_m: np.ndarray, good: np.ndarray, thickness: int, colours: tuple[Any, Any]) -> None:
+        px = project_room_points(cam, T_room_from_cam, points_m)
+        seen = in_image(px, (image_width_px, h_img))
+        for k in range(len(px) - 1):
+            if seen[k] and seen[k + 1]:
+                colour = colours[0] if good[k] and good[k + 1] else colours[1]
+                a, b = to_canvas(px[k:k + 2])
+                cv2.line(canvas, tuple(a.tolist()), tuple(b.tolist()), colour, thickness, cv2.LINE_AA, shift)
+
+    area = coverage[0].area_m
+    floor = outline(area, 0.0)
+    segments(floor, np.ones(len(floor), bool), 1, ((255, 255, 255), (255, 255, 255)))
+    texts = []
+    for cov in coverage:
+        head = outline(area, cov.head_height_m)
+        in_view = board_in_view(cam, T_room_from_cam, head, radius, border)
+        big = marker_side_px(cam, T_room_from_cam, head, board.marker_length_m) >= cov.limit.side_px
+        segments(head, in_view & big, 3, ((0, 200, 0), (0, 0, 255)))
+        marker = "-" if cov.marker_side_px is None else f"{cov.marker_side_px:.1f}"
+        texts.append(f"walking area at {cov.head_height_m:g} m: {cov.fraction_in_view:.0%} in view, smallest marker "
+                     f"{marker} px (detector needs {cov.limit.side_px:.1f}); green ok, red not measurable")
+    font, size = cv2.FONT_HERSHEY_SIMPLEX, 0.5
+    width = max(cv2.getTextSize(t, font, size, 1)[0][0] for t in texts)
+    top = canvas.shape[0] - 20 * len(texts) - 10
+    cv2.rectangle(canvas, (0, top), (width + 16, canvas.shape[0]), (0, 0, 0), cv2.FILLED)
+    for k, text in enumerate(texts):
+        cv2.putText(canvas, text, (8, top + 20 + 20 * k), font, size, (255, 255, 255), 1, cv2.LINE_AA)
+
+
+__all__ = ["FloorPoints", "RoomCalibReport", "WalkingArea", "board_pose_at", "calibrate_room", "draw_check_image",
+           "draw_walking_area", "load_floor_points", "survey_markers"]

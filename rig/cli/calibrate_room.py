@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 import textwrap
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rig.calibrate.room import WalkingArea
 
 _EPILOG = textwrap.dedent("""\
     reference (exactly one):
@@ -26,6 +30,12 @@ _EPILOG = textwrap.dedent("""\
     A video source: corners are averaged over up to 30 frames spread over it (camera and board still).
     Writes ROOM.yaml and, unless --no-plot, ROOM_check.png beside it: detected corners (green),
     reprojected ones (red), the room outline and a 0.5 m floor grid drawn through the estimated pose.
+
+    set-up check: with --session SESSION (or when ROOM.yaml is SESSION/calibration/room.yaml), or with
+    --head-board, it warns where the walking area at head height is not all in view or the head board's
+    markers there are smaller than the detector finds; the check image draws the walking area at floor
+    (white) and head height (green: measurable, red: not). --walking-area and --head-height override the
+    session's walking_area_m and subjects' head heights.
     """)
 
 
@@ -47,6 +57,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="room extent in x (along the relay wall) and y, metres")
     p.add_argument("--out", required=True, metavar="ROOM.yaml", help="room.yaml to write")
     p.add_argument("--no-plot", action="store_true", help="do not write the <out stem>_check.png overlay")
+    p.add_argument("--session", metavar="SESSION",
+                   help="take the walking area, head heights and head board of this session for the set-up check "
+                        "(default: the session whose calibration/ holds ROOM.yaml, if any)")
+    p.add_argument("--head-board", metavar="HEAD_BOARD.yaml", help="the head board for the set-up check")
+    p.add_argument("--walking-area", nargs=4, type=float, metavar=("X0", "Y0", "X1", "Y1"),
+                   help="where people walk, room metres (default: the session's walking_area_m, else the room "
+                        "less 0.4 m)")
+    p.add_argument("--head-height", type=float, metavar="M",
+                   help="the head board's height above the floor, m (default: the session's subjects', else 1.7)")
     p.set_defaults(func=cmd_calibrate_room)
 
 
@@ -54,6 +73,7 @@ def cmd_calibrate_room(args: argparse.Namespace) -> int:
     from rig.calibrate.room import board_pose_at, calibrate_room
 
     board_pose = board_pose_at(*args.board_at) if args.board_at is not None else None
+    walking = _walking_area(args)
     report = calibrate_room(
         Path(args.source), Path(args.intrinsics),
         board_path=Path(args.board) if args.board else None,
@@ -61,7 +81,7 @@ def cmd_calibrate_room(args: argparse.Namespace) -> int:
         board_pose=board_pose,
         points_path=Path(args.points) if args.points else None,
         room_size_m=(args.room_size[0], args.room_size[1]),
-        out_path=Path(args.out), plot=not args.no_plot)
+        out_path=Path(args.out), plot=not args.no_plot, walking_area=walking)
     pose = report.pose
     x, y, z = pose.T_room_from_cam.translation_m
     used = (f"{pose.markers_used} markers, {pose.points_used} corners" if report.method == "board"
@@ -76,4 +96,40 @@ def cmd_calibrate_room(args: argparse.Namespace) -> int:
         print(f"  check image  {report.check_path}")
     for w in pose.warnings:
         print(f"  warning: {w}")
+    for cov in report.coverage:
+        marker = "none in view" if cov.marker_side_px is None else f"{cov.marker_side_px:.1f} px"
+        print(f"  walking area {[round(v, 3) for v in cov.area_m]} m at head height {cov.head_height_m:g} m: "
+              f"{cov.fraction_in_view:.0%} in view, smallest marker {marker} (the detector needs "
+              f"{cov.limit.side_px:.1f} px)")
+    for w in report.setup_warnings:
+        print(f"  warning: {w}")
+    if walking is None:
+        print("  (no set-up check: give --session SESSION or --head-board FILE to check the walking area's view)")
     return 0
+
+
+def _walking_area(args: argparse.Namespace) -> WalkingArea | None:
+    """The set-up check's inputs from --session (or the session holding --out) and the overrides; None: none."""
+    import math
+
+    from nlos_core.errors import UserError
+    from rig.calibrate.room import WalkingArea
+    from rig.session.manifest import MANIFEST_NAME
+
+    if args.head_height is not None and not (math.isfinite(args.head_height) and 0.3 <= args.head_height <= 2.5):
+        raise UserError(f"--head-height must be the head board's height above the floor, 0.3..2.5 m, "
+                        f"got {args.head_height:g}")
+    if args.walking_area is not None and not all(math.isfinite(v) for v in args.walking_area):
+        raise UserError(f"--walking-area must be four finite numbers X0 Y0 X1 Y1 in metres, got {args.walking_area}")
+    session = Path(args.session) if args.session else None
+    if session is None:
+        guess = Path(args.out).resolve().parent.parent / MANIFEST_NAME
+        session = guess if Path(args.out).resolve().parent.name == "calibration" and guess.is_file() else None
+    walking = WalkingArea.from_session(session) if session is not None else None
+    if walking is None and args.head_board is None:
+        return None
+    board = Path(args.head_board) if args.head_board else walking.head_board if walking else Path()
+    area = tuple(args.walking_area) if args.walking_area else (walking.area_m if walking else None)
+    heights = ((args.head_height,) if args.head_height is not None
+               else walking.head_heights_m if walking else WalkingArea(board).head_heights_m)
+    return WalkingArea(board, area, heights, walking.source if walking else "the options")

@@ -24,15 +24,18 @@ from calibration.boards import (
     load_charuco,
 )
 from calibration.camera import load_camera_info
+from calibration.coverage import walking_area_coverage
 from calibration.room import load_room
 from nlos_core.config import read_yaml_mapping
 from nlos_core.errors import FormatError, UserError
+from rig.groundtruth.track import TrackConfig
 from rig.media.rawvideo import RawVideoReader, is_raw_video
 from rig.media.timestamps import FrameTimestamps, load_timestamps
 from rig.media.video import container_size_problem, missing_frames_problem, probe_video
 from rig.session.manifest import (
     FPS_TOLERANCE,
     MANIFEST_NAME,
+    WALKING_MARGIN_M,
     CameraSpec,
     Session,
     Take,
@@ -142,6 +145,7 @@ class SessionReport:
     takes: tuple[TakeReport, ...] = ()
     calibration: tuple[tuple[str, str], ...] = ()
     todo: tuple[str, ...] = ()
+    setup: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -188,6 +192,7 @@ def _summary_lines(report: SessionReport) -> list[str]:
     lines.append(f"  boards       {boards}")
     lines.append("  calibration")
     lines.extend(f"    {key:<20} {state}" for key, state in report.calibration)
+    lines.extend(f"  {text}" for text in report.setup)
     lines.append(f"  takes        {len(sess.takes) or 'none yet'}")
     for take in report.takes:
         lines.append(f"    {take.name}")
@@ -288,9 +293,10 @@ def check_session(folder: Path, *, progress: bool = False) -> SessionReport:
     _check_cameras(sess, findings)
     _check_boards(sess, missing, findings)
     calibration = _check_calibration(sess, missing, findings)
+    setup = _check_walking_area(sess, findings)
     takes = tuple(_check_take(sess, i, take, missing, findings, progress) for i, take in enumerate(sess.takes))
     _check_unfinished_recordings(sess, findings)
-    report = SessionReport(sess.folder, tuple(findings.problems), sess, takes, calibration, todo_list(sess))
+    report = SessionReport(sess.folder, tuple(findings.problems), sess, takes, calibration, todo_list(sess), setup)
     log.debug("checked %s: %d errors, %d warnings", sess.manifest, len(report.errors), len(report.warnings))
     return report
 
@@ -415,6 +421,51 @@ def _check_calibration(sess: Session, missing: set[str], findings: _Findings) ->
                 findings.warning(sess.manifest, f"calibration.{name}",
                                  "not set: the takes cannot be tracked in the room frame until it is calibrated")
     return tuple(states)
+
+
+def _check_walking_area(sess: Session, findings: _Findings) -> tuple[str, ...]:
+    """Warn where the ceiling camera cannot measure the head board over the walking area; -> summary lines.
+
+    Needs the ceiling intrinsics (at cameras.ceiling.resolution), room.yaml and the head board; a missing or
+    broken one is already reported, and this check is then skipped. Whether the area is in view is decided
+    at the highest head (the smallest view), the markers' size at the lowest (the smallest markers).
+    """
+    cal = sess.calibration
+    if cal.ceiling_intrinsics is None or cal.room is None:
+        return ()
+    try:
+        cam = load_camera_info(sess.path(cal.ceiling_intrinsics))
+        room = load_room(sess.path(cal.room))
+        board = load_board(sess.path(sess.boards.head))
+    except _CHECK_ERRORS:
+        return ()
+    if cam.size != sess.cameras.ceiling.resolution:
+        return ()
+    area = sess.walking_area()
+    heights = sess.head_heights_m()
+    detector = TrackConfig().detector()
+    high, low = max(heights.values()), min(heights.values())
+    top = walking_area_coverage(cam, room, area, high, board, detector)
+    bottom = top if low == high else walking_area_coverage(cam, room, area, low, board, detector)
+    x, y, z = (float(v) for v in room.T_room_from_cam.translation_m)
+    camera = (f"the ceiling camera of {_short(sess.path(cal.room), sess.folder)} at x {x:.2f}, y {y:.2f} m, "
+              f"{z:.2f} m high, {cam.width_px}x{cam.height_px} px")
+
+    def who(h: float) -> str:
+        names = [n or "(no subject)" for n, v in heights.items() if v == h]
+        return f"head height {h:g} m: {', '.join(names)}"
+
+    default = "" if sess.walking_area_m is not None else f"; walking_area_m unset: the room less {WALKING_MARGIN_M:g} m"
+    if not top.fully_in_view:
+        findings.warning(sess.manifest, "walking_area_m", f"{top.problems()[0]} [{camera}; {who(high)}{default}]",
+                         "calibration.room")
+    if bottom.marker_side_px is not None and not bottom.markers_large_enough:
+        findings.warning(sess.manifest, "boards.head", f"{bottom.problems()[-1]} [{camera}; {who(low)}]",
+                         "calibration.room")
+    marker = "none in view" if bottom.marker_side_px is None else f"{bottom.marker_side_px:.1f} px"
+    return (f"walking area {[round(v, 3) for v in area]} m{'' if sess.walking_area_m else ' (default)'}, "
+            f"{top.fraction_in_view:.0%} in the ceiling view at {high:g} m; smallest marker {marker} at "
+            f"{low:g} m (the detector needs {bottom.limit.side_px:.1f} px)",)
 
 
 def _check_intrinsics(sess: Session, path: Path, key: str, findings: _Findings) -> str:

@@ -33,6 +33,23 @@ NAME_RULE = "a name of letters, digits, '_', '-' or '.' that starts with a lette
 FPS_TOLERANCE = 0.01
 """Largest relative difference between a video's frame rate and the manifest's ``fps`` (rig check, rig process)."""
 
+WALKING_MARGIN_M = 0.4
+"""How far the default walking area keeps from the room's walls, m (the simulated walker keeps the same margin)."""
+
+DEFAULT_HEAD_HEIGHT_M = 1.7
+"""Head-board height above the floor of a subject with no ``subjects.<name>.head_height_m``, m."""
+
+
+def default_walking_area_m(room_size_m: tuple[float, float]) -> tuple[float, float, float, float]:
+    """``(W, D)`` m -> ``(x0, y0, x1, y1)`` m: the room less :data:`WALKING_MARGIN_M` on every side.
+
+    A room too small for that margin (under 0.8 m a side) keeps its whole extent on that axis.
+    """
+    W, D = room_size_m
+    mx = WALKING_MARGIN_M if W > 2 * WALKING_MARGIN_M else 0.0
+    my = WALKING_MARGIN_M if D > 2 * WALKING_MARGIN_M else 0.0
+    return (mx, my, W - mx, D - my)
+
 
 def fps_agrees(manifest_fps: float, video_fps: float) -> bool:
     """Whether a video's frame rate is the manifest's, within :data:`FPS_TOLERANCE`."""
@@ -125,6 +142,19 @@ class PulseLight:
     pulses: int = field(default=1, metadata=check(lambda v: 1 <= v <= 10, "1..10 pulses at each start and stop mark"))
 
 
+def _area_ok(v: tuple[float, float, float, float]) -> bool:
+    return all(math.isfinite(x) for x in v) and v[0] < v[2] and v[1] < v[3]
+
+
+@dataclass(frozen=True)
+class Subject:
+    """One person who carries the head board (``subjects.<name>`` in session.yaml)."""
+
+    head_height_m: float = field(default=DEFAULT_HEAD_HEIGHT_M, metadata=check(
+        lambda v: math.isfinite(v) and 0.3 <= v <= 2.5, "the head board's height above the floor, 0.3..2.5 m"))
+    notes: str = ""
+
+
 @dataclass(frozen=True)
 class Take:
     """One recorded take: its videos and (where recorded live) per-frame timestamps."""
@@ -158,6 +188,11 @@ class Session:
     notes: str = ""
     calibration: CalibrationFiles = field(default_factory=CalibrationFiles)
     pulse_light: PulseLight = field(default_factory=PulseLight)
+    # Where people walk, [x0, y0, x1, y1] room metres (None: the room less WALKING_MARGIN_M); the set-up checks
+    # and the simulator's pulse light placement use it.
+    walking_area_m: tuple[float, float, float, float] | None = field(
+        default=None, metadata=check(_area_ok, "[x0, y0, x1, y1] room metres with x0 < x1 and y0 < y1 (finite)"))
+    subjects: dict[str, Subject] = field(default_factory=dict)
     takes: tuple[Take, ...] = ()
     folder: Path = field(default=Path("."), init=False, compare=False)
 
@@ -166,6 +201,27 @@ class Session:
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:
             raise ValueError(f"takes: duplicate take name {dup[0]!r}")
+        area, (W, D) = self.walking_area_m, self.room_size_m
+        if area is not None and not (0 <= area[0] and 0 <= area[1] and area[2] <= W and area[3] <= D):
+            raise ValueError(f"walking_area_m: expected a rectangle inside the {W:g} x {D:g} m room of room_size_m "
+                             f"(0 <= x0 < x1 <= {W:g}, 0 <= y0 < y1 <= {D:g}), got {list(area)}")
+
+    def walking_area(self) -> tuple[float, float, float, float]:
+        """-> ``(x0, y0, x1, y1)`` m: ``walking_area_m``, or by default the room less :data:`WALKING_MARGIN_M`."""
+        return self.walking_area_m if self.walking_area_m is not None else default_walking_area_m(self.room_size_m)
+
+    def head_height_m(self, subject: str | None) -> float:
+        """Head-board height of ``subject`` (``subjects.<name>.head_height_m``), else :data:`DEFAULT_HEAD_HEIGHT_M`."""
+        known = self.subjects.get(subject or "")
+        return known.head_height_m if known is not None else DEFAULT_HEAD_HEIGHT_M
+
+    def head_heights_m(self) -> dict[str, float]:
+        """-> ``{subject: head height m}`` of every subject the takes name (the session's when none do).
+
+        A take without a subject is the session's ``subject`` (``""`` where that is unset too).
+        """
+        names = [t.subject or self.subject for t in self.takes] or [self.subject]
+        return {n: self.head_height_m(n) for n in dict.fromkeys(names)}
 
     def path(self, relative: Path) -> Path:
         """A manifest path resolved against the session folder."""

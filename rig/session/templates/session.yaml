@@ -10,6 +10,12 @@ outfit: ""                         # default clothing of that person (a take may
 notes: ""                          # free text: lighting, wall material, anything unusual
 
 room_size_m: [4.0, 3.0]            # [W, D] metres: room extent along the relay wall (x) and away from it (y)
+walking_area_m: null               # [x0, y0, x1, y1] room metres where people walk, inside the room; null: the
+                                   # room less 0.4 m at every wall. rig check and rig calibrate room warn when
+                                   # it is not all in the ceiling camera's view at head height, or the head
+                                   # board's markers there are too small for the detector
+subjects: {}                       # per person: {alice: {head_height_m: 1.62}} (the head board's height above
+                                   # the floor, 0.3..2.5 m; a subject not listed here: 1.7 m)
 
 cameras:                           # the two cameras of the rig, both required
   wall:                            # the camera filming the relay wall: the NLOS input

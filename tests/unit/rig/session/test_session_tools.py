@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -12,7 +13,8 @@ import pytest
 from calibration.boards import load_board, load_charuco
 from calibration.camera import CameraIntrinsics, save_camera_info
 from nlos_core.errors import UserError
-from rig.session.check import Problem, SessionReport, check_session
+from rig.session.check import Problem, SessionReport
+from rig.session.check import check_session as _check_session
 from rig.session.init import init_session
 from rig.session.manifest import load_session
 
@@ -21,6 +23,17 @@ TimestampsFactory = Callable[..., Path]
 ManifestEditor = Callable[[Path, Callable[[dict[str, Any]], None]], None]
 
 # tiny_session (conftest): take walk01, wall 64x48 FFV1 25 fps 10 frames, ceiling 64x48 MJPG 30 fps 12 frames.
+
+
+SETUP_KEYS = ("walking_area_m", "boards.head")
+
+
+def check_session(folder: Path, **kwargs: Any) -> SessionReport:
+    """rig check less the set-up check's warnings: tiny_session's 64x48 ceiling camera cannot see its room
+    (that check has its own tests in test_walking_area.py); every other finding is kept."""
+    report = _check_session(folder, **kwargs)
+    kept = tuple(p for p in report.problems if not (p.ref == "calibration.room" and p.key in SETUP_KEYS))
+    return dataclasses.replace(report, problems=kept)
 
 
 def problems_at(report: SessionReport, key: str, severity: str = "error") -> list[Problem]:
