@@ -84,24 +84,30 @@ class Coverage:
         out = []
         area = _rect_text(self.area_m)
         if not self.fully_in_view:
-            sides = ", ".join(f"the {s} side ({s[0]} = {self.area_m[SIDES.index(s)]:g} m) {share:.0%} out"
+            sides = ", ".join(f"the {s} side ({s[0]} = {self.area_m[SIDES.index(s)]:g} m) {_share(share)} out"
                               for s, share in self.sides_out.items())
             where = f": {sides}" if sides else ""
             fix = ("raise the camera, use a wider lens, or make walking_area_m smaller"
                    + (f" (e.g. {_rect_text(self.in_view_area_m)}, all in view)" if self.in_view_area_m else ""))
-            out.append(f"{1.0 - self.fraction_in_view:.0%} of the walking area {area} m at head height "
+            out.append(f"{_share(1.0 - self.fraction_in_view)} of the walking area {area} m at head height "
                        f"{self.head_height_m:g} m is outside the ceiling camera's view (the whole head board must "
                        f"be in the image){where}; {fix}")
         if self.marker_side_px is not None and not self.markers_large_enough:
             assert self.worst_point_m is not None
             x, y = self.worst_point_m
-            out.append(f"the head board's markers ({self.marker_length_m * 1000:g} mm) are {self.marker_side_px:.1f} px "
-                       f"at x {x:.2f}, y {y:.2f} m (head height {self.head_height_m:g} m), smaller than the "
+            out.append(f"the head board's markers ({self.marker_length_m * 1000:g} mm) are "
+                       f"{self.marker_side_px:.1f} px at x {x:.2f}, y {y:.2f} m (head height {self.head_height_m:g} m), "
+                       f"smaller than the "
                        f"{self.limit.describe()} the detector finds in this {self.image_size_px[0]}x"
-                       f"{self.image_size_px[1]} image: the board is measurable over {self.fraction_measurable:.0%} "
+                       f"{self.image_size_px[1]} image: the board is measurable over {_share(self.fraction_measurable)} "
                        f"of the walking area in view; use larger markers, a higher ceiling camera resolution, or a "
                        f"longer lens or lower camera (if the walking area stays in view)")
         return out
+
+
+def _share(fraction: float) -> str:
+    """0.004 -> ``under 1%`` (never ``0%`` for something that is there), 0.31 -> ``31%``."""
+    return "under 1%" if 0.0 < fraction < 0.005 else f"{fraction:.0%}"
 
 
 def _rect_text(rect: tuple[float, float, float, float] | None) -> str:
@@ -140,7 +146,7 @@ def marker_side_px(cam: CameraIntrinsics, T_room_from_cam: RigidTransform, point
     area there (the same at any yaw); NaN where the camera does not see the point."""
     pts = np.asarray(points_room_m, dtype=np.float64).reshape(-1, 3)
     d = _JACOBIAN_STEP_M
-    stack = np.concatenate([pts, pts + [d, 0.0, 0.0], pts + [0.0, d, 0.0]])
+    stack = np.concatenate([pts, pts + np.array([d, 0.0, 0.0]), pts + np.array([0.0, d, 0.0])])
     px = project_room_points(cam, T_room_from_cam, stack).reshape(3, len(pts), 2)
     J = np.stack([(px[1] - px[0]) / d, (px[2] - px[0]) / d], axis=2)  # (N, 2, 2) px per m
     out = np.full(len(pts), np.nan)
@@ -206,14 +212,15 @@ def _ring(centres_m: np.ndarray, radius_m: float) -> np.ndarray:
 
 def _in_view_rectangle(visible: np.ndarray, xs: np.ndarray, ys: np.ndarray
                        ) -> tuple[float, float, float, float] | None:
-    """(ny, nx) bool -> a sub-rectangle of the grid that is all True, by moving in the side with the most
-    False samples until none is left (not the largest one; a good suggestion where the view cuts a side)."""
+    """(ny, nx) bool -> a sub-rectangle of the grid that is all True, by moving in the side with the largest
+    share of False samples until none is left (not the largest such rectangle, but a fair suggestion)."""
     i0, i1, j0, j1 = 0, visible.shape[0] - 1, 0, visible.shape[1] - 1  # rows (y), columns (x), inclusive
     while i0 <= i1 and j0 <= j1:
         sub = visible[i0:i1 + 1, j0:j1 + 1]
         if sub.all():
             return (float(xs[j0]), float(ys[i0]), float(xs[j1]), float(ys[i1]))
-        bad = {"x0": (~sub[:, 0]).sum(), "y0": (~sub[0, :]).sum(), "x1": (~sub[:, -1]).sum(), "y1": (~sub[-1, :]).sum()}
+        bad = {"x0": (~sub[:, 0]).mean(), "y0": (~sub[0, :]).mean(), "x1": (~sub[:, -1]).mean(),
+               "y1": (~sub[-1, :]).mean()}
         side = max(bad, key=lambda s: bad[s])
         if side == "x0":
             j0 += 1

@@ -74,10 +74,12 @@ class DetectorConfig:
 MIN_MODULE_PX = 2.5
 """Smallest module (one bit cell, or the black border's width) in px that :class:`MarkerDetector` reads.
 
-Not a setting: what OpenCV's contour search and bit sampling manage with these parameters, measured on
-rendered DICT_4X4 markers (area-sampled, 0.6 px blur, 1.5 grey levels of noise): every marker found from
-2.5 px per module at any rotation, about 2.2 px axis-aligned, none below 1.7 px. Pinned by
-tests/unit/calibration/test_coverage.py, which renders markers just above and below it.
+Not a setting: what OpenCV's contour search and bit sampling manage with these parameters. Measured on
+rendered DICT_4X4 markers (6 modules across; area-sampled, 0.6 px blur, 1.5 grey levels of noise, every
+5 degrees of rotation): found in 28 % of images at 10 px (1.7 px per module), 56 % at 14 px, 83 % at 15 px
+(2.5 px per module), 92 % at 18 px and all from 20 px. In the simulator's 5 x 3.5 m room the tracker (all
+four markers needed, motion blur) measured 22 % of the frames whose smallest marker was 11 px, about half
+at 12-13 px and 86-93 % from 14-16 px. Pinned by tests/unit/calibration/test_coverage.py.
 """
 
 

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import logging
 import math
 from dataclasses import dataclass
@@ -52,7 +53,14 @@ import numpy as np
 
 from calibration.boards import MarkerBoard, load_board
 from calibration.camera import CameraIntrinsics, load_camera_info
-from calibration.coverage import Coverage, board_in_view, board_radius_m, in_image, marker_side_px, walking_area_coverage
+from calibration.coverage import (
+    Coverage,
+    board_in_view,
+    board_radius_m,
+    in_image,
+    marker_side_px,
+    walking_area_coverage,
+)
 from calibration.detect import DetectorConfig, MarkerDetections, MarkerDetector, board_object_points, to_gray
 from calibration.room import RigidTransform, RoomCalibration, load_transform, rotation_from_rpy, save_room
 from calibration.room_pose import (
@@ -586,7 +594,7 @@ def draw_walking_area(canvas: np.ndarray, image_width_px: int, cam: CameraIntrin
         x0, y0, x1, y1 = area
         corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1), (x0, y0)]
         pts = []
-        for (ax, ay), (bx, by) in zip(corners[:-1], corners[1:], strict=True):
+        for (ax, ay), (bx, by) in itertools.pairwise(corners):
             n = max(2, int(math.hypot(bx - ax, by - ay) / 0.02))
             t = np.linspace(0.0, 1.0, n, endpoint=False)
             pts.append(np.column_stack([ax + t * (bx - ax), ay + t * (by - ay), np.full(n, z_m)]))

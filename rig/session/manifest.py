@@ -202,7 +202,7 @@ class Session:
         if dup:
             raise ValueError(f"takes: duplicate take name {dup[0]!r}")
         area, (W, D) = self.walking_area_m, self.room_size_m
-        if area is not None and not (0 <= area[0] and 0 <= area[1] and area[2] <= W and area[3] <= D):
+        if area is not None and not (area[0] >= 0 and area[1] >= 0 and area[2] <= W and area[3] <= D):
             raise ValueError(f"walking_area_m: expected a rectangle inside the {W:g} x {D:g} m room of room_size_m "
                              f"(0 <= x0 < x1 <= {W:g}, 0 <= y0 < y1 <= {D:g}), got {list(area)}")
 

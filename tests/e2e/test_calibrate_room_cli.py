@@ -252,3 +252,53 @@ def test_fresh_simulated_session_is_right_or_refused(sim_session: Path, tmp_path
         return
     assert_close(report.room.T_room_from_cam, truth.T_room_from_cam, 45.0, 1.0)
     assert any("not detected" in w for w in report.pose.warnings)
+
+
+# ---------------------------------------------------------------------------------------------
+# Set-up check: the walking area at head height in the new pose's view
+
+
+def test_setup_check_warns_and_draws_the_walking_area(example_session: Path, cal: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    pose = ["--board-pose", str(cal / "floor_board_pose.yaml")]
+    out = tmp_path / "room.yaml"
+    # The example's own walking area (the room less 0.4 m) at its subject's 1.7 m: in view, markers large enough.
+    code, stdout, stderr = run(capsys, *board_args(cal), *pose, "--out", out, "--session", example_session)
+    assert code == 0, stderr
+    assert "walking area [0.4, 0.4, 2.6, 2.1] m at head height 1.7 m: 100% in view" in stdout
+    assert "the detector needs 15.0 px" in stdout and "outside the ceiling camera's view" not in stdout
+
+    # Out to the walls with a tall subject: a warning that says how much, which sides and what to do; the check
+    # image draws the area at head height in red where the board cannot be measured, green where it can.
+    code, stdout, stderr = run(capsys, *board_args(cal), *pose, "--out", out, "--session", example_session,
+                               "--walking-area", "0", "0", "3", "2.5", "--head-height", "1.9")
+    assert code == 0, stderr
+    (warning,) = [line for line in stdout.splitlines() if "outside the ceiling camera's view" in line]
+    assert warning.startswith("  warning: ") and "of the walking area [0.00, 0.00, 3.00, 2.50] m at head height " \
+                                                  "1.9 m" in warning
+    assert "the y0 side (y = 0 m) 100% out" in warning and "make walking_area_m smaller (e.g. [" in warning
+    check = cv2.imread(str(tmp_path / "room_check.png"))
+    assert check is not None
+    red = (check[..., 2] > 200) & (check[..., 1] < 60) & (check[..., 0] < 60)
+    green = (check[..., 1] > 150) & (check[..., 2] < 60) & (check[..., 0] < 60)
+    assert red.sum() > 500 and green.sum() > 500
+
+
+def test_setup_check_finds_the_session_from_out_or_says_how_to_ask(example_session: Path, cal: Path, tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    pose = ["--board-pose", str(cal / "floor_board_pose.yaml")]
+    code, stdout, _ = run(capsys, *board_args(cal), *pose, "--out", tmp_path / "room.yaml")
+    assert code == 0 and "no set-up check: give --session SESSION or --head-board FILE" in stdout
+
+    # ROOM.yaml written into SESSION/calibration/: that session's walking area and head board are used.
+    session = tmp_path / "lab"
+    (session / "calibration").mkdir(parents=True)
+    (session / "session.yaml").write_text((example_session / "session.yaml").read_text())
+    (session / "calibration" / "head_board.yaml").write_text((cal / "head_board.yaml").read_text())
+    code, stdout, _ = run(capsys, *board_args(cal), *pose, "--out", session / "calibration" / "room.yaml")
+    assert code == 0 and "walking area [0.4, 0.4, 2.6, 2.1] m at head height 1.7 m" in stdout
+
+    code, _, stderr = run(capsys, *board_args(cal), *pose, "--out", tmp_path / "bad.yaml",
+                          "--head-board", cal / "head_board.yaml", "--head-height", "4")
+    assert code == 2 and "--head-height must be the head board's height above the floor, 0.3..2.5 m" in stderr
+    assert "Traceback" not in stderr and not (tmp_path / "bad.yaml").exists()

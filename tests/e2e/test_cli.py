@@ -56,6 +56,9 @@ def test_check_of_the_example_session(example_session: Path) -> None:
     out = rig("check", str(example_session))
     assert out.returncode == 0, out.stdout
     assert "take01" in out.stdout
+    # The set-up check: the walking area (the room less 0.4 m) in view, the markers large enough; no warning.
+    assert "walking area [0.4, 0.4, 2.6, 2.1] m (default), 100% in the ceiling view at 1.7 m" in out.stdout
+    assert "walking_area_m:" not in out.stdout and "boards.head:" not in out.stdout
 
 
 @pytest.mark.slow
