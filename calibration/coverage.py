@@ -95,13 +95,13 @@ class Coverage:
         if self.marker_side_px is not None and not self.markers_large_enough:
             assert self.worst_point_m is not None
             x, y = self.worst_point_m
+            size = f"{self.image_size_px[0]}x{self.image_size_px[1]}"
             out.append(f"the head board's markers ({self.marker_length_m * 1000:g} mm) are "
-                       f"{self.marker_side_px:.1f} px at x {x:.2f}, y {y:.2f} m (head height {self.head_height_m:g} m), "
-                       f"smaller than the "
-                       f"{self.limit.describe()} the detector finds in this {self.image_size_px[0]}x"
-                       f"{self.image_size_px[1]} image: the board is measurable over {_share(self.fraction_measurable)} "
-                       f"of the walking area in view; use larger markers, a higher ceiling camera resolution, or a "
-                       f"longer lens or lower camera (if the walking area stays in view)")
+                       f"{self.marker_side_px:.1f} px at x {x:.2f}, y {y:.2f} m (head height {self.head_height_m:g} "
+                       f"m), smaller than the {self.limit.describe()} the detector finds in this {size} image: the "
+                       f"board is measurable over {_share(self.fraction_measurable)} of the walking area in view; "
+                       f"use larger markers, a higher ceiling camera resolution, or a longer lens or lower camera "
+                       f"(if the walking area stays in view)")
         return out
 
 
