@@ -294,8 +294,12 @@ def _no_clip_advice(result: TakeResult, config: PackageConfig, track_config: Tra
     window, usable = s["window_frames"], s["usable_in_window"]
     run = int(s.get("longest_usable_run", 0))
     tips = []
-    if usable < 0.5 * window and track_config.min_markers == 0:
-        tips.append("--min-markers 3 accepts frames with one marker covered")
+    if usable < 0.5 * window:
+        # Most frames unmeasured: often the set-up (the walking area outside the ceiling view, markers too small
+        # there), which `rig check` measures from the calibration.
+        tips.append("`rig check` says whether the ceiling camera covers the walking area with markers large enough")
+        if track_config.min_markers == 0:
+            tips.append("--min-markers 3 accepts frames with one marker covered")
     if run and run < config.clip_frames:
         tips.append(f"--clip-frames {run} fits the longest usable run")
     why = (f"no clip: {usable} of {window} wall frames between the marks have a usable position, the longest run "
