@@ -3,6 +3,8 @@
 Each frame composites, over a pre-rendered floor: the walker's shoulders, the head board (four
 ArUco markers) averaged over sub-exposure instants for motion blur, an occasional hand over one
 marker, the pulse LED and its glow; then lens shading, sensor noise and 8-bit quantization.
+The LED lies behind the walker as the camera sees it: where the walker is between them, its light
+is hidden (a real failure: a person in front of the light during a mark).
 """
 
 from __future__ import annotations
@@ -42,6 +44,10 @@ class CeilingConfig:
     timestamps: bool = True
     supersample: int = field(default=2, metadata=positive())
     rolling_shutter_readout: float = field(default=0.0, metadata=check(lambda v: 0 <= v < 1, "a fraction in [0, 1)"))
+    # Focal length in pixels. None: from the room, the largest that keeps the whole walking area (the room less
+    # walker.margin_m) at head height, grown by the head board's radius, inside the middle 92 % of the image, for
+    # any room and image size. A number: that lens, whatever the room (part of the room may then be out of view).
+    focal_px: float | None = field(default=None, metadata=positive())
 
 
 @dataclass(frozen=True)
@@ -57,8 +63,9 @@ def fit_ceiling_camera(cfg: CeilingConfig, room_size_m: tuple[float, float], hea
                        margin_m: float, board_radius_m: float) -> tuple[CameraIntrinsics, RigidTransform]:
     """A camera at the room's ceiling centre whose image just holds the walkable area at head height.
 
-    -> (intrinsics, T_room_from_cam). The focal length is the largest that keeps the corners of
-    the walkable area (grown by the board's radius) inside 92% of the distorted image.
+    -> (intrinsics, T_room_from_cam). The focal length is ``cfg.focal_px`` when set; otherwise the
+    largest that keeps the walkable area (the room less ``margin_m``, grown by the board's radius) at
+    head height inside 92% of the distorted image.
     """
     W, D = room_size_m
     cam_pos = np.array([W / 2, D / 2, cfg.mount_height_m])
@@ -81,13 +88,17 @@ def fit_ceiling_camera(cfg: CeilingConfig, room_size_m: tuple[float, float], hea
         return bool(np.all(np.abs(px[:, 0] - cx) < 0.46 * cfg.width_px)
                     and np.all(np.abs(px[:, 1] - cy) < 0.46 * cfg.height_px))
 
-    f_lo, f_hi = 10.0, 10.0 * cfg.width_px
-    if not fits(f_lo):
-        raise ValueError("the walkable area does not fit any focal length: lower the distortion or raise the camera")
-    for _ in range(50):
-        mid = 0.5 * (f_lo + f_hi)
-        f_lo, f_hi = (mid, f_hi) if fits(mid) else (f_lo, mid)
-    f = round(f_lo, 2)
+    if cfg.focal_px is not None:
+        f = float(cfg.focal_px)
+    else:
+        f_lo, f_hi = 10.0, 10.0 * cfg.width_px
+        if not fits(f_lo):
+            raise ValueError("the walkable area does not fit any focal length: lower the distortion or raise the "
+                             "camera")
+        for _ in range(50):
+            mid = 0.5 * (f_lo + f_hi)
+            f_lo, f_hi = (mid, f_hi) if fits(mid) else (f_lo, mid)
+        f = round(f_lo, 2)
     corner = np.hypot(cfg.width_px / 2, cfg.height_px / 2) / f
     if corner >= radial_fold(dist)[1]:
         raise ValueError(f"distortion {cfg.distortion} folds over inside the image (corner radius {corner:.2f}): "
@@ -160,26 +171,32 @@ class CeilingRenderer:
         frame = self.background.copy()
         t_mid = 0.5 * (t_open_s + t_close_s)
         poses = [self.T_cam_from_room.compose(motion.T_room_from_board(t)) for t in (t_open_s, t_mid, t_close_s)]
-        self._composite_person(frame, poses, occluded)
-        self._add_led(frame, led_fraction)
+        transmit = self._composite_person(frame, poses, occluded)
+        # The LED stands behind the walker as the camera sees it: what the drawn layers cover of its patch (motion
+        # blur included) hides its light, and so does the torso under the shoulders (not drawn: seen from above
+        # the shoulders hide it, but a ray to a light low on the wall can pass below them).
+        T_room_from_board = motion.T_room_from_board(t_mid)
+        torso = torso_blocks_segment(T_room_from_board.translation_m, self.T_room_from_cam.translation_m,
+                                     self.led_room_m)
+        self._add_led(frame, led_fraction, transmit, 0.0 if torso else 1.0)
         return self._sensor(frame)
 
     def _composite_person(self, frame: np.ndarray, poses: list[RigidTransform],
-                          occluded: tuple[Occlusion, ...]) -> None:
+                          occluded: tuple[Occlusion, ...]) -> Seen | None:
         """Shoulders, board and hands at the mid-exposure pose, smeared along the image motion.
 
         Colour (premultiplied by coverage) and coverage are blurred with the same line kernel and
         then laid over the static floor: the exact motion blur of a translating opaque object.
+        -> (the image window drawn, (h, w) float32 there: how much of what lies behind the person still
+        shows, 1 = all), or None where the person was not drawn.
         """
         T_open, T_mid, T_close = poses
-        layers: list[tuple[RigidTransform, tuple[float, float, float, float], str]] = [
-            (_lift(-0.28), _SHOULDERS_EXTENT, "shoulders"), (_lift(0.0), self._tex.extent_m, "board")]
-        for occ in occluded:
-            u, v = self.board.centers_m[list(self.board.ids).index(occ.marker_id)]
-            layers.append((_lift(_HAND_LIFT_M), _hand_extent(u, v), "hand"))
-        windows = [self.caster.window(T.compose(lift), ext) for T in (T_open, T_close) for lift, ext, _ in layers]
+        hands = tuple(tuple(self.board.centers_m[list(self.board.ids).index(o.marker_id)]) for o in occluded)
+        layers = person_layers(self._tex.extent_m, hands)
+        windows = [self.caster.window(T.compose(_lift(lift)), ext) for T in (T_open, T_close)
+                   for lift, ext, _ in layers]
         if any(w is None for w in windows):
-            return  # part of the person is outside the camera's view
+            return None  # part of the person is outside the camera's view
         wins = [w for w in windows if w is not None]
         rows = slice(min(w[0].start for w in wins), max(w[0].stop for w in wins))
         cols = slice(min(w[1].start for w in wins), max(w[1].stop for w in wins))
@@ -189,8 +206,9 @@ class CeilingRenderer:
         kernel = _line_kernel(motion_px) if self.cfg.motion_blur else None
         shade = self.shading_ss[rows, cols]
         out = self.background_ss[rows, cols].copy()
+        through = np.ones(out.shape[:2], np.float32)
         for lift, ext, kind in layers:
-            uv, hit = self.caster.plane_uv(T_mid.compose(lift), rows, cols)
+            uv, hit = self.caster.plane_uv(T_mid.compose(_lift(lift)), rows, cols)
             if kind == "board":
                 colour, alpha = sample_texture(self._tex, uv, hit)
             else:
@@ -201,9 +219,14 @@ class CeilingRenderer:
                 alpha = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_CONSTANT)
             out *= 1.0 - alpha[..., None]
             out += premult
-        frame[rows.start // s:rows.stop // s, cols.start // s:cols.stop // s] = self.caster.downsample(out)
+            through *= 1.0 - alpha
+        window = (slice(rows.start // s, rows.stop // s), slice(cols.start // s, cols.stop // s))
+        frame[window] = self.caster.downsample(out)
+        return window, self.caster.downsample(through)
 
-    def _add_led(self, frame: np.ndarray, led_fraction: np.ndarray) -> None:
+    def _add_led(self, frame: np.ndarray, led_fraction: np.ndarray, person: Seen | None, torso: float) -> None:
+        """Add the LED's spot and glow (``led_fraction`` (H,) per row) as seen past the ``person``'s drawn layers
+        and through ``torso`` (1: not in the way, 0: in the way)."""
         x, y = self.led_px
         h, w = frame.shape[:2]
         if not (0 <= x < w and 0 <= y < h):
@@ -212,21 +235,83 @@ class CeilingRenderer:
         c0, c1 = max(0, int(x) - 30), min(w, int(x) + 31)
         yy, xx = np.mgrid[r0:r1, c0:c1]
         d2 = (xx - x) ** 2 + (yy - y) ** 2
+        seen = np.full((r1 - r0, c1 - c0), torso, np.float32)
+        if person is not None:
+            (rows, cols), through = person
+            a0, a1, b0, b1 = max(r0, rows.start), min(r1, rows.stop), max(c0, cols.start), min(c1, cols.stop)
+            if a0 < a1 and b0 < b1:
+                seen[a0 - r0:a1 - r0, b0 - c0:b1 - c0] *= through[a0 - rows.start:a1 - rows.start,
+                                                                  b0 - cols.start:b1 - cols.start]
         # Below saturation over the floor, so that brightness stays proportional to the time lit.
         spot = 120.0 * np.exp(-d2 / (2 * 2.2**2)) + 25.0 * np.exp(-d2 / (2 * 12.0**2))
-        lit = spot * led_fraction[r0:r1, None]
+        lit = spot * led_fraction[r0:r1, None] * seen
         frame[r0:r1, c0:c1] += lit[..., None] * np.array([0.9, 0.95, 1.0], np.float32)
         # The dark housing of the LED is visible while it is off.
-        frame[r0:r1, c0:c1] -= (18.0 * np.exp(-d2 / (2 * 3.0**2)) * (1 - led_fraction[r0:r1, None]))[..., None]
+        dark = 18.0 * np.exp(-d2 / (2 * 3.0**2)) * (1 - led_fraction[r0:r1, None]) * seen
+        frame[r0:r1, c0:c1] -= dark[..., None]
 
     def _sensor(self, frame: np.ndarray) -> np.ndarray:
         return sensor_readout(frame, self.cfg.noise_sigma, self.rng)
 
 
 _SHOULDERS_EXTENT = (-0.24, 0.24, -0.15, 0.11)
+#: Height of the shoulders' plane above the board's (it lies below: the head is between).
+SHOULDERS_LIFT_M = -0.28
+#: The torso under the shoulders, as a vertical cylinder no wider than the shoulders' ellipse is deep, so that
+#: seen from above it hides behind them (it is not drawn).
+TORSO_RADIUS_M = 0.12
 _HAND_LIFT_M = 0.02
 _SHOULDER_BGR = (38.0, 34.0, 42.0)
 _HAND_BGR = (110.0, 135.0, 175.0)
+
+
+#: What the person covers: (rows, cols) of the image window drawn, and the (h, w) fraction still seen there.
+Seen = tuple[tuple[slice, slice], np.ndarray]
+
+#: One layer of the walker as the ceiling camera sees it: (height above the board m, extent (u0, u1, v0, v1) m in
+#: the board's axes, kind: "shoulders" and "hand" are ellipses filling the extent, "board" the printed rectangle).
+Layer = tuple[float, tuple[float, float, float, float], str]
+
+
+def person_layers(board_extent_m: tuple[float, float, float, float],
+                  hands_uv_m: tuple[tuple[float, ...], ...] = ()) -> list[Layer]:
+    """The opaque parts of the walker seen from above, bottom first: shoulders, board, a hand per ``hands_uv_m``."""
+    layers: list[Layer] = [(SHOULDERS_LIFT_M, _SHOULDERS_EXTENT, "shoulders"), (0.0, board_extent_m, "board")]
+    layers += [(_HAND_LIFT_M, _hand_extent(u, v), "hand") for u, v in hands_uv_m]
+    return layers
+
+
+def layer_covers(layer: Layer, uv_m: np.ndarray, grow_m: float = 0.0) -> np.ndarray:
+    """(..., 2) m points in a layer's plane -> (...,) bool: inside the layer (its extent grown by ``grow_m``)."""
+    _, (u0, u1, v0, v1), kind = layer
+    grown = (u0 - grow_m, u1 + grow_m, v0 - grow_m, v1 + grow_m)
+    if kind == "board":
+        return (uv_m[..., 0] >= grown[0]) & (uv_m[..., 0] <= grown[1]) & (uv_m[..., 1] >= grown[2]) \
+            & (uv_m[..., 1] <= grown[3])
+    return _ellipse_radius2(uv_m, grown) < 1.0
+
+
+def torso_blocks_segment(board_origin_m: np.ndarray, a_m: np.ndarray, b_m: np.ndarray,
+                         radius_m: float = TORSO_RADIUS_M) -> bool:
+    """Whether the torso (a vertical cylinder from the floor to the shoulders, under the board's origin (3,) m)
+    crosses the straight segment ``a_m`` -> ``b_m`` (3,) m."""
+    top_m = float(board_origin_m[2]) + SHOULDERS_LIFT_M
+    a, d = np.asarray(a_m, float), np.asarray(b_m, float) - np.asarray(a_m, float)
+    rel = a[:2] - np.asarray(board_origin_m[:2], float)
+    # |rel + s d_xy|^2 <= r^2 for s in [0, 1]: the part of the segment inside the infinite cylinder.
+    qa, qb, qc = float(d[:2] @ d[:2]), 2.0 * float(rel @ d[:2]), float(rel @ rel) - radius_m**2
+    if qa < 1e-12:
+        inside = (0.0, 1.0) if qc <= 0 else None
+    else:
+        disc = qb * qb - 4 * qa * qc
+        if disc < 0:
+            return False
+        s0, s1 = (-qb - np.sqrt(disc)) / (2 * qa), (-qb + np.sqrt(disc)) / (2 * qa)
+        inside = (max(0.0, s0), min(1.0, s1)) if max(0.0, s0) <= min(1.0, s1) else None
+    if inside is None:
+        return False
+    z0, z1 = a[2] + inside[0] * d[2], a[2] + inside[1] * d[2]
+    return bool(min(z0, z1) <= top_m and max(z0, z1) >= 0.0)
 
 
 def _lift(w_m: float) -> RigidTransform:

@@ -18,6 +18,7 @@ from nlos_core.config import (
 )
 from nlos_core.errors import ConfigError
 from rig.sim.ceiling import CeilingConfig
+from rig.sim.led import PulseLightConfig
 from rig.sim.walker import WalkerConfig
 from rig.sim.wall import WallConfig
 
@@ -57,7 +58,9 @@ class SimConfig:
     """Everything ``rig simulate`` needs; saved beside its output as truth/sim_config.yaml."""
 
     seed: int = 0
-    name: str = "simulated"
+    # The session's name in session.yaml; "" (the default): the output folder's name, as `rig init` names a
+    # session, so that sessions simulated into different folders can be processed together.
+    name: str = ""
     room_size_m: tuple[float, float] = field(default=(4.0, 3.0),
                                              metadata=check(lambda v: min(v) > 1.0, "[W, D] both > 1 m"))
     takes: int = field(default=1, metadata=check(lambda v: 1 <= v <= 100, "1..100 takes"))
@@ -68,6 +71,7 @@ class SimConfig:
     ceiling: CeilingConfig = field(default_factory=CeilingConfig)
     wall: WallConfig = field(default_factory=WallConfig)
     timing: TimingConfig = field(default_factory=TimingConfig)
+    pulse_light: PulseLightConfig = field(default_factory=PulseLightConfig)
     charuco_frames: int = field(default=40, metadata=non_negative())
 
 

@@ -14,6 +14,7 @@ leaves a folder that looks complete.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import shutil
@@ -34,8 +35,8 @@ from nlos_core.errors import MediaError, UserError
 from rig.media.timestamps import FrameTimestamps, save_timestamps
 from rig.media.video import VideoWriter, codec_extension
 from rig.session.init import default_charuco, default_floor_board
-from rig.session.manifest import MANIFEST_NAME
-from rig.sim import timing
+from rig.session.manifest import MANIFEST_NAME, NAME_PATTERN, NAME_RULE
+from rig.sim import led, timing
 from rig.sim.calib_scenes import charuco_poses, render_floor_board_image, write_charuco_video
 from rig.sim.ceiling import (
     CeilingRenderer,
@@ -72,6 +73,7 @@ class _Scene:
     """The fixed geometry of a simulated session."""
 
     cfg: SimConfig
+    geometry: SceneGeometry
     head_board: MarkerBoard
     ceiling_cam: CameraIntrinsics
     T_room_from_ceiling: RigidTransform
@@ -84,11 +86,15 @@ def simulate_session(out_dir: Path, cfg: SimConfig, *, overwrite: bool = False, 
     out_dir = Path(out_dir)
     if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
         raise UserError(f"{out_dir} already exists and is not empty (pass --overwrite to replace it)")
+    name = cfg.name or out_dir.name or out_dir.resolve().name
+    if not NAME_PATTERN.match(name):  # refused now, as `rig init` does, not by every later command
+        raise UserError(f"{out_dir}: the folder's name {name!r} cannot name a session (expected {NAME_RULE}): "
+                        "choose another folder or set `name` (--set name=...)")
     tmp = out_dir.with_name(out_dir.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)  # what a killed earlier run left
     try:
         tmp.mkdir(parents=True)
-        result = _simulate_into(tmp, cfg, progress)
+        result = _simulate_into(tmp, cfg, name, progress)
         if out_dir.exists():
             shutil.rmtree(out_dir)
         replace_folder(tmp, out_dir)
@@ -100,39 +106,38 @@ def simulate_session(out_dir: Path, cfg: SimConfig, *, overwrite: bool = False, 
     return SimResult(out_dir, *result)
 
 
-def _simulate_into(tmp: Path, cfg: SimConfig, progress: bool
+def _simulate_into(tmp: Path, cfg: SimConfig, name: str, progress: bool
                    ) -> tuple[tuple[str, ...], tuple[int, ...], tuple[int, ...]]:
-    """Write the whole session into the folder ``tmp`` -> (take names, wall frames, ceiling frames)."""
-    seeds = np.random.SeedSequence(cfg.seed).spawn(2 + cfg.takes)
-    scene = _build_scene(cfg, np.random.default_rng(seeds[0]))
-    calib = _write_calibration(tmp, scene, np.random.default_rng(seeds[1]), progress)
+    """Write the whole session ``name`` into the folder ``tmp`` -> (take names, wall frames, ceiling frames)."""
+    scene_rng, calib_rng, take_rng = take_rngs(cfg)
+    scene = _build_scene(cfg, scene_rng)
+    calib = _write_calibration(tmp, scene, calib_rng, progress)
     takes, wall_n, ceil_n = [], [], []
     for i in range(cfg.takes):
-        name = f"take{i + 1:02d}"
-        entry, nw, nc = _write_take(tmp, name, scene, np.random.default_rng(seeds[2 + i]), progress)
+        take = f"take{i + 1:02d}"
+        entry, nw, nc = _write_take(tmp, take, scene, take_rng[i], progress)
         takes.append(entry)
         wall_n.append(nw)
         ceil_n.append(nc)
-    _write_manifest(tmp, scene, calib, takes)
+    _write_manifest(tmp, scene, name, calib, takes)
     write_yaml(tmp / "truth" / "sim_config.yaml", cfg, header="Simulator configuration that wrote this session.")
     return tuple(t["name"] for t in takes), tuple(wall_n), tuple(ceil_n)
 
 
 def _build_scene(cfg: SimConfig, rng: np.random.Generator) -> _Scene:
-    hb = cfg.head_board
-    board = square_board(hb.dictionary, hb.marker_length_m, hb.spacing_m)
-    radius = float(np.abs(board.corners_board_m()[..., :2]).max() * np.sqrt(2))
-    cam, T_room_from_cam = fit_ceiling_camera(cfg.ceiling, cfg.room_size_m, cfg.walker.head_height_m,
-                                              cfg.walker.margin_m, radius)
+    geometry = scene_geometry(cfg)
+    board, cam, T_room_from_cam, led_m = (geometry.head_board, geometry.ceiling_cam, geometry.T_room_from_ceiling,
+                                          geometry.led_m)
     lights = ceiling_lights(rng, cfg.room_size_m, cfg.ceiling.mount_height_m + 0.05, cfg.wall.lights)
-    wall = WallRenderer(cfg.wall, cfg.room_size_m, cfg.ceiling.mount_height_m + 0.05, lights, rng)
-    ceiling = CeilingRenderer(cfg.ceiling, cam, T_room_from_cam, board, wall.led_room_m, rng)
+    wall = WallRenderer(cfg.wall, cfg.room_size_m, cfg.ceiling.mount_height_m + 0.05, lights, rng, led_m)
+    ceiling = CeilingRenderer(cfg.ceiling, cam, T_room_from_cam, board, led_m, rng)
     ceiling.set_floor(floor_texture(rng, cfg.room_size_m))
     for name, px, size in (("ceiling", ceiling.led_px, cam.size), ("wall", wall.led_px, wall.cam.size)):
         if not (4 <= px[0] < size[0] - 4 and 4 <= px[1] < size[1] - 4):
-            raise UserError(f"the pulse light at {wall.led_room_m.round(2).tolist()} m is outside the {name} "
-                           f"camera's view (pixel {px.round(1).tolist()}): change the room size or camera")
-    return _Scene(cfg, board, cam, T_room_from_cam, ceiling, wall)
+            raise UserError(f"the pulse light at {led_m.round(2).tolist()} m is outside the {name} camera's view "
+                            f"(pixel {px.round(1).tolist()}): change pulse_light.position_m, the room size or "
+                            "the camera")
+    return _Scene(cfg, geometry, board, cam, T_room_from_cam, ceiling, wall)
 
 
 def _roi(px: np.ndarray, size: tuple[int, int], half: int) -> list[int]:
@@ -193,9 +198,51 @@ def _clock(rng: np.random.Generator, fps: float, start_s: float, end_s: float, m
     return timing.StreamClock(fps, start_s, drift, n, readout)
 
 
-def _write_take(root: Path, name: str, scene: _Scene, rng: np.random.Generator, progress: bool
-                ) -> tuple[dict[str, Any], int, int]:
-    cfg = scene.cfg
+@dataclass(frozen=True)
+class TakePlan:
+    """What happens in a take, before anything is rendered: when the light fires, the clocks, the walk."""
+
+    pulses_s: np.ndarray  # (P, 2) [on, off] s, pulses_per_mark per mark, start mark first
+    wall_clock: timing.StreamClock
+    ceiling_clock: timing.StreamClock
+    motion: HeadMotion
+    occlusions: tuple[Occlusion, ...]  # hands over a marker
+    marks_s: list[tuple[float, float]]  # per mark: its pulses, padded by led.MARK_PAD_S
+    light_blocked: list[float]  # per mark: the fraction of it with the walker in the ceiling's view of the light
+
+
+@dataclass(frozen=True)
+class SceneGeometry:
+    """Where the ceiling camera and the pulse light are (no rendering needed to know)."""
+
+    head_board: MarkerBoard
+    ceiling_cam: CameraIntrinsics
+    T_room_from_ceiling: RigidTransform
+    led_m: np.ndarray  # (3,) m
+
+
+def scene_geometry(cfg: SimConfig) -> SceneGeometry:
+    """The head board, the ceiling camera fitted to the room and the light's position for ``cfg``."""
+    hb = cfg.head_board
+    board = square_board(hb.dictionary, hb.marker_length_m, hb.spacing_m)
+    radius = float(np.abs(board.corners_board_m()[..., :2]).max() * np.sqrt(2))
+    try:
+        cam, T_room_from_cam = fit_ceiling_camera(cfg.ceiling, cfg.room_size_m, cfg.walker.head_height_m,
+                                                  cfg.walker.margin_m, radius)
+    except ValueError as exc:
+        raise UserError(f"simulator settings: ceiling: {exc}") from None
+    return SceneGeometry(board, cam, T_room_from_cam, led.led_position(cfg.pulse_light, cfg.wall, cfg.room_size_m))
+
+
+def take_rngs(cfg: SimConfig) -> tuple[np.random.Generator, np.random.Generator, list[np.random.Generator]]:
+    """-> (the scene's generator, the calibration's, one per take): the seeds every run of ``cfg`` uses."""
+    seeds = np.random.SeedSequence(cfg.seed).spawn(2 + cfg.takes)
+    return (np.random.default_rng(seeds[0]), np.random.default_rng(seeds[1]),
+            [np.random.default_rng(s) for s in seeds[2:]])
+
+
+def plan_take(cfg: SimConfig, geometry: SceneGeometry, rng: np.random.Generator) -> TakePlan:
+    """Draw a take's timing and walk from ``rng`` (the first draws of the take's generator, in this order)."""
     tc = cfg.timing
     starts = rng.uniform(0.0, tc.start_spread_s, 2)
     starts -= starts.min()
@@ -211,8 +258,36 @@ def _write_take(root: Path, name: str, scene: _Scene, rng: np.random.Generator, 
                         cfg.wall.rolling_shutter_readout)
     ceil_clock = _clock(rng, cfg.ceiling.fps, float(starts[1]), end + rng.uniform(0, 0.3), tc.max_drift_ppm,
                         cfg.ceiling.rolling_shutter_readout)
-    motion = head_motion(rng, cfg.room_size_m, 0.0, end + 0.5, cfg.walker)
-    occlusions = plan_occlusions(rng, scene.head_board, 0.0, end, cfg.ceiling.occlusions_per_min)
+    marks = led.mark_windows_s(pulses, tc.pulses_per_mark)
+    camera_m = geometry.T_room_from_ceiling.translation_m
+    forced = cfg.pulse_light.occlude_mark
+    clear: tuple[tuple[float, float, np.ndarray, np.ndarray, float], ...] = ()
+    if cfg.walker.light_clearance_m is not None:
+        # The lab's rule: nobody in front of the light at a mark (but at the mark a test forces).
+        kept = [w for w, m in zip(marks, ("start", "stop"), strict=True) if m != forced]
+        top_m = cfg.walker.head_height_m + 0.05 + cfg.walker.bob_m
+        clear = led.keep_clear_strips(camera_m, geometry.led_m, top_m, kept, cfg.walker.light_clearance_m)
+    motion = head_motion(rng, cfg.room_size_m, 0.0, end + 0.5, cfg.walker, clear)
+    occlusions = plan_occlusions(rng, geometry.head_board, 0.0, end, cfg.ceiling.occlusions_per_min)
+    if forced != "none":
+        spot = led.stand_in_front(camera_m, geometry.led_m, cfg.walker.head_height_m, cfg.room_size_m)
+        window = marks[0 if forced == "start" else 1]
+        motion = dataclasses.replace(motion, hold=led.hold_for_mark(spot, window, forced))
+    blocked = [led.blocked_fraction(motion, occlusions, geometry.head_board, camera_m, geometry.led_m, w)
+               for w in marks]
+    return TakePlan(pulses, wall_clock, ceil_clock, motion, occlusions, marks, blocked)
+
+
+def _write_take(root: Path, name: str, scene: _Scene, rng: np.random.Generator, progress: bool
+                ) -> tuple[dict[str, Any], int, int]:
+    cfg = scene.cfg
+    tc = cfg.timing
+    plan = plan_take(cfg, scene.geometry, rng)
+    pulses, wall_clock, ceil_clock = plan.pulses_s, plan.wall_clock, plan.ceiling_clock
+    motion, occlusions, blocked = plan.motion, plan.occlusions, plan.light_blocked
+    if any(blocked):
+        log.info("%s: the walker blocks the ceiling camera's view of the light during the %s", name,
+                 " and ".join(m for m, b in zip(("start mark", "stop mark"), blocked, strict=True) if b))
     outfit = str(rng.choice(list(cfg.outfits)))
     r, g, b = (float(v) for v in rng.uniform(0.1, 0.7, 3))
     albedo = _OUTFIT_ALBEDO.get(outfit, (r, g, b))
@@ -274,6 +349,10 @@ def _write_take(root: Path, name: str, scene: _Scene, rng: np.random.Generator, 
         "occlusions": [{"marker_id": o.marker_id, "t0_s": o.t0_s, "t1_s": o.t1_s} for o in occlusions],
         "outfit": outfit, "outfit_albedo_bgr": list(albedo),
         "person": {"height_m": person_height, "radius_m": 0.2},
+        "pulse_light_m": scene.geometry.led_m.tolist(),
+        # Per mark (start, stop): the fraction of the mark's pulses, padded by MARK_PAD_S, during which the walker
+        # was on the ceiling camera's line of sight to the light.
+        "light_blocked_fraction": blocked,
     }
     save_take_truth(root / "truth" / name, info, ceil_rows, wall_rows)
     return entry, len(wall_sensor), len(ceil_sensor)
@@ -312,7 +391,8 @@ def _ceiling_truth_row(j: int, k: int, t_mid: float, motion: HeadMotion, scene: 
             ";".join(str(i) for i in sorted(hidden)))
 
 
-def _write_manifest(root: Path, scene: _Scene, calib: dict[str, str], takes: list[dict[str, Any]]) -> None:
+def _write_manifest(root: Path, scene: _Scene, name: str, calib: dict[str, str], takes: list[dict[str, Any]]
+                    ) -> None:
     cfg = scene.cfg
     wall_cam, ceil_cam = scene.wall.cam, scene.ceiling_cam
 
@@ -328,7 +408,7 @@ def _write_manifest(root: Path, scene: _Scene, calib: dict[str, str], takes: lis
     wall_entry["crop"] = {"square_px": [(wall_cam.size[0] - side) // 2, (wall_cam.size[1] - side) // 2, side]}
     manifest = {
         "format_version": 1,
-        "name": cfg.name,
+        "name": name,
         "room_size_m": list(cfg.room_size_m),
         "subject": cfg.subject,
         "notes": f"simulated by rig simulate (seed {cfg.seed}); ground truth in truth/",

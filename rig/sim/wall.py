@@ -89,6 +89,23 @@ def ceiling_lights(rng: np.random.Generator, room_size_m: tuple[float, float], c
     return Lights(np.array(pos), np.array(inten))
 
 
+def wall_view(cfg: WallConfig, room_size_m: tuple[float, float]) -> tuple[np.ndarray, float, float]:
+    """The patch of relay wall the wall camera sees -> (centre (3,) m, half width m, half height m)."""
+    W, _ = room_size_m
+    half_height = cfg.region_width_m * cfg.height_px / cfg.width_px / 2
+    return np.array([W / 2, 0.0, cfg.region_bottom_m + half_height]), cfg.region_width_m / 2, half_height
+
+
+def wall_camera(cfg: WallConfig, room_size_m: tuple[float, float]) -> tuple[CameraIntrinsics, RigidTransform]:
+    """The wall camera framing :func:`wall_view` from ``camera_distance_m`` -> (intrinsics, T_room_from_cam)."""
+    centre, _, _ = wall_view(cfg, room_size_m)
+    f = cfg.width_px * cfg.camera_distance_m / cfg.region_width_m
+    K = np.array([[f, 0, cfg.width_px / 2 - 0.5], [0, f, cfg.height_px / 2 - 0.5], [0, 0, 1.0]])
+    cam = CameraIntrinsics(cfg.width_px, cfg.height_px, K, np.zeros(5), "wall")
+    cam_pos = centre + np.array([0.15, cfg.camera_distance_m, 0.05])
+    return cam, look_at(cam_pos, centre, np.array([0.0, 0.0, 1.0]))
+
+
 def _segment_blocked(a_m: np.ndarray, b_m: np.ndarray, person: Person, soft_m: float = 0.05) -> np.ndarray:
     """How much the body blocks each segment a -> b: (..., 3) m, (..., 3) m -> (...,) in [0, 1]."""
     d = b_m - a_m
@@ -125,24 +142,15 @@ class WallRenderer:
     ceiling_m: float
     lights: Lights
     rng: np.random.Generator
+    led_room_m: np.ndarray
     floor_albedo: float = 0.35
     cam: CameraIntrinsics = field(init=False)
     T_room_from_cam: RigidTransform = field(init=False)
-    led_room_m: np.ndarray = field(init=False)
     led_px: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         cfg = self.cfg
-        W, _ = self.room_size_m
-        half = cfg.region_width_m / 2
-        height_m = cfg.region_width_m * cfg.height_px / cfg.width_px
-        centre = np.array([W / 2, 0.0, cfg.region_bottom_m + height_m / 2])
-        f = cfg.width_px * cfg.camera_distance_m / cfg.region_width_m
-        K = np.array([[f, 0, cfg.width_px / 2 - 0.5], [0, f, cfg.height_px / 2 - 0.5], [0, 0, 1.0]])
-        self.cam = CameraIntrinsics(cfg.width_px, cfg.height_px, K, np.zeros(5), "wall")
-        cam_pos = centre + np.array([0.15, cfg.camera_distance_m, 0.05])
-        self.T_room_from_cam = look_at(cam_pos, centre, np.array([0.0, 0.0, 1.0]))
-        self.led_room_m = centre + np.array([-0.85 * half, 0.03, -0.8 * height_m / 2])
+        self.cam, self.T_room_from_cam = wall_camera(cfg, self.room_size_m)
         self.led_px = self.cam.project(self.T_room_from_cam.inverse().apply(self.led_room_m[None]))[0]
         self._setup_grid()
         self._setup_floor()

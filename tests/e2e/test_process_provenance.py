@@ -63,7 +63,7 @@ def test_a_fresh_run_elsewhere_gives_identical_files_and_leaves_a_work_folder_se
     work = tmp_path / "work"
     assert main(["process", str(copy), "--out", str(tmp_path / "ds"), "--work", str(work), *CLIP]) == 0
     assert not (copy / "processed").exists()
-    assert (work / "simulated" / "take01" / "ceiling.provenance.json").is_file()
+    assert (work / session.name / "take01" / "ceiling.provenance.json").is_file()  # filed by the session's name
     mine, theirs = _content(tmp_path / "ds"), _content(dataset)
     assert len(mine[1]) >= 4
     assert mine == theirs  # byte-identical clips (route.mat has no creation time), equal manifests

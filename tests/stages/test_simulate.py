@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -15,11 +16,13 @@ import pytest
 from calibration.boards import load_board
 from calibration.camera import load_camera_info
 from calibration.room import load_room
+from rig.cli import main
 from rig.media.timestamps import load_timestamps
 from rig.media.video import probe_video, read_all_frames
 from rig.session.check import check_session
 from rig.session.manifest import load_session
 from rig.sim.config import build_config
+from rig.sim.session import simulate_session
 from rig.sim.truth import load_take_truth
 
 SESSIONS = ["sim_session", "example_session"]
@@ -210,3 +213,58 @@ def test_truth_files_are_plain_csv_and_json(sim_session: Path) -> None:
     with (folder / "ceiling.csv").open() as fh:
         header = next(csv.reader(fh))
     assert header[:6] == ["frame", "sensor_frame", "t_mid_s", "x_m", "y_m", "z_m"]
+
+
+def test_each_session_is_named_after_its_folder(sim_session: Path, example_session: Path) -> None:
+    # Two simulated sessions in two folders have two names, so they can be processed together.
+    assert load_session(sim_session).name == sim_session.name == "tiny"
+    assert load_session(example_session).name == "example"  # the preset's name, as recorded
+
+
+@pytest.fixture(scope="module")
+def blocked_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny take in which the walker stands between the ceiling camera and the light at the stop mark."""
+    out = tmp_path_factory.mktemp("blocked") / "blocked-stop"
+    simulate_session(out, build_config("tiny", overrides={"seed": 3, "pulse_light": {"occlude_mark": "stop"}}))
+    return out
+
+
+def _led_patch_signal(session: Path) -> tuple[np.ndarray, np.ndarray]:
+    """-> (brightness of a 5x5 patch on the light per ceiling frame, the take's sensor frames)."""
+    sess = load_session(session)
+    take = sess.takes[0]
+    light_m = np.array(load_take_truth(session, take.name).info["pulse_light_m"])
+    cam = load_camera_info(sess.path(sess.calibration.ceiling_intrinsics))  # type: ignore[arg-type]
+    T_cam_from_room = load_room(sess.path(sess.calibration.room)).T_room_from_cam.inverse()  # type: ignore[arg-type]
+    x, y = np.round(cam.project(T_cam_from_room.apply(light_m[None]))[0]).astype(int)
+    frames = read_all_frames(sess.path(take.ceiling))
+    sensor = load_timestamps(sess.path(take.ceiling_timestamps)).sensor_frame  # type: ignore[arg-type]
+    return frames[:, y - 2:y + 3, x - 2:x + 3].astype(float).mean(axis=(1, 2, 3)), sensor.astype(float)
+
+
+def test_a_walker_in_front_of_the_light_hides_its_pulse_from_the_ceiling(blocked_session: Path) -> None:
+    info = load_take_truth(blocked_session, "take01").info
+    assert info["light_blocked_fraction"] == [0.0, 1.0]
+    signal, sensor = _led_patch_signal(blocked_session)
+    frac = _exposed(info["ceiling"], sensor)
+    steps = []
+    for on, end in zip(info["ceiling"]["pulse_onsets"], info["ceiling"]["pulse_ends"], strict=True):
+        near = (sensor >= on - 6) & (sensor <= end + 6)
+        dark, lit = near & (frac == 0), near & (frac > 0.999)
+        steps.append(float(np.median(signal[lit]) - np.median(signal[dark])))
+    start, stop = steps
+    assert start > 40, f"the start pulse rose only {start:.1f} DN on the light"  # seen
+    assert abs(stop) < 3, f"the hidden stop pulse still moved the light's pixels by {stop:.1f} DN"
+
+
+def test_rig_process_refuses_the_take_whose_mark_was_hidden(blocked_session: Path, tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    session = tmp_path / blocked_session.name
+    shutil.copytree(blocked_session, session)
+    code = main(["process", "-q", str(session), "--out", str(tmp_path / "ds"), "--no-report"])
+    out = capsys.readouterr()
+    text = out.out + out.err
+    assert code != 0 and "Traceback" not in text
+    failed = [line for line in text.splitlines() if "failed" in line and "take01" in line]
+    assert failed and "ceiling" in failed[0], text
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["blocked-stop", "ds"]  # nothing written elsewhere
