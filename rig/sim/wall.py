@@ -8,8 +8,10 @@ interpolated to the image. Three physical paths depend on where the person stand
 - light reflected by the body itself (a diffuse cylinder in the subject's outfit colour).
 
 The person-dependent part is around a percent of the signal, well under the sensor noise of a
-single pixel, as in the paper. The pulse LED stands near the wall in view and adds a spot and a
-glow over the wall in proportion to each row's exposure with the light on.
+single pixel, as in the paper. The pulse LED stands on the wall in view (see ``rig.sim.led``) and
+adds a spot and a glow over the wall in proportion to each row's exposure with the light on. The
+walker is hidden from this camera (the premise of non-line-of-sight imaging), so nothing of the
+walker comes between it and the LED.
 """
 
 from __future__ import annotations

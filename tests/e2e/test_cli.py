@@ -78,6 +78,16 @@ def test_simulate_lossy_writes_mjpg(tmp_path: Path) -> None:
     assert (tmp_path / "s" / "raw" / "take01" / "wall.avi").is_file()
     assert (tmp_path / "s" / "raw" / "take01" / "ceiling.avi").is_file()
     assert rig("check", str(tmp_path / "s")).returncode == 0
+    assert "\nname: s\n" in (tmp_path / "s" / "session.yaml").read_text()  # named after its folder
+
+
+def test_simulate_refuses_a_folder_name_that_cannot_name_a_session_and_a_bad_light_setting(tmp_path: Path) -> None:
+    out = rig("simulate", str(tmp_path / "my session"), "--preset", "tiny", "-q")
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "my session" in out.stderr and "--set name=" in out.stderr
+    out = rig("simulate", str(tmp_path / "s"), "--preset", "tiny", "--set", "pulse_light.occlude_mark=middle")
+    assert out.returncode == 2 and "pulse_light.occlude_mark" in out.stderr and "Traceback" not in out.stderr
+    assert list(tmp_path.iterdir()) == []  # nothing written
 
 
 def test_killed_simulation_leaves_no_session(tmp_path: Path) -> None:
