@@ -225,7 +225,9 @@ def test_each_session_is_named_after_its_folder(sim_session: Path, example_sessi
 def blocked_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny take in which the walker stands between the ceiling camera and the light at the stop mark."""
     out = tmp_path_factory.mktemp("blocked") / "blocked-stop"
-    simulate_session(out, build_config("tiny", overrides={"seed": 3, "pulse_light": {"occlude_mark": "stop"}}))
+    small = {"ceiling": {"width_px": 480, "height_px": 360}, "wall": {"width_px": 96, "height_px": 72},
+             "timing": {"walk_s": 2.5}}
+    simulate_session(out, build_config("tiny", overrides={"seed": 3, "pulse_light": {"occlude_mark": "stop"}, **small}))
     return out
 
 
