@@ -35,7 +35,7 @@ from nlos_core.errors import MediaError, UserError
 from rig.media.timestamps import FrameTimestamps, save_timestamps
 from rig.media.video import VideoWriter, codec_extension
 from rig.session.init import default_charuco, default_floor_board
-from rig.session.manifest import MANIFEST_NAME, NAME_PATTERN, NAME_RULE
+from rig.session.manifest import MANIFEST_NAME, NAME_PATTERN, NAME_RULE, WALKING_MARGIN_M
 from rig.sim import led, timing
 from rig.sim.calib_scenes import charuco_poses, render_floor_board_image, write_charuco_video
 from rig.sim.ceiling import (
@@ -411,6 +411,8 @@ def _write_manifest(root: Path, scene: _Scene, name: str, calib: dict[str, str],
         "name": name,
         "room_size_m": list(cfg.room_size_m),
         "subject": cfg.subject,
+        **({"subjects": {cfg.subject: {"head_height_m": cfg.walker.head_height_m}}} if cfg.subject else {}),
+        **({} if cfg.walker.margin_m == WALKING_MARGIN_M else {"walking_area_m": _walking_area(cfg)}),
         "notes": f"simulated by rig simulate (seed {cfg.seed}); ground truth in truth/",
         "cameras": {"wall": wall_entry,
                     "ceiling": camera(1, cfg.ceiling, cfg.ceiling.shutter, ceil_cam.size,
@@ -424,3 +426,9 @@ def _write_manifest(root: Path, scene: _Scene, name: str, calib: dict[str, str],
     }
     write_yaml(root / MANIFEST_NAME, to_plain(manifest),
                header="Session manifest written by `rig simulate`. Paths are relative to this folder.")
+
+
+def _walking_area(cfg: SimConfig) -> list[float]:
+    """Where the simulated walker walks: the room less its margin, ``[x0, y0, x1, y1]`` m."""
+    (W, D), m = cfg.room_size_m, cfg.walker.margin_m
+    return [m, m, W - m, D - m]

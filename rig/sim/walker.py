@@ -15,6 +15,7 @@ from scipy.interpolate import CubicSpline
 
 from calibration.room import RigidTransform, rotation_from_rpy
 from nlos_core.config import check, non_negative, positive
+from rig.session.manifest import WALKING_MARGIN_M
 
 
 @dataclass(frozen=True)
@@ -25,7 +26,8 @@ class WalkerConfig:
     step_min_m: float = field(default=0.03, metadata=positive())
     step_max_m: float = field(default=0.04, metadata=positive())
     step_hz: float = field(default=25.0, metadata=positive())
-    margin_m: float = field(default=0.4, metadata=non_negative())
+    # The walking area session.yaml defaults to is the room less the same margin (rig check measures it).
+    margin_m: float = field(default=WALKING_MARGIN_M, metadata=non_negative())
     # While the pulses fire (and from a second before), the walker keeps this far beyond reach of the ceiling
     # camera's line of sight to the pulse light, as lab staff ask: nobody in front of the light at a mark.
     # null: no such care (the walk may take the walker in front of the light).
