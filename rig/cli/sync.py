@@ -43,6 +43,11 @@ def _sync_session(session: Path, args: argparse.Namespace) -> int:
         fit = data["ceiling_frame_of_wall_frame"]
         what = "; ".join(o.notes) if o.notes else "up to date (inputs and settings unchanged)"
         print(f"{o.take}: {what}")
+        if data.get("pulse_s_measured") is not None:
+            print(f"  pulse length measured {data['pulse_s_measured']:.3f} s "
+                  f"(±{data.get('pulse_s_measured_uncertainty') or 0.0:.4f})")
+        for warning in data.get("warnings", []):
+            print(f"  warning: {warning}")
         for cam in ("wall", "ceiling"):
             onsets = ", ".join(f"{f:.3f}" for f in data[cam]["pulse_onsets"])
             print(f"  {cam:8s} {data[cam]['fps']:g} fps, {data[cam]['frames']} frames, pulses at frames {onsets}")
@@ -70,7 +75,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "sync", help="align a take's wall and ceiling videos from the light pulses (sync JSON + plot)",
         description="Finds the light pulses in both videos to a fraction of a frame, pairs them and fits "
-                    "ceiling_frame = scale * wall_frame + offset. Writes SYNC.json and SYNC_sync.png. Given a "
+                    "ceiling_frame = scale * wall_frame + offset; the pulse length is measured (pulse_s_measured). Writes "
+                    "SYNC.json and SYNC_sync.png (the plot also when refused). Given a "
                     "session folder, syncs every take (or --take) with the session's camera settings into "
                     "SESSION/processed/<take>/sync.json. A missing pulse, an extra flash or frames dropped "
                     "between the pulses stop it with a message saying which stream and pulse.")
@@ -85,9 +91,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument(f"--{cam}-shutter", type=float,
                        help=f"{cam} exposure time over frame period (default 1: exposed the whole frame)")
         p.add_argument(f"--{cam}-readout", type=float, help=f"{cam} rolling-shutter readout over frame period")
-    p.add_argument("--pulse-s", default="0.2",
-                   help="the pulse light's pulse length in seconds (default 0.2, the rig's pulse light), or 'auto' "
-                        "to measure it (needs a camera exposed for the whole frame)")
+    p.add_argument("--pulse-s", default="auto",
+                   help="the pulse light's pulse length in seconds, checked against the length measured from the "
+                        "pulses (a warning names both when they differ; the measurement wins), or 'auto' (default): "
+                        "measured only")
     p.add_argument("--max-drift-ppm", type=float, default=1000.0,
                    help="how far the two clocks may disagree about time (default 1000 ppm)")
     p.add_argument("--work", help="with a session folder: put the results in WORK/<session>/<take>/ instead of "

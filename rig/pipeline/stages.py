@@ -36,9 +36,9 @@ from rig.groundtruth.track import TrackConfig, run_track
 from rig.package.frames import wall_transform
 from rig.session.layout import TakePaths
 from rig.session.manifest import FPS_TOLERANCE, Session, Take, fps_agrees
-from rig.sync.fit import sync_signals
+from rig.sync.fit import SyncError, sync_signals
 from rig.sync.pulses import PulseConfig
-from rig.sync.run import camera_source, write_sync_outputs
+from rig.sync.run import camera_source, plot_refusal, write_sync_outputs
 from rig.sync.signals import SignalReducer, SignalSource, check_roi, load_signal, reduce_video, save_signal, stream_data
 
 log = logging.getLogger(__name__)
@@ -243,8 +243,11 @@ def sync_stage(sess: Session, take: Take, paths: TakePaths, *, config: PulseConf
         for src, path in ((wall_src, paths.wall_signal), (ceil_src, paths.ceiling_signal)):
             rows, fps, size = load_signal(path)
             datas.append(stream_data(src, rows, fps, size, pulse_s))
-        result = sync_signals(wall_src, datas[0], ceil_src, datas[1], pulse_s=pulse_s, config=cfg,
-                              max_drift_ppm=max_drift_ppm)
+        try:
+            result = sync_signals(wall_src, datas[0], ceil_src, datas[1], pulse_s=pulse_s, config=cfg,
+                                  max_drift_ppm=max_drift_ppm, pulse_s_source="pulse_light.pulse_s")
+        except SyncError as exc:
+            raise plot_refusal(exc, paths.sync_json, plot=plot) from None
         write_sync_outputs(result, paths.sync_json, plot=plot)
 
     def source_settings(src: SignalSource) -> dict[str, Any]:

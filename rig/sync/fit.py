@@ -26,7 +26,7 @@ import numpy as np
 from nlos_core.config import to_plain
 from nlos_core.errors import UserError
 from rig.sync.io import FrameIndex
-from rig.sync.pulses import PulseConfig, PulseDetection, detect_pulses
+from rig.sync.pulses import PulseConfig, PulseDetection, PulseLength, detect_pulses, measure_length
 from rig.sync.signals import SignalSource, StreamData, read_signal
 
 log = logging.getLogger(__name__)
@@ -35,7 +35,19 @@ STREAMS = ("wall", "ceiling")
 
 
 class SyncError(UserError):
-    """The pulses do not give a trustworthy alignment; the message says which stream and pulse, and why."""
+    """The pulses do not give a trustworthy alignment; the message says which stream and pulse, what was seen
+    and the likely cause. ``streams`` (wall, ceiling), where known, let the caller plot the signals anyway."""
+
+    def __init__(self, message: str, streams: tuple[StreamSync, StreamSync] | None = None) -> None:
+        super().__init__(message)
+        self.streams = streams
+
+
+#: The likely causes a refusal names (the README lists them with what to do).
+CAUSE_LENGTH = "likely cause: wrong pulse length"
+CAUSE_VIEW = "likely cause: the light not in view of this camera (or not fired)"
+CAUSE_PERSON = "likely cause: a person in front of the light"
+CAUSE_DROPPED = "likely cause: frames dropped"
 
 
 @dataclass(frozen=True)
@@ -76,6 +88,9 @@ class SyncResult:
     pulse_s: float | None
     config: PulseConfig
     max_drift_ppm: float
+    pulse_s_measured: float | None = None  # the length measured from the data, seconds
+    pulse_s_uncertainty: float | None = None
+    warnings: tuple[str, ...] = ()
 
     def ceiling_of_wall(self, f_wall_sensor: np.ndarray) -> np.ndarray:
         """(N,) wall sensor frame coordinates -> (N,) ceiling sensor frame coordinates (the same instant)."""
@@ -105,8 +120,9 @@ def pair_and_fit(wall: StreamSync, ceiling: StreamSync, *, max_drift_ppm: float 
     if len(u) != len(v):
         raise SyncError(_count_message(wall, ceiling))
     if len(u) < 2:
-        raise SyncError(f"only one light pulse in each stream (wall frame {u[0]:.2f}, ceiling frame {v[0]:.2f}): "
-                        "the start and stop pulses are both needed to measure the clocks' rates")
+        raise SyncError(f"only one light pulse in each stream (wall pulse 1 at frame {u[0]:.2f}, ceiling pulse 1 at "
+                        f"frame {v[0]:.2f}): the start and stop pulses are both needed to measure the clocks' "
+                        f"rates; {CAUSE_VIEW} at the other mark, or the take was stopped before the stop pulse")
     nominal = _nominal_scale(wall.fps, ceiling.fps)
     unc_u = np.array([p.onset_uncertainty for p in wall.detection.pulses])
     unc_v = np.array([p.onset_uncertainty for p in ceiling.detection.pulses])
@@ -128,8 +144,9 @@ def pair_and_fit(wall: StreamSync, ceiling: StreamSync, *, max_drift_ppm: float 
     worst = int(np.argmax(np.abs(residuals)))
     if abs(residuals[worst]) > tolerance_frames:
         raise SyncError(f"pulse {worst + 1} does not fit the clock model of the others: it is "
-                        f"{residuals[worst]:+.2f} ceiling frames off ({residuals[worst] / ceiling.fps:+.3f} s); "
-                        "an extra flash, or frames dropped between pulses?")
+                        f"{residuals[worst]:+.2f} ceiling frames off ({residuals[worst] / ceiling.fps:+.3f} s; wall "
+                        f"onsets {_fmt_pulses(wall)}, ceiling {_fmt_pulses(ceiling)}); an extra flash, or "
+                        f"{CAUSE_DROPPED} between pulses")
     return float(scale), float(offset), residuals, float(drift_ppm)
 
 
@@ -165,14 +182,18 @@ def _where(name: str, s: StreamSync) -> str:
 def _no_pulse_message(name: str, s: StreamSync) -> str:
     d = s.detection
     roi = list(s.data.roi_px)
-    found = "found automatically" if s.data.roi_found else "pulse_roi_px"
-    msg = (f"{_where(name, s)}: no light pulse found in region {roi} ({found}): the brightest frame is "
-           f"{d.largest_excursion:.1f} grey levels above the running baseline, noise {d.noise:.2f}, "
-           f"threshold {d.threshold:.1f}")
+    found = "found automatically" if s.data.roi_found else "the region given (pulse_roi_px / --*-roi)"
+    msg = f"{_where(name, s)}: no light pulse found in region {roi} ({found})"
+    if s.data.search_note:
+        msg += f": {s.data.search_note}"
+    msg += (f"; the brightest frame is {d.largest_excursion:.1f} grey levels above the running baseline, noise "
+            f"{d.noise:.2f}, threshold {d.threshold:.1f}")
     if d.rejected:
         msg += "; bright bumps seen but not pulse-shaped: " + "; ".join(
             f"frames {a}-{b}: {why}" for a, b, why in d.rejected[:3])
-    return msg + ". Is the pulse light in view of this camera, and was it fired during the take?"
+        cause = CAUSE_PERSON if any("flat" in why for _, _, why in d.rejected) else CAUSE_LENGTH
+        return msg + f"; {cause} (or something moving in the region). Is the pulse light in view of this camera?"
+    return msg + f"; {CAUSE_VIEW}. Is the pulse light in view of this camera, and was it fired during the take?"
 
 
 def _fmt_pulses(s: StreamSync) -> str:
@@ -191,8 +212,16 @@ def _count_message(wall: StreamSync, ceiling: StreamSync) -> str:
         detail = (f"; {more_name} pulse {i + 1} (frame {more.index.to_video(more.onsets_sensor[i:i + 1])[0]:.2f}, "
                   f"{t:.2f} s after its first) has no counterpart in {fewer_name}: an extra flash in {more_name}, "
                   f"or a pulse {fewer_name} missed")
+    bumps = fewer.detection.rejected
+    if bumps:
+        a, b, why = bumps[0]
+        cause = (f"{fewer_name} saw a bright bump at frames {a}-{b} that is not pulse-shaped ({why}): "
+                 f"{CAUSE_PERSON} during that pulse")
+    else:
+        cause = (f"{CAUSE_VIEW} ({fewer_name}) during a pulse, or a person in front of the light; or an extra "
+                 f"flash in {more_name}")
     return (f"the streams saw different numbers of light pulses: wall {nw} (frames {_fmt_pulses(wall)}), "
-            f"ceiling {nc} (frames {_fmt_pulses(ceiling)}){detail}")
+            f"ceiling {nc} (frames {_fmt_pulses(ceiling)}){detail}; {cause}")
 
 
 def _unmatched(more: StreamSync, fewer: StreamSync, tol_s: float = 0.1) -> list[int]:
@@ -218,7 +247,7 @@ def _spacing_message(wall: StreamSync, ceiling: StreamSync, i: int, du_s: float,
     suspects = [n for n in STREAMS if n not in stamped] or list(STREAMS)
     hint = (f"frames dropped in {' or '.join(suspects)} between the pulses? "
             + ("a stream without timestamps is taken as constant-rate" if len(stamped) < 2 else
-               "both streams have timestamps: an extra or missed pulse?"))
+               "both streams have timestamps: an extra or missed pulse?") + f" ({CAUSE_DROPPED})")
     return (f"pulse {i + 1} is {diff_s:+.3f} s ({frames:+.2f} ceiling frames) {'later' if diff_s > 0 else 'earlier'} "
             f"after pulse 1 in the ceiling stream than in the wall stream ({dv_s:.3f} s vs {du_s:.3f} s); with "
             f"clocks within {max_drift_ppm:.0f} ppm and the onsets' uncertainty, at most {slack_s * 1000:.1f} ms "
@@ -226,49 +255,126 @@ def _spacing_message(wall: StreamSync, ceiling: StreamSync, i: int, du_s: float,
 
 
 def sync_streams(wall_src: SignalSource, ceiling_src: SignalSource, *, pulse_s: float | None = None,
-                 config: PulseConfig | None = None, max_drift_ppm: float = 1000.0, progress: bool = False
-                 ) -> SyncResult:
+                 config: PulseConfig | None = None, max_drift_ppm: float = 1000.0, progress: bool = False,
+                 pulse_s_source: str = "--pulse-s") -> SyncResult:
     """Read both videos (decoded in parallel), find their pulses, pair them and fit the clock model."""
     with ThreadPoolExecutor(max_workers=2) as pool:
-        futures = [pool.submit(read_signal, src, progress=progress, desc=name, pulse_s=pulse_s)
+        futures = [pool.submit(read_signal, src, progress=progress, desc=name)
                    for name, src in (("wall", wall_src), ("ceiling", ceiling_src))]
         wall_data, ceil_data = (f.result() for f in futures)
     return sync_signals(wall_src, wall_data, ceiling_src, ceil_data, pulse_s=pulse_s, config=config,
-                        max_drift_ppm=max_drift_ppm)
+                        max_drift_ppm=max_drift_ppm, pulse_s_source=pulse_s_source)
 
 
 def sync_signals(wall_src: SignalSource, wall_data: StreamData, ceiling_src: SignalSource, ceil_data: StreamData,
-                 *, pulse_s: float | None = None, config: PulseConfig | None = None, max_drift_ppm: float = 1000.0
-                 ) -> SyncResult:
-    """Both streams' signals -> their pulses, paired, and the clock model fitted to them (no decoding)."""
+                 *, pulse_s: float | None = None, config: PulseConfig | None = None, max_drift_ppm: float = 1000.0,
+                 pulse_s_source: str = "pulse_light.pulse_s") -> SyncResult:
+    """Both streams' signals -> their pulses, paired, and the clock model fitted to them (no decoding).
+
+    The pulse length is measured from the data, jointly over every pulse of both streams (one light, one
+    length). ``pulse_s`` (named ``pulse_s_source`` in messages), where given, is checked against it: when
+    they differ by more than 10 % or half a frame the measurement wins, with a warning naming both, if the
+    pulses agree among themselves; if they do not, the take is refused.
+    """
     cfg = config or PulseConfig()
-    streams = []
-    for src, data in ((wall_src, wall_data), (ceiling_src, ceil_data)):
-        frames = None if pulse_s is None else pulse_s * data.signal.fps
-        det = detect_pulses(data.signal, pulse_frames=frames, config=cfg)
-        streams.append(StreamSync(data, det, FrameIndex(data.signal.sensor_frame), src))
+    wall_data, ceil_data = _pick_lights([wall_data, *wall_data.alternatives], [ceil_data, *ceil_data.alternatives])
+    streams = [StreamSync(d, detect_pulses(d.signal, pulse_frames=None, config=cfg), FrameIndex(d.signal.sensor_frame),
+                          src) for d, src in ((wall_data, wall_src), (ceil_data, ceiling_src))]
     wall, ceiling = streams
-    if pulse_s is None:
-        wall, ceiling = _refit_with_measured_length(wall, ceiling, cfg)
-    scale, offset, residuals, drift = pair_and_fit(wall, ceiling, max_drift_ppm=max_drift_ppm)
+    warnings: list[str] = []
+    measured = measure_length([(name, s.data.signal, s.detection) for name, s in zip(STREAMS, streams, strict=True)],
+                              prefer_s=pulse_s)
+    length_s = None
+    if measured is not None:
+        length_s = _choose_length(measured, pulse_s, pulse_s_source, (wall, ceiling), warnings)
+        wall, ceiling = (_refit(s, length_s, cfg) for s in (wall, ceiling))
+    try:
+        scale, offset, residuals, drift = pair_and_fit(wall, ceiling, max_drift_ppm=max_drift_ppm)
+    except SyncError as exc:
+        exc.streams = (wall, ceiling)
+        if warnings:
+            exc.args = (f"{exc.args[0]} (also: {'; '.join(warnings)})",)
+        raise
     log.info("sync: scale %.6f offset %.3f, relative drift %.0f ppm", scale, offset, drift)
-    return SyncResult(wall, ceiling, scale, offset, residuals, drift, pulse_s, cfg, max_drift_ppm)
+    return SyncResult(wall, ceiling, scale, offset, residuals, drift, pulse_s, cfg, max_drift_ppm,
+                      measured.pulse_s if measured is not None else None,
+                      measured.uncertainty_s if measured is not None else None, tuple(warnings))
 
 
-def _refit_with_measured_length(wall: StreamSync, ceiling: StreamSync, cfg: PulseConfig
-                                ) -> tuple[StreamSync, StreamSync]:
-    """Without a given pulse length, measure it where exposures leave no gaps and refit short-shutter streams."""
-    full = [s for s in (wall, ceiling) if s.data.signal.shutter >= 0.999 and s.detection.pulses]
-    if not full:
-        return wall, ceiling
-    length_s = float(np.median(np.concatenate([(s.detection.ends - s.detection.onsets) / s.fps for s in full])))
-    out = []
-    for s in (wall, ceiling):
-        if s.data.signal.shutter < 0.999:
-            det = detect_pulses(s.data.signal, pulse_frames=length_s * s.fps, config=cfg)
-            s = StreamSync(s.data, det, s.index, s.source)
-        out.append(s)
-    return out[0], out[1]
+def _pick_lights(walls: list[StreamData], ceilings: list[StreamData]) -> tuple[StreamData, StreamData]:
+    """Candidate lights of each stream (found without a region; best first) -> the pair whose pulses pair up.
+
+    The light is the one thing both cameras see flash at the same moments: the pair with the most pulses
+    that line up (one shift, within two frames plus 0.2 % of the time between them), then the better-ranked,
+    is taken (a bump left over is refused later, with its stream and frames). A stream with a region given has one candidate.
+    """
+    if len(walls) == 1 and len(ceilings) == 1:
+        return walls[0], ceilings[0]
+    cfg = PulseConfig()
+
+    def onsets_s(d: StreamData) -> np.ndarray:
+        on = d.light_onsets if d.light_onsets is not None else detect_pulses(d.signal, config=cfg).onsets
+        return np.asarray(on, dtype=np.float64) / d.signal.fps
+
+    wall_on, ceil_on = [onsets_s(d) for d in walls], [onsets_s(d) for d in ceilings]
+    best: tuple[tuple[int, int], int, int] | None = None
+    for i, a in enumerate(wall_on):
+        for j, b in enumerate(ceil_on):
+            tol = 2.0 / min(walls[i].signal.fps, ceilings[j].signal.fps)
+            matched = 0
+            for x in a:
+                for y in b:
+                    ok = np.abs(a[:, None] - (b + (x - y))[None, :]) <= tol + 0.002 * np.abs(a[:, None] - x)
+                    matched = max(matched, int(min(ok.any(axis=0).sum(), ok.any(axis=1).sum())))
+            key = (matched, -(i + j))
+            if best is None or key > best[0]:
+                best = (key, i, j)
+    assert best is not None
+    return walls[best[1]], ceilings[best[2]]
+
+
+def _choose_length(measured: PulseLength, pulse_s: float | None, source: str, streams: tuple[StreamSync, StreamSync],
+                   warnings: list[str]) -> float:
+    """The pulse length to fit the onsets with, seconds; warnings appended; SyncError when the data cannot say."""
+    slow_fps = min(s.fps for s in streams)
+    here = f"pulses here last {measured.pulse_s:.3f} s (±{measured.uncertainty_s:.3f})"
+    differs = pulse_s is not None and abs(measured.pulse_s - pulse_s) > max(
+        2.0 * measured.uncertainty_s, min(0.1 * pulse_s, 0.5 / slow_fps))
+    if measured.outliers:
+        odd = "; ".join(measured.describe(i) for i in measured.outliers[:3])
+        seen = ", ".join(f"{name} {k}: {length:.3f} s" for name, k, length, _ in measured.per_pulse)
+        frames = {name: s for name, s in zip(STREAMS, streams, strict=True)}
+        first = measured.per_pulse[measured.outliers[0]]
+        stream = frames[first[0]]
+        p = stream.detection.pulses[first[1] - 1]
+        where = (f"{first[0]} pulse {first[1]} lit frames {p.first_frame}-{p.last_frame} (sensor), height "
+                 f"{p.amplitude:.1f} grey levels")
+        if differs:
+            assert pulse_s is not None
+            msg = (f"the pulses do not share one length ({odd}; all: {seen}), and {here}, {source} says {pulse_s:g} "
+                   f"s: {where}; {CAUSE_LENGTH} ({source}) or {CAUSE_PERSON.removeprefix('likely cause: ')}")
+        else:
+            msg = (f"the pulses do not share one length: {odd}, the others {measured.pulse_s:.3f} s (all: {seen}); "
+                   f"{where}; {CAUSE_PERSON} during that pulse, or {CAUSE_DROPPED.removeprefix('likely cause: ')} "
+                   "inside it")
+        raise SyncError(msg, streams)
+    if differs:
+        assert pulse_s is not None
+        text = f"{here}, {source} says {pulse_s:g} s: using the measured length"
+        log.warning("%s", text)
+        warnings.append(text)
+        return measured.pulse_s
+    if pulse_s is not None:
+        # The data agree with the light's setting: a microcontroller times its pulses to microseconds, better
+        # than frames measure them (a clipped or compressed edge biases the measurement by a few hundredths).
+        return pulse_s
+    return measured.pulse_s
+
+
+def _refit(s: StreamSync, length_s: float, cfg: PulseConfig) -> StreamSync:
+    """The stream's pulses fitted again with the common length."""
+    det = detect_pulses(s.data.signal, pulse_frames=length_s * s.fps, config=cfg)
+    return StreamSync(s.data, det, s.index, s.source)
 
 
 def sync_summary(result: SyncResult) -> dict[str, Any]:
@@ -297,6 +403,10 @@ def sync_summary(result: SyncResult) -> dict[str, Any]:
         "residuals_frames": [round(float(r), 5) for r in result.residuals],
         "relative_drift_ppm": round(result.relative_drift_ppm, 2),
     }
+    out["pulse_s_measured"] = None if result.pulse_s_measured is None else round(result.pulse_s_measured, 5)
+    out["pulse_s_measured_uncertainty"] = (None if result.pulse_s_uncertainty is None
+                                           else round(result.pulse_s_uncertainty, 5))
+    out["warnings"] = list(result.warnings)
     out["settings"] = {"pulse_s": result.pulse_s, "max_drift_ppm": result.max_drift_ppm,
                        **to_plain(result.config)}
     out["created_at"] = datetime.now(timezone.utc).isoformat(timespec="seconds")

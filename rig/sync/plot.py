@@ -71,3 +71,26 @@ def _zoom(ax: object, result: SyncResult, i: int) -> None:
     ax.set(title=f"pulse {i + 1}: wall onset {u:.3f}, ceiling "
                  f"{result.ceiling.onsets_sensor[i]:.3f} (±{result.ceiling.detection.pulses[i].onset_uncertainty:.3f})",
            xlabel="wall frame (bars: each frame's exposure and level)", xlim=(u - 4, u + 12))
+
+
+def plot_signals(streams: tuple[StreamSync, StreamSync], path: Path, title: str) -> None:
+    """Write a PNG of both streams' signals when the sync was refused: each stream over its own time axis,
+    its baseline and threshold, the pulses found (green) and the bumps rejected (red)."""
+    fig = Figure(figsize=(12, 6.4), layout="constrained")
+    for row, (name, s) in enumerate(zip(("wall", "ceiling"), streams, strict=True)):
+        ax = fig.add_subplot(2, 1, 1 + row)
+        sig, det = s.data.signal, s.detection
+        t = (sig.sensor_frame + 0.5) / s.fps
+        ax.plot(t, sig.frame_mean - det.baseline, lw=1, color="tab:blue" if row == 0 else "tab:orange")
+        ax.axhline(det.threshold, color="grey", lw=0.6, ls="--", label=f"threshold {det.threshold:.1f}")
+        for p in det.pulses:
+            ax.axvspan(p.onset / s.fps, p.end / s.fps, color="tab:green", alpha=0.25)
+        for a, b, _ in det.rejected:
+            ax.axvspan(a / s.fps, (b + 1) / s.fps, color="tab:red", alpha=0.25)
+        ax.set(xlabel=f"{name} time (s, {s.fps:g} fps sensor frames / fps)", ylabel="grey levels over baseline",
+               title=f"{name}: {len(det.pulses)} pulses (green), {len(det.rejected)} bumps rejected (red); "
+                     f"region {list(s.data.roi_px)}" + (" found automatically" if s.data.roi_found else ""))
+        ax.legend(loc="upper right", fontsize=8)
+    fig.suptitle(title[:160] + ("..." if len(title) > 160 else ""), fontsize=9)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")

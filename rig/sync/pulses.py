@@ -127,6 +127,9 @@ class PulseDetection:
     baseline: np.ndarray  # (N,) running median of the per-frame signal
     largest_excursion: float  # highest per-frame value above the baseline (diagnostics when none found)
     rejected: tuple[tuple[int, int, str], ...] = ()  # (first, last sensor frame, why): bright bumps not pulses
+    # Per pulse: (first, last lit frame index into the signal, lowest, highest sensor frame its fit may use).
+    windows: tuple[tuple[int, int, int | None, int | None], ...] = ()
+    pulse_frames: float | None = None  # the length the pulses were fitted with (None: each its own)
 
     @property
     def onsets(self) -> np.ndarray:
@@ -157,21 +160,31 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 
 def detect_pulses(signal: StreamSignal, *, pulse_frames: float | None = None,
-                  config: PulseConfig | None = None) -> PulseDetection:
+                  config: PulseConfig | None = None, quick: bool = False) -> PulseDetection:
     """Stream signal -> its pulses, each fitted with sub-frame onset and end (sensor frame coordinates).
 
     ``pulse_frames`` is the pulse length in this stream's frames when known (from the pulse light's
-    settings); otherwise it is fitted per pulse, which needs partly lit frames at both edges.
+    settings); otherwise it is fitted per pulse, which needs partly lit frames at both edges. ``quick``
+    fits on coarser grids (to a few hundredths of a frame: enough to tell whether something is a pulse).
     """
     cfg = config or PulseConfig()
     y = signal.frame_mean
     n = len(y)
     if n < 3:
         return PulseDetection((), 0.0, 0.0, y.copy(), 0.0)
-    window = min(max(5, round(cfg.baseline_s * signal.fps) | 1), n - (1 - n % 2))
+    window = _odd_window(cfg.baseline_s * signal.fps, n)
     baseline = median_filter(y, size=window, mode="nearest")
     resid = y - baseline
     noise = _robust_sigma(resid)
+    # A long pulse (up to seconds) must stay under half the running median's window, or the baseline
+    # follows it: widen the window to four times the longest stretch above the noise.
+    above = _runs(resid > max(cfg.k_sigma * noise, cfg.min_amplitude))
+    longest = max((b - a + 1 for a, b in above), default=0)
+    if 4 * longest > window and window < n - (1 - n % 2):
+        window = _odd_window(4.0 * longest, n)
+        baseline = median_filter(y, size=window, mode="nearest")
+        resid = y - baseline
+        noise = _robust_sigma(resid)
     band_resid = signal.values - median_filter(signal.values, size=(window, 1), mode="nearest")
     band_noise = float(np.sqrt(np.mean([_robust_sigma(band_resid[:, j]) ** 2 for j in range(band_resid.shape[1])])))
     largest = float(resid.max())
@@ -196,17 +209,25 @@ def detect_pulses(signal: StreamSignal, *, pulse_frames: float | None = None,
             else:
                 cores.append((a + c0, a + c1))
     sf = signal.sensor_frame
+    windows = []
     for i, (first, last) in enumerate(cores):
         # The fit sees this pulse's frames and its edges, never a neighbour's partly lit frames.
         lo = int(sf[cores[i - 1][1]]) + 2 if i > 0 else None
         hi = int(sf[cores[i + 1][0]]) - 2 if i + 1 < len(cores) else None
-        pulse = fit_pulse(signal, first, last, pulse_frames, cfg, lo, hi)
+        pulse = fit_pulse(signal, first, last, pulse_frames, cfg, lo, hi, quick=quick)
         why = _not_a_pulse(pulse, band_noise, pulse_frames)
         if why:
             rejected.append((pulse.first_frame, pulse.last_frame, why))
         else:
             pulses.append(pulse)
-    return PulseDetection(tuple(pulses), noise, threshold, baseline, largest, tuple(rejected))
+            windows.append((first, last, lo, hi))
+    return PulseDetection(tuple(pulses), noise, threshold, baseline, largest, tuple(rejected), tuple(windows),
+                          pulse_frames)
+
+
+def _odd_window(frames: float, n: int) -> int:
+    """A running-median window of about ``frames`` (odd, at least 5), no longer than the signal's ``n`` frames."""
+    return min(max(5, round(frames) | 1), n - (1 - n % 2))
 
 
 def _robust_sigma(x: np.ndarray) -> float:
@@ -225,41 +246,33 @@ def _not_a_pulse(pulse: Pulse, band_noise: float, pulse_frames: float | None) ->
     if pulse_frames is not None:
         lit = pulse.last_frame - pulse.first_frame + 1
         if abs(lit - pulse_frames) > 2.0:
-            return f"lit for {lit} frames, the pulse light's pulses last {pulse_frames:.1f}"
+            return f"lit for {lit} frames, the other pulses last {pulse_frames:.1f}"
     return ""
 
 
 def fit_pulse(signal: StreamSignal, first: int, last: int, pulse_frames: float | None,
-              cfg: PulseConfig, lo_frame: int | None = None, hi_frame: int | None = None) -> Pulse:
+              cfg: PulseConfig, lo_frame: int | None = None, hi_frame: int | None = None, *,
+              quick: bool = False) -> Pulse:
     """Fit one pulse whose lit frames are the recorded frames ``first..last`` (indices into the signal).
 
     The fit uses the sensor frames from six before to six after the lit ones, within ``lo_frame`` ..
     ``hi_frame`` when given (to keep a neighbouring pulse out).
     """
-    sf = signal.sensor_frame
-    k0, k1 = sf[first], sf[last]
-    lo = k0 - 6 if lo_frame is None else max(k0 - 6, min(lo_frame, k0 - 1))
-    hi = k1 + 6 if hi_frame is None else min(k1 + 6, max(hi_frame, k1 + 1))
-    # Frames round the pulse: its edges and a few more for the baseline line.
-    sel = np.flatnonzero((sf >= lo) & (sf <= hi))
-    k = sf[sel].astype(np.float64)
-    y = signal.values[sel]  # (M, B)
+    y, t, win, k0, k1 = _fit_window(signal, first, last, lo_frame, hi_frame)
     s = signal.shutter
-    win = (k[:, None] + 0.5 - s / 2.0) + signal.band_offset[None, :]  # (M, B) exposure starts
-    kc = (k0 + k1) / 2.0
-    t = np.broadcast_to((k - kc)[:, None], y.shape)
     lit_len = float(k1 - k0 + 1)
     on_lo, on_hi = k0 - 1.0, k0 + 1.0
+    coarse, fine_on, fine_len = (0.1, 0.02, 0.05) if quick else (0.05, cfg.search_step, 0.01)
     if pulse_frames is not None:
         lengths = np.array([float(pulse_frames)])
     else:
-        lengths = np.arange(max(0.2, lit_len - 1.6), lit_len + 1.6, 0.05)
-    ons = np.arange(on_lo, on_hi, 0.05)
+        lengths = np.arange(max(0.2, lit_len - 1.6), lit_len + 1.6, coarse)
+    ons = np.arange(on_lo, on_hi, coarse)
     sse, _, _ = _grid(y, t, win, s, ons, lengths)
     i, j = np.unravel_index(int(np.argmin(sse)), sse.shape)
     # Fine search round the coarse optimum.
-    ons_f = np.arange(ons[i] - 0.1, ons[i] + 0.1, cfg.search_step)
-    lengths_f = lengths if pulse_frames is not None else np.arange(lengths[j] - 0.1, lengths[j] + 0.1, 0.01)
+    ons_f = np.arange(ons[i] - 0.1, ons[i] + 0.1, fine_on)
+    lengths_f = lengths if pulse_frames is not None else np.arange(lengths[j] - 0.1, lengths[j] + 0.1, fine_len)
     sse_f, amp_f, res_f = _grid(y, t, win, s, ons_f, lengths_f)
     # Profile over the length: the best SSE for each onset, then the set of onsets that fit about as well.
     best_len = np.argmin(sse_f, axis=1)
@@ -279,9 +292,141 @@ def fit_pulse(signal: StreamSignal, first: int, last: int, pulse_frames: float |
     # The length that best fits at the chosen onset.
     near = int(np.argmin(np.abs(ons_f - onset)))
     length = float(lengths_f[best_len[near]])
-    return Pulse(onset=onset, end=onset + length, onset_uncertainty=(hi - lo) / 2.0 + cfg.search_step / 2.0,
+    return Pulse(onset=onset, end=onset + length, onset_uncertainty=(hi - lo) / 2.0 + fine_on / 2.0,
                  amplitude=float(amp_f[near, best_len[near]]), residual=float(res_f[near, best_len[near]]),
                  first_frame=int(k0), last_frame=int(k1))
+
+
+def _fit_window(signal: StreamSignal, first: int, last: int, lo_frame: int | None, hi_frame: int | None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
+    """The frames a pulse is fitted on -> (M, B) values, (M, B) time from the pulse's middle, (M, B) exposure
+    starts, and the first and last lit sensor frames."""
+    sf = signal.sensor_frame
+    k0, k1 = int(sf[first]), int(sf[last])
+    lo = k0 - 6 if lo_frame is None else max(k0 - 6, min(lo_frame, k0 - 1))
+    hi = k1 + 6 if hi_frame is None else min(k1 + 6, max(hi_frame, k1 + 1))
+    # Frames round the pulse: its edges and a few more for the baseline line.
+    sel = np.flatnonzero((sf >= lo) & (sf <= hi))
+    k = sf[sel].astype(np.float64)
+    y = signal.values[sel]  # (M, B)
+    win = (k[:, None] + 0.5 - signal.shutter / 2.0) + signal.band_offset[None, :]  # (M, B) exposure starts
+    t = np.broadcast_to((k - (k0 + k1) / 2.0)[:, None], y.shape)
+    return y, t, win, k0, k1
+
+
+def length_profile(signal: StreamSignal, detection: PulseDetection, i: int, lengths_frames: np.ndarray,
+                   onset_span: float = 1.2, onset_step: float = 0.02) -> tuple[np.ndarray, float]:
+    """Pulse ``i``'s misfit against its length: (L,) lengths in frames -> (L,) best SSE over onsets, and the
+    SSE's noise variance per sample (the best fit's SSE over its degrees of freedom)."""
+    first, last, lo, hi = detection.windows[i]
+    y, t, win, _, _ = _fit_window(signal, first, last, lo, hi)
+    centre = detection.pulses[i].onset
+    ons = np.arange(centre - onset_span, centre + onset_span + 1e-9, onset_step)
+    # Chunks over the lengths keep the (onsets, lengths, frames, bands) arrays to a few million numbers.
+    chunk = max(1, int(2e6 // max(1, len(ons) * y.size)))
+    prof = np.concatenate([_grid(y, t, win, signal.shutter, ons, lengths_frames[j:j + chunk])[0].min(axis=0)
+                           for j in range(0, len(lengths_frames), chunk)])
+    sigma2 = max(float(prof.min()) / max(y.size - 4, 1), 1e-6)
+    return prof, sigma2
+
+
+def light_pulses(length_s: np.ndarray, fps: np.ndarray, amplitude: np.ndarray, prefer_s: float | None = None,
+                 rel: float = 0.25) -> np.ndarray:
+    """(P,) pulse lengths (s), their streams' frame rates, heights -> (P,) bool: the pulses of the light.
+
+    The light's pulses share one length: the largest group within ``max(rel * length, 1 frame)`` of one
+    another is taken (ties: the one nearer ``prefer_s``, then the brighter). A bump of another length (a
+    person passing, a reflection) is left out; it is not the light.
+    """
+    best: tuple[float, float, float] | None = None
+    chosen = np.zeros(len(length_s), dtype=bool)
+    for centre in length_s:
+        members = np.abs(length_s - centre) <= np.maximum(rel * centre, 1.0 / fps)
+        centre = float(np.median(length_s[members]))
+        members = np.abs(length_s - centre) <= np.maximum(rel * centre, 1.0 / fps)
+        key = (float(members.sum()), -abs(centre - prefer_s) if prefer_s is not None else 0.0,
+               float(amplitude[members].sum()))
+        if best is None or key > best:
+            best, chosen = key, members
+    return chosen
+
+
+@dataclass(frozen=True)
+class PulseLength:
+    """The pulse length measured from the data: all pulses of one light share it.
+
+    Attributes:
+        pulse_s: the length that fits all pulses of both streams best, seconds.
+        uncertainty_s: half-width of the interval of lengths that fit about as well.
+        per_pulse: (stream, pulse number from 1, its own best length s, its half-width s) for every pulse of
+            the light.
+        outliers: indices into ``per_pulse`` of pulses whose own length is not ``pulse_s``.
+        strays: (stream, first, last sensor frame, own length s) of bumps fitted as pulses but of another length
+            than the light's (not the light).
+    """
+
+    pulse_s: float
+    uncertainty_s: float
+    per_pulse: tuple[tuple[str, int, float, float], ...]
+    outliers: tuple[int, ...]
+    strays: tuple[tuple[str, int, int, float], ...] = ()
+
+    def describe(self, i: int) -> str:
+        name, k, length, unc = self.per_pulse[i]
+        return f"{name} pulse {k} lasts {length:.3f} s (±{unc:.3f})"
+
+
+def measure_length(streams: list[tuple[str, StreamSignal, PulseDetection]], *, rel_tol: float = 0.05,
+                   frame_tol: float = 0.3, prefer_s: float | None = None) -> PulseLength | None:
+    """Pulses fitted each with its own length (``detect_pulses(..., pulse_frames=None)``) -> their common length.
+
+    Bumps of quite another length than the light's (:func:`light_pulses`) are set aside as strays. The misfit of every pulse of every stream against the length (in seconds; both cameras see the same light)
+    is summed, each in units of its own noise, and the length with the least is taken; a pulse whose own
+    length lies more than ``max(rel_tol * length, frame_tol frames)`` beyond its own uncertainty from it
+    does not agree. None when no stream has a pulse.
+    """
+    items = [(name, sig, det, i) for name, sig, det in streams for i in range(len(det.pulses))]
+    if not items:
+        return None
+    own_all = np.array([(det.pulses[i].end - det.pulses[i].onset) / sig.fps for _, sig, det, i in items])
+    light = light_pulses(own_all, np.array([sig.fps for _, sig, _, _ in items]),
+                         np.array([det.pulses[i].amplitude for _, _, det, i in items]), prefer_s)
+    strays = tuple((name, det.pulses[i].first_frame, det.pulses[i].last_frame, float(own_all[j]))
+                   for j, (name, _, det, i) in enumerate(items) if not light[j])
+    items = [it for it, keep in zip(items, light, strict=True) if keep]
+    own = own_all[light].tolist()
+    fastest = max(sig.fps for _, sig, _, _ in items)
+    lo_s = max(0.2 / fastest, min(own) - 1.0 / fastest)
+    hi_s = max(own) + 1.0 / fastest
+
+    def total(grid_s: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        profs = []
+        for _, sig, det, i in items:
+            prof, sigma2 = length_profile(sig, det, i, grid_s * sig.fps)
+            profs.append(prof / sigma2)
+        return np.sum(profs, axis=0), profs
+
+    coarse = np.arange(lo_s, hi_s + 1e-9, 0.05 / fastest)
+    tot, profs = total(coarse)
+    best = float(coarse[int(np.argmin(tot))])
+    fine = np.arange(best - 0.1 / fastest, best + 0.1 / fastest + 1e-9, 0.005 / fastest)
+    fine = fine[fine > 0]
+    tot_f, _ = total(fine)
+    pulse_s = float(fine[int(np.argmin(tot_f))])
+    ok = fine[tot_f <= tot_f.min() + 9.0]
+    unc = max(float(ok.max() - ok.min()) / 2.0, 0.0025 / fastest)
+    if unc >= 0.09 / fastest:  # the fine window is too narrow for a flat profile (edges between exposures)
+        ok = coarse[tot <= tot.min() + 9.0]
+        unc = float(ok.max() - ok.min()) / 2.0
+    per_pulse, outliers = [], []
+    for j, ((name, sig, det, i), prof) in enumerate(zip(items, profs, strict=True)):
+        inside = coarse[prof <= prof.min() + 9.0]
+        own_s = own[j]
+        own_unc = max(float(inside.max() - inside.min()) / 2.0, 0.025 / fastest)
+        per_pulse.append((name, i + 1, own_s, own_unc))
+        if abs(own_s - pulse_s) > own_unc + unc + max(rel_tol * pulse_s, frame_tol / sig.fps):
+            outliers.append(j)
+    return PulseLength(pulse_s, unc, tuple(per_pulse), tuple(outliers), strays)
 
 
 def _grid(y: np.ndarray, t: np.ndarray, win: np.ndarray, shutter: float, ons: np.ndarray, lengths: np.ndarray
@@ -312,6 +457,6 @@ def _grid(y: np.ndarray, t: np.ndarray, win: np.ndarray, shutter: float, ons: np
     return sse, coef[..., 2].mean(-1), np.sqrt(sse / y.size)
 
 
-__all__ = ["Pulse", "PulseConfig", "PulseDetection", "StreamSignal", "detect_pulses", "fit_pulse",
-           "overlap_fraction"]
+__all__ = ["Pulse", "PulseConfig", "PulseDetection", "PulseLength", "StreamSignal", "detect_pulses", "fit_pulse",
+           "length_profile", "measure_length", "overlap_fraction"]
 

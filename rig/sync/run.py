@@ -8,7 +8,7 @@ from pathlib import Path
 
 from nlos_core.errors import ConfigError
 from rig.session.manifest import CameraSpec
-from rig.sync.fit import SyncResult, sync_streams, sync_summary
+from rig.sync.fit import SyncError, SyncResult, sync_streams, sync_summary
 from rig.sync.io import write_sync_json
 from rig.sync.pulses import PulseConfig
 from rig.sync.signals import SignalSource
@@ -25,6 +25,11 @@ class SyncRun:
     def format(self) -> str:
         r = self.result
         lines = []
+        if r.pulse_s_measured is not None:
+            given = "" if r.pulse_s is None else f", given {r.pulse_s:g} s"
+            lines.append(f"pulse length measured {r.pulse_s_measured:.3f} s (±{r.pulse_s_uncertainty or 0.0:.4f})"
+                         f"{given}")
+        lines += [f"warning: {w}" for w in r.warnings]
         for name, s in (("wall", r.wall), ("ceiling", r.ceiling)):
             onsets = s.index.to_video(s.onsets_sensor)
             unc = [p.onset_uncertainty for p in s.detection.pulses]
@@ -45,15 +50,42 @@ class SyncRun:
 def run_sync(wall: SignalSource, ceiling: SignalSource, out_json: Path, *, pulse_s: float | None = None,
              config: PulseConfig | None = None, max_drift_ppm: float = 1000.0, progress: bool = False,
              plot: bool = True) -> SyncRun:
-    """Sync one take and write its sync JSON (and ``<stem>_sync.png``); nothing is written on failure."""
-    result = sync_streams(wall, ceiling, pulse_s=pulse_s, config=config, max_drift_ppm=max_drift_ppm,
-                          progress=progress)
+    """Sync one take and write its sync JSON (and ``<stem>_sync.png``).
+
+    On a refusal no JSON is written, but the plot of both signals is (when asked), and the message says where.
+    """
+    try:
+        result = sync_streams(wall, ceiling, pulse_s=pulse_s, config=config, max_drift_ppm=max_drift_ppm,
+                              progress=progress, pulse_s_source="--pulse-s")
+    except SyncError as exc:
+        raise plot_refusal(exc, Path(out_json), plot=plot) from None
     return write_sync_outputs(result, Path(out_json), plot=plot)
+
+
+def plot_path_of(out_json: Path) -> Path:
+    """Where a sync JSON's plot goes: ``<stem>_sync.png`` beside it."""
+    return out_json.with_name(out_json.stem + "_sync.png")
+
+
+def plot_refusal(exc: SyncError, out_json: Path, *, plot: bool = True) -> SyncError:
+    """A refused sync -> the same error, its message naming the plot of both signals written beside ``out_json``."""
+    if not plot or exc.streams is None:
+        return exc
+    from rig.sync.plot import plot_signals  # matplotlib only when asked for
+
+    path = plot_path_of(out_json)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        plot_signals(exc.streams, path, str(exc))
+    except (OSError, ValueError) as plot_exc:  # the refusal is the news; a plot that fails must not hide it
+        log.warning("could not write the signal plot %s: %s", path, plot_exc)
+        return exc
+    return SyncError(f"{exc} (signals plotted in {path})", exc.streams)
 
 
 def write_sync_outputs(result: SyncResult, out_json: Path, *, plot: bool = True) -> SyncRun:
     """Write a sync's JSON (the contract's file) and, when asked, its plot ``<stem>_sync.png``."""
-    plot_path = out_json.with_name(out_json.stem + "_sync.png") if plot else None
+    plot_path = plot_path_of(out_json) if plot else None
     if plot_path is not None:
         from rig.sync.plot import plot_sync  # matplotlib only when asked for
 

@@ -114,12 +114,16 @@ def _roi(session: Path, cam: str) -> list[int]:
     return roi
 
 
-def refused(capsys: pytest.CaptureFixture[str], args: list[str], out: Path) -> str:
+def refused(capsys: pytest.CaptureFixture[str], args: list[str], out: Path, cause: bool = True) -> str:
     code = main(args)
     err = capsys.readouterr().err
     assert code == 2, err
     assert "Traceback" not in err
-    assert not out.exists() and not out.with_name(out.stem + "_sync.png").exists()
+    assert not out.exists()  # no sync JSON, but the plot of both signals, named in the message
+    plot = out.with_name(out.stem + "_sync.png")
+    assert "likely cause" in err or not cause
+    if "signals plotted" in err:
+        assert str(plot) in err and plot.stat().st_size > 10_000
     return err
 
 
@@ -180,15 +184,16 @@ def test_no_pulse_at_all(sim_session: Path, frames: dict[str, np.ndarray], tmp_p
 def test_bad_options_and_files(sim_session: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     raw = sim_session / "raw" / "take01"
     out = tmp_path / "sync.json"
-    err = refused(capsys, [*sync_args(sim_session, raw / "wall.mkv", raw / "ceiling.mkv", out), "--pulse-s", "x"], out)
+    err = refused(capsys, [*sync_args(sim_session, raw / "wall.mkv", raw / "ceiling.mkv", out), "--pulse-s", "x"], out, cause=False)
     assert "--pulse-s" in err
     err = refused(capsys, ["sync", str(raw / "wall.mkv"), str(raw / "ceiling.mkv"), "--out", str(out),
-                           "--wall-roi", "5000", "0", "10", "10"], out)
+                           "--wall-roi", "5000", "0", "10", "10"], out, cause=False)
     assert "pulse_roi_px" in err and "128x96" in err
     err = refused(capsys, ["sync", str(raw / "wall.mkv"), str(raw / "ceiling.mkv"), "--out", str(out),
-                           "--ceiling-timestamps", str(raw / "wall_timestamps.csv")], out)
+                           "--ceiling-timestamps", str(raw / "wall_timestamps.csv")], out, cause=False)
     assert "not the timestamps of this video" in err
-    err = refused(capsys, ["sync", str(raw / "wall.mkv"), str(tmp_path / "nope.mkv"), "--out", str(out)], out)
+    err = refused(capsys, ["sync", str(raw / "wall.mkv"), str(tmp_path / "nope.mkv"), "--out", str(out)], out,
+                  cause=False)
     assert "nope.mkv" in err
 
 
