@@ -337,7 +337,7 @@ def _choose_length(measured: PulseLength, pulse_s: float | None, source: str, st
                    warnings: list[str]) -> float:
     """The pulse length to fit the onsets with, seconds; warnings appended; SyncError when the data cannot say."""
     slow_fps = min(s.fps for s in streams)
-    here = f"pulses here last {measured.pulse_s:.3f} s (±{measured.uncertainty_s:.3f})"
+    here = f"pulses here last {measured.pulse_s:.3f} s"
     differs = pulse_s is not None and abs(measured.pulse_s - pulse_s) > max(
         2.0 * measured.uncertainty_s, min(0.1 * pulse_s, 0.5 / slow_fps))
     if measured.outliers:

@@ -288,6 +288,17 @@ def fit_pulse(signal: StreamSignal, first: int, last: int, pulse_frames: float |
         lo, hi = float(ons[good_c[0]]), float(ons[good_c[-1]])
     else:
         lo, hi = float(ons_f[good[0]]), float(ons_f[good[-1]])
+    off = signal.band_offset
+    if pulse_frames is not None and s < 1.0 and hi - lo > 0.1 and np.ptp(off) < 1e-9:
+        # Both edges fell between exposures: the onset may lie anywhere the two gaps allow. The fit's
+        # interval stops a noise margin short of the gaps' ends (more so in a lossy video), so it is widened
+        # to the gaps themselves: the truth is inside what is stated.
+        gap_on = _gap(0.5 * (lo + hi), s, float(off[0]))
+        gap_end = _gap(0.5 * (lo + hi) + float(pulse_frames), s, float(off[0]))
+        if gap_on is not None and gap_end is not None:
+            a, b = max(gap_on[0], gap_end[0] - pulse_frames), min(gap_on[1], gap_end[1] - pulse_frames)
+            if a < b:
+                lo, hi = min(lo, a), max(hi, b)
     onset = (lo + hi) / 2.0
     # The length that best fits at the chosen onset.
     near = int(np.argmin(np.abs(ons_f - onset)))
@@ -295,6 +306,14 @@ def fit_pulse(signal: StreamSignal, first: int, last: int, pulse_frames: float |
     return Pulse(onset=onset, end=onset + length, onset_uncertainty=(hi - lo) / 2.0 + fine_on / 2.0,
                  amplitude=float(amp_f[near, best_len[near]]), residual=float(res_f[near, best_len[near]]),
                  first_frame=int(k0), last_frame=int(k1))
+
+
+def _gap(x: float, shutter: float, offset: float) -> tuple[float, float] | None:
+    """The dark time between two exposures (frame k exposed over ``[k + 0.5 - s/2, k + 0.5 + s/2) + offset``)
+    that holds ``x`` -> its ``(start, end)``, or None when ``x`` falls inside an exposure."""
+    start = np.floor(x - (0.5 + shutter / 2.0 + offset)) + 0.5 + shutter / 2.0 + offset
+    end = start + 1.0 - shutter
+    return (float(start), float(end)) if start <= x <= end else None
 
 
 def _fit_window(signal: StreamSignal, first: int, last: int, lo_frame: int | None, hi_frame: int | None
