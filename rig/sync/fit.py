@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from typing import Any
 
@@ -191,8 +191,10 @@ def _no_pulse_message(name: str, s: StreamSync) -> str:
     if d.rejected:
         msg += "; bright bumps seen but not pulse-shaped: " + "; ".join(
             f"frames {a}-{b}: {why}" for a, b, why in d.rejected[:3])
-        cause = CAUSE_PERSON if any("flat" in why for _, _, why in d.rejected) else CAUSE_LENGTH
-        return msg + f"; {cause} (or something moving in the region). Is the pulse light in view of this camera?"
+        if s.data.roi_found:  # nothing in the whole frame flashed like a light: it was not seen
+            return msg + f"; {CAUSE_VIEW}. Is the pulse light in view of this camera, and was it fired?"
+        return msg + (f"; {CAUSE_PERSON} (or something else moving in the region), since the region given is "
+                      "where the light is. Was it in view of this camera throughout?")
     return msg + f"; {CAUSE_VIEW}. Is the pulse light in view of this camera, and was it fired during the take?"
 
 
@@ -251,7 +253,7 @@ def _spacing_message(wall: StreamSync, ceiling: StreamSync, i: int, du_s: float,
     return (f"pulse {i + 1} is {diff_s:+.3f} s ({frames:+.2f} ceiling frames) {'later' if diff_s > 0 else 'earlier'} "
             f"after pulse 1 in the ceiling stream than in the wall stream ({dv_s:.3f} s vs {du_s:.3f} s); with "
             f"clocks within {max_drift_ppm:.0f} ppm and the onsets' uncertainty, at most {slack_s * 1000:.1f} ms "
-            f"is expected: {hint}")
+            f"is expected (wall pulses at frames {_fmt_pulses(wall)}, ceiling at {_fmt_pulses(ceiling)}): {hint}")
 
 
 def sync_streams(wall_src: SignalSource, ceiling_src: SignalSource, *, pulse_s: float | None = None,
@@ -287,7 +289,8 @@ def sync_signals(wall_src: SignalSource, wall_data: StreamData, ceiling_src: Sig
     length_s = None
     if measured is not None:
         length_s = _choose_length(measured, pulse_s, pulse_s_source, (wall, ceiling), warnings)
-        wall, ceiling = (_refit(s, length_s, cfg) for s in (wall, ceiling))
+        wall, ceiling = (_refit(s, length_s, cfg, [st for st in measured.strays if st[0] == name])
+                         for name, s in zip(STREAMS, (wall, ceiling), strict=True))
     try:
         scale, offset, residuals, drift = pair_and_fit(wall, ceiling, max_drift_ppm=max_drift_ppm)
     except SyncError as exc:
@@ -305,8 +308,8 @@ def _pick_lights(walls: list[StreamData], ceilings: list[StreamData]) -> tuple[S
     """Candidate lights of each stream (found without a region; best first) -> the pair whose pulses pair up.
 
     The light is the one thing both cameras see flash at the same moments: the pair with the most pulses
-    that line up (one shift, within two frames plus 0.2 % of the time between them), then the better-ranked,
-    is taken (a bump left over is refused later, with its stream and frames). A stream with a region given has one candidate.
+    that line up (one shift, within 0.75 frames plus 0.2 % of the time between them), plus how clearly each
+    flashes (up to one each), is taken; a bump left over is refused later, with its stream and frames. A stream with a region given has one candidate.
     """
     if len(walls) == 1 and len(ceilings) == 1:
         return walls[0], ceilings[0]
@@ -317,16 +320,18 @@ def _pick_lights(walls: list[StreamData], ceilings: list[StreamData]) -> tuple[S
         return np.asarray(on, dtype=np.float64) / d.signal.fps
 
     wall_on, ceil_on = [onsets_s(d) for d in walls], [onsets_s(d) for d in ceilings]
-    best: tuple[tuple[int, int], int, int] | None = None
+    best: tuple[tuple[float, int], int, int] | None = None
     for i, a in enumerate(wall_on):
         for j, b in enumerate(ceil_on):
-            tol = 2.0 / min(walls[i].signal.fps, ceilings[j].signal.fps)
+            tol = 0.75 / min(walls[i].signal.fps, ceilings[j].signal.fps)
             matched = 0
             for x in a:
                 for y in b:
                     ok = np.abs(a[:, None] - (b + (x - y))[None, :]) <= tol + 0.002 * np.abs(a[:, None] - x)
                     matched = max(matched, int(min(ok.any(axis=0).sum(), ok.any(axis=1).sum())))
-            key = (matched, -(i + j))
+            # Each stream's most clearly flashing candidate is a priori the light (worth up to a pulse lined up):
+            # weak views of the glow can line up by chance, the light's own pulses do every time.
+            key = (matched + walls[i].light_score + ceilings[j].light_score, -(i + j))
             if best is None or key > best[0]:
                 best = (key, i, j)
     assert best is not None
@@ -371,9 +376,20 @@ def _choose_length(measured: PulseLength, pulse_s: float | None, source: str, st
     return measured.pulse_s
 
 
-def _refit(s: StreamSync, length_s: float, cfg: PulseConfig) -> StreamSync:
-    """The stream's pulses fitted again with the common length."""
+def _refit(s: StreamSync, length_s: float, cfg: PulseConfig, strays: list[tuple[str, int, int, float]]
+           ) -> StreamSync:
+    """The stream's pulses fitted again with the common length; bumps of another length (``strays``) stay out."""
     det = detect_pulses(s.data.signal, pulse_frames=length_s * s.fps, config=cfg)
+    keep, windows, rejected = [], [], list(det.rejected)
+    for p, win in zip(det.pulses, det.windows, strict=True):
+        stray = next((st for st in strays if st[1] <= p.last_frame and p.first_frame <= st[2]), None)
+        if stray is None:
+            keep.append(p)
+            windows.append(win)
+        else:
+            rejected.append((p.first_frame, p.last_frame, f"lasts {stray[3]:.3f} s, the light's pulses {length_s:.3f} "
+                                                          "s: part of a pulse hidden, or not the light"))
+    det = replace(det, pulses=tuple(keep), windows=tuple(windows), rejected=tuple(sorted(rejected)))
     return StreamSync(s.data, det, s.index, s.source)
 
 

@@ -69,6 +69,7 @@ class StreamData:
     search_note: str = ""  # without a region and no light found: what the search saw
     alternatives: tuple[StreamData, ...] = ()  # without a region: other candidate lights, next best first
     light_onsets: np.ndarray | None = None  # without a region: the candidate's pulse onsets (sensor frames)
+    light_score: float = 1.0  # without a region: how clearly the candidate flashes, over the best one's
 
 
 def _band_rows(y0: int, h: int, bands: int) -> list[tuple[int, int]]:
@@ -137,8 +138,8 @@ def stream_data(src: SignalSource, data: np.ndarray, fps: float, size_px: tuple[
         clipped = data[:, cells:].max(axis=0) >= SATURATED
         lights = _find_light(data[:, :cells], fps, width, height, sensor, src.shutter, clipped)
         found = [StreamData(StreamSignal(values, sensor, src.readout * (centres + 0.5) / height, fps, src.shutter),
-                            roi, n, (width, height), True, note, light_onsets=onsets)
-                 for values, roi, centres, note, onsets in lights]
+                            roi, n, (width, height), True, note, light_onsets=onsets, light_score=score)
+                 for values, roi, centres, note, onsets, score in lights]
         return replace(found[0], alternatives=tuple(found[1:]))
     values, centres = region_signal(data, src, fps, size_px)
     offset = src.readout * (centres + 0.5) / height
@@ -285,7 +286,8 @@ def _find_light(grid: np.ndarray, fps: float, width: int, height: int, sensor: n
     """(N, gy*gx) cell means -> candidate lights, best first: (N, R) signal of a group of cells per grid row,
     region (px), (R,) row centres (px), a note ("" when cells with light pulses were found; else what
     the search saw, and the one candidate is the cell that flashed most, so that the refusal and the plot
-    show it) and (P,) the onsets (sensor frames) of its pulses in the cell that leads the group.
+    show it), (P,) the onsets (sensor frames) of its flashes in the cell that leads the group, and how clearly
+    it flashes (its lead cell's score over the best's, 1 for the best).
 
     The pulse length is not assumed: each candidate cell's pulses are fitted with their own length, from
     1.5 frames to :data:`LONGEST_PULSE_S`. Cells whose pulses come at the same frames are one candidate
@@ -315,19 +317,20 @@ def _find_light(grid: np.ndarray, fps: float, width: int, height: int, sensor: n
     for c in candidates:
         cell = StreamSignal(grid[:, c:c + 1], sensor, np.zeros(1), fps, shutter)
         det = detect_pulses(cell, quick=True)
-        if len(det.pulses) < 2:
+        if not det.pulses:
             continue
         amps = np.array([p.amplitude for p in det.pulses])
         light = light_pulses((det.ends - det.onsets) / fps, np.full(len(amps), fps), amps)  # one light, one length
-        if light.sum() >= 2:
-            score[c] = amps[light].min() / sigma[c]
-            onsets[int(c)] = det.onsets[light]
+        # Two pulses of one length (start and stop) look like the light; one may be half hidden by a person,
+        # so a cell with one counts for less. The other stream decides (all its flashes' times count).
+        score[c] = amps[light].min() / sigma[c] * (1.0 if light.sum() >= 2 else 0.25)
+        onsets[int(c)] = det.onsets
     if score.max() <= 0:
         best = int(np.argmax(resid.max(axis=0) / sigma))
         note = (f"no part of the frame flashed at least twice with flat pulses of one length (searched "
                 f"{len(candidates)} of {gx * gy} grid cells with flashes over 8 noise sigmas, lengths "
                 f"1.5 frames to {LONGEST_PULSE_S:g} s); shown: the cell that flashed most")
-        return [(*_cells_signal(grid, np.array([best]), width, height), note, np.zeros(0))]
+        return [(*_cells_signal(grid, np.array([best]), width, height), note, np.zeros(0), 1.0)]
     out = []
     left = {c for c in onsets}
     while left and len(out) < most:
@@ -338,7 +341,8 @@ def _find_light(grid: np.ndarray, fps: float, width: int, height: int, sensor: n
                          and _same_times(onsets[c], onsets[lead])]
             same = unclipped or same
         left -= set(same) | {c for c in left if _within(onsets[c], onsets[lead])}
-        out.append((*_cells_signal(grid, np.array(sorted(same)), width, height), "", onsets[lead]))
+        out.append((*_cells_signal(grid, np.array(sorted(same)), width, height), "", onsets[lead],
+                    float(score[lead] / score.max())))
     return out
 
 
