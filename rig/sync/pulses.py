@@ -106,6 +106,8 @@ class Pulse:
         amplitude: grey levels of a fully lit frame above the baseline.
         residual: RMS misfit of the pulse model, grey levels.
         first_frame, last_frame: sensor frames of the first and last frame above the threshold.
+        worst_frame: largest misfit of one frame (bands averaged), grey levels: a person passing in front
+            of a long pulse spoils a few frames, which the RMS over many frames hides.
     """
 
     onset: float
@@ -115,6 +117,7 @@ class Pulse:
     residual: float
     first_frame: int
     last_frame: int
+    worst_frame: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -130,6 +133,7 @@ class PulseDetection:
     # Per pulse: (first, last lit frame index into the signal, lowest, highest sensor frame its fit may use).
     windows: tuple[tuple[int, int, int | None, int | None], ...] = ()
     pulse_frames: float | None = None  # the length the pulses were fitted with (None: each its own)
+    band_noise: float = 0.0  # robust sigma of one band's signal about its baseline, grey levels
 
     @property
     def onsets(self) -> np.ndarray:
@@ -222,7 +226,7 @@ def detect_pulses(signal: StreamSignal, *, pulse_frames: float | None = None,
             pulses.append(pulse)
             windows.append((first, last, lo, hi))
     return PulseDetection(tuple(pulses), noise, threshold, baseline, largest, tuple(rejected), tuple(windows),
-                          pulse_frames)
+                          pulse_frames, band_noise)
 
 
 def _odd_window(frames: float, n: int) -> int:
@@ -243,6 +247,10 @@ def _not_a_pulse(pulse: Pulse, band_noise: float, pulse_frames: float | None) ->
     if pulse.residual > misfit:
         return (f"not a flat pulse (misfit {pulse.residual:.2f} grey levels, a pulse fits within {misfit:.2f}): "
                 "something moving in the region, or a person in front of the light")
+    worst = max(8.0 * band_noise, 0.3 * pulse.amplitude)
+    if pulse.worst_frame > worst:
+        return (f"not a flat pulse (a frame {pulse.worst_frame:.1f} grey levels off the fit, a pulse {pulse.amplitude:.1f} "
+                f"high fits within {worst:.1f}): a person in front of the light for part of it")
     if pulse_frames is not None:
         lit = pulse.last_frame - pulse.first_frame + 1
         if abs(lit - pulse_frames) > 2.0:
@@ -305,7 +313,18 @@ def fit_pulse(signal: StreamSignal, first: int, last: int, pulse_frames: float |
     length = float(lengths_f[best_len[near]])
     return Pulse(onset=onset, end=onset + length, onset_uncertainty=(hi - lo) / 2.0 + fine_on / 2.0,
                  amplitude=float(amp_f[near, best_len[near]]), residual=float(res_f[near, best_len[near]]),
-                 first_frame=int(k0), last_frame=int(k1))
+                 first_frame=int(k0), last_frame=int(k1), worst_frame=_worst_frame(y, t, win, s, onset, length))
+
+
+def _worst_frame(y: np.ndarray, t: np.ndarray, win: np.ndarray, shutter: float, onset: float, length: float) -> float:
+    """(M, B) samples and one pulse -> the largest misfit of one frame, bands averaged, grey levels."""
+    ov = overlap_fraction(onset, length, win, shutter)  # (M, B)
+    resid = np.empty_like(y)
+    for b in range(y.shape[1]):
+        X = np.stack([np.ones(len(y)), t[:, b], ov[:, b]], axis=1)
+        coef = np.linalg.lstsq(X, y[:, b], rcond=None)[0]
+        resid[:, b] = y[:, b] - X @ coef
+    return float(np.abs(resid.mean(axis=1)).max())
 
 
 def _gap(x: float, shutter: float, offset: float) -> tuple[float, float] | None:
@@ -345,7 +364,9 @@ def length_profile(signal: StreamSignal, detection: PulseDetection, i: int, leng
     chunk = max(1, int(2e6 // max(1, len(ons) * y.size)))
     prof = np.concatenate([_grid(y, t, win, signal.shutter, ons, lengths_frames[j:j + chunk])[0].min(axis=0)
                            for j in range(0, len(lengths_frames), chunk)])
-    sigma2 = max(float(prof.min()) / max(y.size - 4, 1), 1e-6)
+    # The noise: the fit's own misfit, but never less than the band's noise about its baseline (a model that
+    # fits a few frames exactly, as a short shutter allows, would otherwise make any other length "impossible").
+    sigma2 = max(float(prof.min()) / max(y.size - 4, 1), detection.band_noise ** 2, 0.25)
     return prof, sigma2
 
 
@@ -399,38 +420,52 @@ def measure_length(streams: list[tuple[str, StreamSignal, PulseDetection]], *, r
                    frame_tol: float = 0.3, prefer_s: float | None = None) -> PulseLength | None:
     """Pulses fitted each with its own length (``detect_pulses(..., pulse_frames=None)``) -> their common length.
 
-    Bumps of quite another length than the light's (:func:`light_pulses`) are set aside as strays. The misfit of every pulse of every stream against the length (in seconds; both cameras see the same light)
-    is summed, each in units of its own noise, and the length with the least is taken; a pulse whose own
-    length lies more than ``max(rel_tol * length, frame_tol frames)`` beyond its own uncertainty from it
-    does not agree. None when no stream has a pulse.
+    Each pulse's misfit against the length (in seconds; both cameras see the same light) gives the interval
+    of lengths that fit it (wide where its edges fall between exposures, or where a pulse under two frames
+    lights no frame fully and length trades off against height). The light's pulses are the largest group
+    whose intervals, widened by ``max(25 %, 1 frame)``, share a length; the others are strays (bumps of
+    another length: not the light). Over the group the misfits are summed, each in units of its own noise,
+    and the length with the least is taken; a pulse whose interval misses it by more than
+    ``max(rel_tol * length, frame_tol frames)`` does not agree. None when no stream has a pulse.
     """
     items = [(name, sig, det, i) for name, sig, det in streams for i in range(len(det.pulses))]
     if not items:
         return None
-    own_all = np.array([(det.pulses[i].end - det.pulses[i].onset) / sig.fps for _, sig, det, i in items])
-    light = light_pulses(own_all, np.array([sig.fps for _, sig, _, _ in items]),
-                         np.array([det.pulses[i].amplitude for _, _, det, i in items]), prefer_s)
-    strays = tuple((name, det.pulses[i].first_frame, det.pulses[i].last_frame, float(own_all[j]))
-                   for j, (name, _, det, i) in enumerate(items) if not light[j])
-    items = [it for it, keep in zip(items, light, strict=True) if keep]
-    own = own_all[light].tolist()
-    fastest = max(sig.fps for _, sig, _, _ in items)
-    lo_s = max(0.2 / fastest, min(own) - 1.0 / fastest)
-    hi_s = max(own) + 1.0 / fastest
+    own = np.array([(det.pulses[i].end - det.pulses[i].onset) / sig.fps for _, sig, det, i in items])
+    fps = np.array([sig.fps for _, sig, _, _ in items])
+    amp = np.array([det.pulses[i].amplitude for _, _, det, i in items])
+    fastest = float(fps.max())
 
-    def total(grid_s: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
-        profs = []
-        for _, sig, det, i in items:
+    def profiles(grid_s: np.ndarray, which: list[int]) -> list[np.ndarray]:
+        out = []
+        for j in which:
+            _, sig, det, i = items[j]
             prof, sigma2 = length_profile(sig, det, i, grid_s * sig.fps)
-            profs.append(prof / sigma2)
-        return np.sum(profs, axis=0), profs
+            out.append(prof / sigma2)
+        return out
 
-    coarse = np.arange(lo_s, hi_s + 1e-9, 0.05 / fastest)
-    tot, profs = total(coarse)
+    coarse = np.arange(max(0.2 / fastest, float(own.min()) - 1.0 / fastest), float(own.max()) + 1.0 / fastest + 1e-9,
+                       0.05 / fastest)
+    profs = profiles(coarse, list(range(len(items))))
+    lo = np.array([min(float(coarse[p <= p.min() + 9.0].min()), o) for p, o in zip(profs, own, strict=True)])
+    hi = np.array([max(float(coarse[p <= p.min() + 9.0].max()), o) for p, o in zip(profs, own, strict=True)])
+    # The light: the most pulses whose intervals (widened) hold one length; ties: nearer the given length, brighter.
+    best_key: tuple[float, float, float] | None = None
+    members = np.zeros(len(items), dtype=bool)
+    for c in np.unique(np.concatenate([own, lo, hi])):
+        tol = np.maximum(0.25 * c, 1.0 / fps)
+        inside = (lo - tol <= c) & (c <= hi + tol)
+        key = (float(inside.sum()), -abs(c - prefer_s) if prefer_s is not None else 0.0, float(amp[inside].sum()))
+        if best_key is None or key > best_key:
+            best_key, members = key, inside
+    strays = tuple((items[j][0], items[j][2].pulses[items[j][3]].first_frame,
+                    items[j][2].pulses[items[j][3]].last_frame, float(own[j])) for j in np.flatnonzero(~members))
+    idx = [int(j) for j in np.flatnonzero(members)]
+    tot = np.sum([profs[j] for j in idx], axis=0)
     best = float(coarse[int(np.argmin(tot))])
     fine = np.arange(best - 0.1 / fastest, best + 0.1 / fastest + 1e-9, 0.005 / fastest)
     fine = fine[fine > 0]
-    tot_f, _ = total(fine)
+    tot_f = np.sum(profiles(fine, idx), axis=0)
     pulse_s = float(fine[int(np.argmin(tot_f))])
     ok = fine[tot_f <= tot_f.min() + 9.0]
     unc = max(float(ok.max() - ok.min()) / 2.0, 0.0025 / fastest)
@@ -438,13 +473,12 @@ def measure_length(streams: list[tuple[str, StreamSignal, PulseDetection]], *, r
         ok = coarse[tot <= tot.min() + 9.0]
         unc = float(ok.max() - ok.min()) / 2.0
     per_pulse, outliers = [], []
-    for j, ((name, sig, det, i), prof) in enumerate(zip(items, profs, strict=True)):
-        inside = coarse[prof <= prof.min() + 9.0]
-        own_s = own[j]
-        own_unc = max(float(inside.max() - inside.min()) / 2.0, 0.025 / fastest)
-        per_pulse.append((name, i + 1, own_s, own_unc))
-        if abs(own_s - pulse_s) > own_unc + unc + max(rel_tol * pulse_s, frame_tol / sig.fps):
-            outliers.append(j)
+    for k, j in enumerate(idx):
+        name, _, _, i = items[j]
+        per_pulse.append((name, i + 1, float(own[j]), max(float(hi[j] - lo[j]) / 2.0, 0.025 / fastest)))
+        tight = max(rel_tol * pulse_s, frame_tol / fps[j]) + unc
+        if not lo[j] - tight <= pulse_s <= hi[j] + tight:
+            outliers.append(k)
     return PulseLength(pulse_s, unc, tuple(per_pulse), tuple(outliers), strays)
 
 

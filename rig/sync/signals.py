@@ -222,7 +222,8 @@ def region_signal(crops: np.ndarray, src: SignalSource, fps: float, size_px: tup
     data = crops.astype(np.float32)
     ring = ~inner & good
     use_ring = src.surround and bool(ring.any())
-    background = data[:, ring].mean(axis=1) if use_ring else np.zeros(len(data), np.float32)
+    # The median of the ring: a person or a shadow entering part of it moves it less than the mean.
+    background = np.median(data[:, ring], axis=1) if use_ring else np.zeros(len(data), np.float32)
     use = _light_pixels(data, good & inner, background, fps)
     bands, centres = [], []
     for a, b in _band_rows(y, h, src.bands):
@@ -233,7 +234,7 @@ def region_signal(crops: np.ndarray, src: SignalSource, fps: float, size_px: tup
         if use_ring and src.readout > 0:
             rows_ring = ring[a - y0:b - y0]
             if rows_ring.sum() >= 2:  # the ring's pixels read out with this band
-                bg = data[:, a - y0:b - y0][:, rows_ring].mean(axis=1)
+                bg = np.median(data[:, a - y0:b - y0][:, rows_ring], axis=1)
         bands.append(data[:, a - y0:b - y0][:, m].mean(axis=1) - bg)
         centres.append((a + b - 1) / 2.0)
     return np.stack(bands, axis=1), np.array(centres)

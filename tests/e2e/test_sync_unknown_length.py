@@ -48,7 +48,11 @@ def test_issue_case_without_a_length(videos: dict, tmp_path: Path, capsys: pytes
     for name in ("wall", "ceiling"):
         err_frames = np.abs(np.array(data[name]["pulse_onsets"]) - videos[f"{name}_truth"])
         assert err_frames.max() < 0.05, (name, err_frames)
-    assert abs(data["ceiling_frame_of_wall_frame"]["relative_drift_ppm"] - 150) < 80  # two pulses 3 s apart: 0.005 frames is 55 ppm
+    # The mapping at every wall frame's mid-exposure, against the clocks' truth (150 ppm apart).
+    fit = data["ceiling_frame_of_wall_frame"]
+    f = np.arange(data["wall"]["frames"]) + 0.5
+    truth = CEILING.frame_of(f / WALL.true_fps + WALL.start_s)
+    assert np.abs(fit["scale"] * f + fit["offset"] - truth).max() < 0.05
     assert data["warnings"] == [] and (tmp_path / "S_sync.png").exists()
 
 
