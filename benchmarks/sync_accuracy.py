@@ -21,6 +21,7 @@ import json
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -97,26 +98,27 @@ def main() -> int:
     args = ap.parse_args()
     out = Path(args.out)
     rates = [(25.0, 30.0), (30.0, 25.0), (25.0, 50.0), (60.0, 30.0), (50.0, 60.0)]
-    grid = list(itertools.product(rates, [None, 1.5], [1.0, 0.35], [False, True], [1.5]))
+    grid: list[tuple[Any, ...]] = list(itertools.product(rates, [None, 1.5], [1.0, 0.35], [False, True], [1.5]))
     # Noisier cameras (grey levels of sensor noise, 1.5 by default).
     grid += [((25.0, 30.0), None, 1.0, False, 4.0), ((25.0, 30.0), None, 0.35, False, 4.0)]
     grid = [(*g, 1) for g in grid]
     # A short train of three pulses at each mark: the short shutter's gaps cut each other down.
     grid += [(r, None, 0.35, lossy, 1.5, 3) for r in rates for lossy in (False, True)]
-    full = [(*g, "", None) for g in grid]
+    known: list[tuple[Any, ...]] = [(*g, "", None) for g in grid]
     # Pulses of unknown length: 1.5 frames of the slower camera, 0.12, 0.2 and 1 s; regions or none.
-    unknown = []
-    for k, length in enumerate(["slow1.5", 0.12, 0.2, 1.0]):
+    unknown: list[tuple[Any, ...]] = []
+    lengths: list[str | float] = ["slow1.5", 0.12, 0.2, 1.0]
+    for k, length in enumerate(lengths):
         for j, (mode, sh, lossy, train) in enumerate((("auto", 1.0, False, 1), ("roi", 1.0, True, 1),
                                                        ("auto", 0.35, True, 3), ("roi", 0.35, False, 1))):
             wf, cf = rates[(k + j) % len(rates)]
             pulse_s = 1.5 / min(wf, cf) if length == "slow1.5" else float(length)
             unknown.append(((wf, cf), None, sh, lossy, 1.5, train, mode, pulse_s))
     if args.quick:
-        full = full[::4]
+        known = known[::4]
     if args.unknown_only:
-        full = []
-    grid_all = full + unknown
+        known = []
+    grid_all = known + unknown
     rows = []
     refusals: list[str] = []
     for seed, ((wf, cf), pf, sh, lossy, noise, train, mode, pulse_s) in enumerate(grid_all):
@@ -150,10 +152,11 @@ def main() -> int:
                   f"{sorted({round(float(r['pulse_s']), 3) for r in sel})} s); worst length error "
                   f"{max(abs(float(r['length_err_pct'])) for r in sel):.2f} %, worst wall onset "
                   f"{max(r['wall_onset_err'] for r in sel):.4f}, worst ceiling beyond stated "
-                  f"{max(r['ceiling_beyond_stated'] for r in sel):+.4f}, worst mapping {max(r['map_err'] for r in sel):.4f}")
+                  f"{max(r['ceiling_beyond_stated'] for r in sel):+.4f}, worst mapping "
+                  f"{max(r['map_err'] for r in sel):.4f}")
     covered = sum("not a flat pulse" in r or "different numbers" in r for r in refusals)
-    print(f"refused {len(refusals)} of {len(grid_all)} takes ({covered} with a pulse not seen or not pulse-shaped in one "
-          "stream: the simulated person passes between the ceiling camera and the light)")
+    print(f"refused {len(refusals)} of {len(grid_all)} takes ({covered} with a pulse not seen or not pulse-shaped in "
+          "one stream: the simulated person passes between the ceiling camera and the light)")
     return 0
 
 

@@ -75,7 +75,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "sync", help="align a take's wall and ceiling videos from the light pulses (sync JSON + plot)",
         description="Finds the light pulses in both videos to a fraction of a frame, pairs them and fits "
-                    "ceiling_frame = scale * wall_frame + offset; the pulse length is measured (pulse_s_measured). Writes "
+                    "ceiling_frame = scale * wall_frame + offset; the pulse length is measured (pulse_s_measured). "
+                    "Writes "
                     "SYNC.json and SYNC_sync.png (the plot also when refused). Given a "
                     "session folder, syncs every take (or --take) with the session's camera settings into "
                     "SESSION/processed/<take>/sync.json. A missing pulse, an extra flash or frames dropped "

@@ -309,7 +309,8 @@ def _pick_lights(walls: list[StreamData], ceilings: list[StreamData]) -> tuple[S
 
     The light is the one thing both cameras see flash at the same moments: the pair with the most pulses
     that line up (one shift, within 0.75 frames plus 0.2 % of the time between them), plus how clearly each
-    flashes (up to one each), is taken; a bump left over is refused later, with its stream and frames. A stream with a region given has one candidate.
+    flashes (up to one each), is taken; a bump left over is refused later, with its stream and frames. A
+    stream with a region given has one candidate.
     """
     if len(walls) == 1 and len(ceilings) == 1:
         return walls[0], ceilings[0]

@@ -249,8 +249,8 @@ def _not_a_pulse(pulse: Pulse, band_noise: float, pulse_frames: float | None) ->
                 "something moving in the region, or a person in front of the light")
     worst = max(8.0 * band_noise, 0.3 * pulse.amplitude)
     if pulse.worst_frame > worst:
-        return (f"not a flat pulse (a frame {pulse.worst_frame:.1f} grey levels off the fit, a pulse {pulse.amplitude:.1f} "
-                f"high fits within {worst:.1f}): a person in front of the light for part of it")
+        return (f"not a flat pulse (a frame {pulse.worst_frame:.1f} grey levels off the fit, a pulse "
+                f"{pulse.amplitude:.1f} high fits within {worst:.1f}): a person in front of the light for part of it")
     if pulse_frames is not None:
         lit = pulse.last_frame - pulse.first_frame + 1
         if abs(lit - pulse_frames) > 2.0:

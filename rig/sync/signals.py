@@ -277,13 +277,16 @@ def _sensor_frames(src: SignalSource, n: int) -> np.ndarray:
     return ts.sensor_frame - ts.sensor_frame[0]
 
 
+#: A candidate light: signal, region, row centres, note, its flashes' onsets, how clearly it flashes.
+Light = tuple[np.ndarray, tuple[int, int, int, int], np.ndarray, str, np.ndarray, float]
+
 #: Longest pulse the light is searched for without a region (seconds); the running median that finds the
 #: flashes spans 2.5 times it, so a pulse of that length stays under half of its window.
 LONGEST_PULSE_S = 2.0
 
 
 def _find_light(grid: np.ndarray, fps: float, width: int, height: int, sensor: np.ndarray, shutter: float,
-                clipped: np.ndarray | None = None, most: int = 64) -> list[tuple[np.ndarray, tuple[int, int, int, int], np.ndarray, str, np.ndarray]]:
+                clipped: np.ndarray | None = None, most: int = 64) -> list[Light]:
     """(N, gy*gx) cell means -> candidate lights, best first: (N, R) signal of a group of cells per grid row,
     region (px), (R,) row centres (px), a note ("" when cells with light pulses were found; else what
     the search saw, and the one candidate is the cell that flashed most, so that the refusal and the plot
@@ -332,7 +335,7 @@ def _find_light(grid: np.ndarray, fps: float, width: int, height: int, sensor: n
                 f"{len(candidates)} of {gx * gy} grid cells with flashes over 8 noise sigmas, lengths "
                 f"1.5 frames to {LONGEST_PULSE_S:g} s); shown: the cell that flashed most")
         return [(*_cells_signal(grid, np.array([best]), width, height), note, np.zeros(0), 1.0)]
-    out = []
+    out: list[Light] = []
     left = {c for c in onsets}
     while left and len(out) < most:
         lead = max(left, key=lambda c: score[c])

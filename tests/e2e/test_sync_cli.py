@@ -184,7 +184,8 @@ def test_no_pulse_at_all(sim_session: Path, frames: dict[str, np.ndarray], tmp_p
 def test_bad_options_and_files(sim_session: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     raw = sim_session / "raw" / "take01"
     out = tmp_path / "sync.json"
-    err = refused(capsys, [*sync_args(sim_session, raw / "wall.mkv", raw / "ceiling.mkv", out), "--pulse-s", "x"], out, cause=False)
+    err = refused(capsys, [*sync_args(sim_session, raw / "wall.mkv", raw / "ceiling.mkv", out), "--pulse-s", "x"], out,
+                  cause=False)
     assert "--pulse-s" in err
     err = refused(capsys, ["sync", str(raw / "wall.mkv"), str(raw / "ceiling.mkv"), "--out", str(out),
                            "--wall-roi", "5000", "0", "10", "10"], out, cause=False)

@@ -7,7 +7,9 @@ the whole scene a little; small videos written through the real codecs.
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -117,3 +119,19 @@ def test_each_refusal_names_the_stream_the_pulse_and_the_likely_cause(
                   tmp_path / "d.json")
     assert "ceiling pulse 2" in err and ("likely cause: wrong pulse length" in err
                                          or "likely cause: a person in front of the light" in err), err
+
+
+def test_session_refusal_plots_next_to_its_sync_json(sim_session: Path, tmp_path: Path, edit_manifest: Any,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    session = tmp_path / "s"
+    shutil.copytree(sim_session, session, ignore=shutil.ignore_patterns("processed"))
+
+    def elsewhere(data: dict[str, Any]) -> None:  # the wall's region drawn where the light is not
+        data["cameras"]["wall"]["pulse_roi_px"] = [2, 2, 12, 12]
+
+    edit_manifest(session, elsewhere)
+    code, _, err = run(capsys, [str(session)])
+    plot = session / "processed" / "take01" / "sync_sync.png"
+    assert code == 2 and "wall (" in err and "no light pulse found" in err and "likely cause" in err, err
+    assert f"signals plotted in {plot}" in err and plot.stat().st_size > 10_000
+    assert not (session / "processed" / "take01" / "sync.json").exists()
