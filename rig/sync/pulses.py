@@ -355,7 +355,8 @@ def _fit_window(signal: StreamSignal, first: int, last: int, lo_frame: int | Non
 def length_profile(signal: StreamSignal, detection: PulseDetection, i: int, lengths_frames: np.ndarray,
                    onset_span: float = 1.2, onset_step: float = 0.02) -> tuple[np.ndarray, float]:
     """Pulse ``i``'s misfit against its length: (L,) lengths in frames -> (L,) best SSE over onsets, and the
-    SSE's noise variance per sample (the best fit's SSE over its degrees of freedom)."""
+    SSE's noise variance per sample (the pulse's best fit's SSE over its degrees of freedom, at least the
+    band's noise)."""
     first, last, lo, hi = detection.windows[i]
     y, t, win, _, _ = _fit_window(signal, first, last, lo, hi)
     centre = detection.pulses[i].onset
@@ -366,7 +367,9 @@ def length_profile(signal: StreamSignal, detection: PulseDetection, i: int, leng
                            for j in range(0, len(lengths_frames), chunk)])
     # The noise: the fit's own misfit, but never less than the band's noise about its baseline (a model that
     # fits a few frames exactly, as a short shutter allows, would otherwise make any other length "impossible").
-    sigma2 = max(float(prof.min()) / max(y.size - 4, 1), detection.band_noise ** 2, 0.25)
+    # The best fit is the pulse's own (its length free), whatever lengths are asked about here.
+    own_sse = detection.pulses[i].residual ** 2 * y.size
+    sigma2 = max(min(own_sse, float(prof.min())) / max(y.size - 4, 1), detection.band_noise ** 2, 0.25)
     return prof, sigma2
 
 
@@ -403,6 +406,8 @@ class PulseLength:
         outliers: indices into ``per_pulse`` of pulses whose own length is not ``pulse_s``.
         strays: (stream, first, last sensor frame, own length s) of bumps fitted as pulses but of another length
             than the light's (not the light).
+        misfit_at_prefer: the summed misfit at the preferred (given) length over the least, in units of each
+            pulse's noise (about 9 or less: the data cannot tell them apart).
     """
 
     pulse_s: float
@@ -410,6 +415,7 @@ class PulseLength:
     per_pulse: tuple[tuple[str, int, float, float], ...]
     outliers: tuple[int, ...]
     strays: tuple[tuple[str, int, int, float], ...] = ()
+    misfit_at_prefer: float | None = None  # how much worse the preferred (given) length fits, in noise units
 
     def describe(self, i: int) -> str:
         name, k, length, unc = self.per_pulse[i]
@@ -479,7 +485,10 @@ def measure_length(streams: list[tuple[str, StreamSignal, PulseDetection]], *, r
         tight = max(rel_tol * pulse_s, frame_tol / fps[j]) + unc
         if not lo[j] - tight <= pulse_s <= hi[j] + tight:
             outliers.append(k)
-    return PulseLength(pulse_s, unc, tuple(per_pulse), tuple(outliers), strays)
+    at_prefer = None
+    if prefer_s is not None and prefer_s > 0:
+        at_prefer = max(0.0, float(np.sum(profiles(np.array([prefer_s]), idx))) - float(tot_f.min()))
+    return PulseLength(pulse_s, unc, tuple(per_pulse), tuple(outliers), strays, at_prefer)
 
 
 def _grid(y: np.ndarray, t: np.ndarray, win: np.ndarray, shutter: float, ons: np.ndarray, lengths: np.ndarray
