@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from scipy.ndimage import median_filter
+from scipy.stats import trim_mean
 from tqdm import tqdm
 
 from nlos_core.atomic import atomic_path
@@ -222,8 +223,9 @@ def region_signal(crops: np.ndarray, src: SignalSource, fps: float, size_px: tup
     data = crops.astype(np.float32)
     ring = ~inner & good
     use_ring = src.surround and bool(ring.any())
-    # The median of the ring: a person or a shadow entering part of it moves it less than the mean.
-    background = np.median(data[:, ring], axis=1) if use_ring else np.zeros(len(data), np.float32)
+    # The ring's mean over its middle half of levels: a person or a shadow entering part of it moves it less
+    # than the plain mean, and unlike the median it still averages away the grey levels' rounding.
+    background = trim_mean(data[:, ring], 0.25, axis=1) if use_ring else np.zeros(len(data), np.float32)
     use = _light_pixels(data, good & inner, background, fps)
     bands, centres = [], []
     for a, b in _band_rows(y, h, src.bands):
@@ -234,7 +236,7 @@ def region_signal(crops: np.ndarray, src: SignalSource, fps: float, size_px: tup
         if use_ring and src.readout > 0:
             rows_ring = ring[a - y0:b - y0]
             if rows_ring.sum() >= 2:  # the ring's pixels read out with this band
-                bg = np.median(data[:, a - y0:b - y0][:, rows_ring], axis=1)
+                bg = trim_mean(data[:, a - y0:b - y0][:, rows_ring], 0.25, axis=1)
         bands.append(data[:, a - y0:b - y0][:, m].mean(axis=1) - bg)
         centres.append((a + b - 1) / 2.0)
     return np.stack(bands, axis=1), np.array(centres)
@@ -243,21 +245,28 @@ def region_signal(crops: np.ndarray, src: SignalSource, fps: float, size_px: tup
 def _light_pixels(data: np.ndarray, inner: np.ndarray, background: np.ndarray, fps: float) -> np.ndarray:
     """(N, h, w) frames, (h, w) candidate pixels -> (h, w) bool: the pixels the light brightens.
 
+    The light's flashes are the two (a second apart or more) of most nearly equal height, the higher the
+    better: a person passing through the region makes one bump, often higher, and not twice the same.
     Falls back to every candidate pixel when no two flashes stand out.
     """
     if not inner.any():
         return inner
     s = data[:, inner].mean(axis=1) - background
     n = len(s)
-    window = min(max(5, round(2.0 * fps) | 1), n - (1 - n % 2))
+    window = min(max(5, round(2.5 * LONGEST_PULSE_S * fps) | 1), n - (1 - n % 2))
     resid = s - median_filter(s, size=window, mode="nearest")
-    order = np.argsort(-resid)
-    first = int(order[0])
-    far = [int(k) for k in order[1:] if abs(int(k) - first) > max(fps, 3)]
-    if not far or resid[far[0]] <= 0:
+    peaks: list[int] = []
+    for k in np.argsort(-resid)[:n]:
+        if resid[k] <= 0 or len(peaks) >= 8:
+            break
+        if all(abs(int(k) - p) > max(fps, 3) for p in peaks):
+            peaks.append(int(k))
+    if len(peaks) < 2:
         return inner
-    level = 0.5 * min(resid[first], resid[far[0]])
-    lit = resid > level
+    pairs = [(min(resid[a], resid[b]), max(resid[a], resid[b])) for i, a in enumerate(peaks) for b in peaks[i + 1:]]
+    low, high = max(pairs, key=lambda p: p[0] * (p[0] / p[1]) ** 4)
+    level = 0.5 * low
+    lit = (resid > level) & (resid < 1.5 * high)  # not the frames of a much higher bump
     dark = np.abs(resid) < 0.25 * level
     if lit.sum() < 2 or dark.sum() < 2:
         return inner
