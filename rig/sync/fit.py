@@ -345,10 +345,11 @@ def _choose_length(measured: PulseLength, pulse_s: float | None, source: str, st
     slow_fps = min(s.fps for s in streams)
     here = f"pulses here last {measured.pulse_s:.3f} s"
     # The given length is wrong when it is off by more than 10 % or half a frame and the data can tell: it
-    # fits clearly worse (a pulse under a frame, lighting no frame fully, fits a range of lengths).
+    # fits clearly worse (a pulse under two frames, lighting no frame fully, fits a range of lengths; a lossy
+    # codec's errors are not independent, so "clearly" is 100 noise units, not 9).
     differs = (pulse_s is not None and abs(measured.pulse_s - pulse_s) > max(
         2.0 * measured.uncertainty_s, min(0.1 * pulse_s, 0.5 / slow_fps))
-        and (measured.misfit_at_prefer is None or measured.misfit_at_prefer > 25.0))
+        and (measured.misfit_at_prefer is None or measured.misfit_at_prefer > 100.0))
     if measured.outliers:
         odd = "; ".join(measured.describe(i) for i in measured.outliers[:3])
         seen = ", ".join(f"{name} {k}: {length:.3f} s" for name, k, length, _ in measured.per_pulse)
