@@ -26,7 +26,7 @@ import numpy as np
 from nlos_core.config import to_plain
 from nlos_core.errors import UserError
 from rig.sync.io import FrameIndex
-from rig.sync.pulses import PulseConfig, PulseDetection, PulseLength, detect_pulses, measure_length
+from rig.sync.pulses import CLEAR_MISFIT, PulseConfig, PulseDetection, PulseLength, detect_pulses, measure_length
 from rig.sync.signals import SignalSource, StreamData, read_signal
 
 log = logging.getLogger(__name__)
@@ -349,7 +349,7 @@ def _choose_length(measured: PulseLength, pulse_s: float | None, source: str, st
     # codec's errors are not independent, so "clearly" is 100 noise units, not 9).
     differs = (pulse_s is not None and abs(measured.pulse_s - pulse_s) > max(
         2.0 * measured.uncertainty_s, min(0.1 * pulse_s, 0.5 / slow_fps))
-        and (measured.misfit_at_prefer is None or measured.misfit_at_prefer > 100.0))
+        and (measured.misfit_at_prefer is None or measured.misfit_at_prefer > CLEAR_MISFIT))
     if measured.outliers:
         odd = "; ".join(measured.describe(i) for i in measured.outliers[:3])
         seen = ", ".join(f"{name} {k}: {length:.3f} s" for name, k, length, _ in measured.per_pulse)

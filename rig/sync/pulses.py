@@ -422,6 +422,19 @@ class PulseLength:
         return f"{name} pulse {k} lasts {length:.3f} s (±{unc:.3f})"
 
 
+CLEAR_MISFIT = 100.0
+"""Misfit, in units of a pulse's own noise, by which the data clearly exclude a length (lossy codecs: not 9)."""
+
+
+def _intervals(grid_s: np.ndarray, profs: list[np.ndarray], own: np.ndarray, within: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Per pulse, the lengths whose misfit is within ``within`` noise units of its best (and its own length):
+    (K,) lo, (K,) hi seconds."""
+    lo = np.array([min(float(grid_s[p <= p.min() + within].min()), o) for p, o in zip(profs, own, strict=True)])
+    hi = np.array([max(float(grid_s[p <= p.min() + within].max()), o) for p, o in zip(profs, own, strict=True)])
+    return lo, hi
+
+
 def measure_length(streams: list[tuple[str, StreamSignal, PulseDetection]], *, rel_tol: float = 0.05,
                    frame_tol: float = 0.3, prefer_s: float | None = None) -> PulseLength | None:
     """Pulses fitted each with its own length (``detect_pulses(..., pulse_frames=None)``) -> their common length.
@@ -453,8 +466,11 @@ def measure_length(streams: list[tuple[str, StreamSignal, PulseDetection]], *, r
     coarse = np.arange(max(0.2 / fastest, float(own.min()) - 1.0 / fastest), float(own.max()) + 1.0 / fastest + 1e-9,
                        0.05 / fastest)
     profs = profiles(coarse, list(range(len(items))))
-    lo = np.array([min(float(coarse[p <= p.min() + 9.0].min()), o) for p, o in zip(profs, own, strict=True)])
-    hi = np.array([max(float(coarse[p <= p.min() + 9.0].max()), o) for p, o in zip(profs, own, strict=True)])
+    lo, hi = _intervals(coarse, profs, own, 9.0)
+    # Whether a pulse disagrees is judged on the lengths it clearly excludes: 100 noise units, as for a given
+    # length (fit.py), since a lossy codec's errors are not independent. Under a short shutter a pulse of under two
+    # frames that lit one exposure excludes little, yet its 9-unit interval can be a few ms wide.
+    lo_clear, hi_clear = _intervals(coarse, profs, own, CLEAR_MISFIT)
     # The light: the most pulses whose intervals (widened) hold one length; ties: nearer the given length, brighter.
     best_key: tuple[float, float, float] | None = None
     members = np.zeros(len(items), dtype=bool)
@@ -483,7 +499,7 @@ def measure_length(streams: list[tuple[str, StreamSignal, PulseDetection]], *, r
         name, _, _, i = items[j]
         per_pulse.append((name, i + 1, float(own[j]), max(float(hi[j] - lo[j]) / 2.0, 0.025 / fastest)))
         tight = max(rel_tol * pulse_s, frame_tol / fps[j]) + unc
-        if not lo[j] - tight <= pulse_s <= hi[j] + tight:
+        if not lo_clear[j] - tight <= pulse_s <= hi_clear[j] + tight:
             outliers.append(k)
     at_prefer = None
     if prefer_s is not None and prefer_s > 0:
@@ -519,6 +535,17 @@ def _grid(y: np.ndarray, t: np.ndarray, win: np.ndarray, shutter: float, ons: np
     return sse, coef[..., 2].mean(-1), np.sqrt(sse / y.size)
 
 
-__all__ = ["Pulse", "PulseConfig", "PulseDetection", "PulseLength", "StreamSignal", "detect_pulses", "fit_pulse",
-           "length_profile", "measure_length", "overlap_fraction"]
+__all__ = [
+    "CLEAR_MISFIT",
+    "Pulse",
+    "PulseConfig",
+    "PulseDetection",
+    "PulseLength",
+    "StreamSignal",
+    "detect_pulses",
+    "fit_pulse",
+    "length_profile",
+    "measure_length",
+    "overlap_fraction",
+]
 
