@@ -104,6 +104,12 @@ def test_user_errors(checkpoint: Path, example_session: Path, tmp_path: Path,
     assert not out.exists() and not list(tmp_path.glob("*partial*"))  # no track from a source that never opened
 
 
+def _ctrl_c_as_in_a_terminal() -> None:
+    """In the child, before exec: SIGINT at its default. A test run started in the background of a shell without
+    job control (`pytest ... &` in a script) inherits SIGINT ignored, and Python then keeps ignoring it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _collect(stream: IO[str] | None, lines: list[str]) -> None:
     """Read ``stream`` line by line into ``lines`` until it closes."""
     assert stream is not None
@@ -122,7 +128,8 @@ def test_camera_session_stops_cleanly_on_ctrl_c(checkpoint: Path, example_sessio
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "live", str(checkpoint), "--session", str(session),
                              "--size", str(SIZE), "--out", str(out), "-q"], cwd=tmp_path, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_ctrl_c_as_in_a_terminal)
     partial = partial_path(out)
     # Each position is printed once it is written to the partial CSV (whose buffer reaches the disk only now and
     # then): Ctrl-C once 8 positions are out, rather than after the first few kilobytes of CSV.
