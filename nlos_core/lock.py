@@ -89,25 +89,19 @@ def _try_lock(fd: int, shared: bool) -> str | None:
     """One non-blocking attempt -> how the lock is now held ("flock", or "lockf" where flock is not supported),
     or None when another process holds it; LockUnsupportedError (errno kept as the cause) where neither works."""
     op = (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB
-    try:
-        fcntl.flock(fd, op)
-        return "flock"
-    except OSError as exc:
-        if exc.errno in _BUSY:
-            return None
-        if exc.errno not in _UNSUPPORTED:
-            raise
-        first = exc
-    try:
-        fcntl.lockf(fd, op)
-        return "lockf"
-    except OSError as exc:
-        if exc.errno in _BUSY:
-            return None
-        if exc.errno not in _UNSUPPORTED:
-            raise
-        why = f"flock: {os.strerror(first.errno or 0)}; fcntl: {os.strerror(exc.errno or 0)}"
-        raise LockUnsupportedError(why) from exc
+    unsupported: list[str] = []
+    for how, take in (("flock", fcntl.flock), ("lockf", fcntl.lockf)):
+        try:
+            take(fd, op)
+            return how
+        except OSError as exc:
+            if exc.errno in _BUSY:
+                return None
+            if exc.errno not in _UNSUPPORTED:
+                raise
+            unsupported.append(f"{'fcntl' if how == 'lockf' else how}: {os.strerror(exc.errno or 0)}")
+            last = exc
+    raise LockUnsupportedError("; ".join(unsupported)) from last
 
 
 def _unlock(fd: int, how: str) -> None:
@@ -130,12 +124,13 @@ def describe_holder(holder: dict[str, object]) -> str:
         return "another process (it left no details)"
     pid, host = holder.get("pid"), holder.get("host")
     where = f"pid {pid}, host {host}, since {holder.get('started_at')}"
-    if host == socket.gethostname() and isinstance(pid, int) and not _alive(pid):
+    if host == socket.gethostname() and isinstance(pid, int) and not pid_alive(pid):
         where += "; that pid has exited, so a child process of it still holds the lock"
     return f"`{holder.get('command') or '?'}` ({where})"
 
 
-def _alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether a process ``pid`` runs on this machine (one of another user's counts: it exists)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

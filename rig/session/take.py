@@ -29,6 +29,7 @@ from typing import Any, Literal
 
 from nlos_core.atomic import atomic_write
 from nlos_core.errors import ConfigError, UserError
+from nlos_core.lock import pid_alive
 from nlos_core.version import package_version
 
 log = logging.getLogger(__name__)
@@ -85,23 +86,13 @@ def read_manifest(folder: Path) -> dict[str, Any]:
     return data
 
 
-def _pid_running(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def effective_state(data: dict[str, Any]) -> State:
     """The take's state as seen now: ``recording`` by a process that is gone reads as ``interrupted``."""
     state = data.get("state")
     if state == "recording":
         same_host = data.get("host") == socket.gethostname()
         pid = data.get("pid")
-        if same_host and isinstance(pid, int) and pid != os.getpid() and _pid_running(pid):
+        if same_host and isinstance(pid, int) and pid != os.getpid() and pid_alive(pid):
             return "recording"
         return "interrupted"
     if state in ("complete", "failed", "interrupted"):
