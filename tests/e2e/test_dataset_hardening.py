@@ -11,8 +11,6 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -23,18 +21,10 @@ from model.errors import ModelInputError
 from nlos_core.lock import LockBusyError
 from rig.cli import main
 from rig.package.dataset import SUBSET, verify
+from tests.unit.nlos_core.lock_holder import holder
 
 REPO = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(REPO)}
-HOLD = """
-import sys, time
-from nlos_core import lock
-with lock.exclusive(sys.argv[1], command="rig process lab-b --out ds"):
-    print("held", flush=True)
-    time.sleep(60)
-"""
-
-
 def _tree(folder: Path) -> dict[str, bytes]:
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
@@ -52,19 +42,6 @@ def _manifest(dataset: Path) -> dict[str, Any]:
 
 def _process(session: Path, out: Path, *extra: str) -> list[str]:
     return ["process", "-q", "--no-report", str(session), "--out", str(out), "--min-markers", "3", *extra]
-
-
-@contextmanager
-def holder(dataset: Path) -> Iterator[subprocess.Popen[str]]:
-    """Another writer: a process holding the dataset's lock as `rig process` does."""
-    proc = subprocess.Popen([sys.executable, "-c", HOLD, str(dataset)], stdout=subprocess.PIPE, text=True, env=ENV)
-    try:
-        assert proc.stdout is not None and proc.stdout.readline().strip() == "held"
-        yield proc
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait(timeout=10)
 
 
 @pytest.mark.parametrize("crafted", ["../../victim", ""])

@@ -4,46 +4,14 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
-import sys
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
 from nlos_core import lock
 from nlos_core.errors import MediaError, UserError
-
-REPO = Path(__file__).resolve().parents[3]
-HOLD = """
-import os, sys, time
-from nlos_core import lock
-mode, folder, hold_s = sys.argv[1], sys.argv[2], float(sys.argv[3])
-ctx = lock.shared(folder) if mode == "sh" else lock.exclusive(folder, command="rig process lab-b --out ds")
-with ctx:
-    if mode == "fork" and os.fork() == 0:  # a worker process (rig process --jobs) outliving its parent
-        open(os.path.join(folder, "child.pid"), "w").write(str(os.getpid()))
-        time.sleep(hold_s)
-        os._exit(0)
-    print("held", flush=True)
-    time.sleep(hold_s)
-"""
-
-
-@contextmanager
-def holder(folder: Path, mode: str = "ex", hold_s: float = 60.0) -> Iterator[subprocess.Popen[str]]:
-    """A second process holding ``folder``'s lock (``ex`` or ``sh``) until it is killed or ``hold_s`` passed."""
-    proc = subprocess.Popen([sys.executable, "-c", HOLD, mode, str(folder), str(hold_s)], stdout=subprocess.PIPE,
-                            text=True, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
-    try:
-        assert proc.stdout is not None and proc.stdout.readline().strip() == "held"
-        yield proc
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait(timeout=10)
+from tests.unit.nlos_core.lock_holder import holder
 
 
 def test_a_second_writer_is_refused_naming_the_holder_and_a_crash_frees_the_lock(tmp_path: Path) -> None:
