@@ -177,8 +177,23 @@ def splits(root: Path, split_file: Path | None = None, subset: str = "real-shot"
         return _splits(Path(root), split_file, subset)
 
 
+# The two names of the real-shot clips (contracts.md): ours and the authors' loader's (a link or a copy).
+SUBSET_NAMES = ("real-shot", "real_shot")
+
+
+def clips_folder(root: Path, subset: str = "real-shot") -> Path:
+    """The folder of ``subset``'s clip folders: ``root/subset``, or where only the other name of the real-shot clips
+    is there (a download laid out for the authors' code holds ``real_shot/`` alone), that one."""
+    folder = Path(root) / subset
+    if not folder.is_dir() and subset in SUBSET_NAMES:
+        other = Path(root) / SUBSET_NAMES[1 - SUBSET_NAMES.index(subset)]
+        if other.is_dir():
+            return other
+    return folder
+
+
 def _splits(root: Path, split_file: Path | None, subset: str) -> dict[str, list[str]]:
-    clips_dir = root / subset
+    clips_dir = clips_folder(root, subset)
     if not clips_dir.is_dir():
         raise ModelFileNotFoundError(f"{clips_dir}: no clip folder (expected DATASET/{subset}/NNNN/)")
     present = {p.name for p in clips_dir.iterdir() if p.is_dir() and not p.name.startswith(".")}
@@ -268,7 +283,7 @@ class ClipWindows(Dataset):
         if self.windows_per_clip < 1:
             raise ModelInputError(f"windows_per_clip: expected an integer >= 1, got {windows_per_clip}")
         self.epoch = 0
-        self.folders = [self.root / subset / cid for cid in self.clip_ids]
+        self.folders = [clips_folder(self.root, subset) / cid for cid in self.clip_ids]
         self.routes: list[np.ndarray] = []
         self.map_sizes: list[np.ndarray] = []
         for folder in self.folders:

@@ -153,7 +153,7 @@ def evaluate(checkpoint: Path, dataset: Path, *, split: str = "test", batch_size
     A split without clips falls back to test, val, then train, with a note in the result.
     """
     from model.checkpoint import load_model
-    from model.data import load_clip, splits, to_frames
+    from model.data import clips_folder, load_clip, splits, to_frames
 
     if isinstance(batch_size, bool) or int(batch_size) < 1:
         raise ModelInputError(f"batch_size: expected an integer >= 1, got {batch_size!r}")
@@ -175,9 +175,10 @@ def evaluate(checkpoint: Path, dataset: Path, *, split: str = "test", batch_size
 
     clips = {}
     for cid in clip_ids:
-        clip = load_clip(dataset / data["subset"] / cid, data["video_file"], mmap=True)
+        folder = clips_folder(dataset, data["subset"]) / cid
+        clip = load_clip(folder, data["video_file"], mmap=True)
         if clip.frames < warmup + 2:
-            raise ModelInputError(f"{dataset / data['subset'] / cid}: {clip.frames} frames, too few for {warmup} "
+            raise ModelInputError(f"{folder}: {clip.frames} frames, too few for {warmup} "
                                   "warm-up frames and a tracking stage of at least 2")
         clips[cid] = clip
     # Batches of clips of one length, in clip order (whole clips, no windows).

@@ -45,7 +45,7 @@ from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
 from model.checkpoint import place_copy, read_checkpoint, rng_state, save_checkpoint, set_rng_state, unwrap
 from model.config import TrainConfig, config_differences, load_config, read_config_file, write_config
-from model.data import ClipWindows, load_route, splits
+from model.data import ClipWindows, clips_folder, load_route, splits
 from model.errors import ModelInputError
 
 log = logging.getLogger(__name__)
@@ -423,7 +423,8 @@ def _datasets(config: TrainConfig, dataset: Path, split: Mapping[str, list[str]]
     if not split["val"]:
         log.warning("%s has no validation clips: best.pt follows the training loss", dataset)
         return train_ds, None
-    val_window = dc.val_window or min(load_route(dataset / dc.subset / c)[0].shape[0] for c in split["val"])
+    clips_dir = clips_folder(dataset, dc.subset)
+    val_window = dc.val_window or min(load_route(clips_dir / c)[0].shape[0] for c in split["val"])
     if val_window < warmup + 2:
         raise ModelInputError(f"data.val_window: {val_window} frames leave fewer than 2 to track after "
                               f"{warmup} warm-up frames")

@@ -45,9 +45,10 @@ def cmd_process(args: argparse.Namespace) -> int:
     summary = process([Path(s) for s in args.sessions], Path(args.out), config=config, force=args.force,
                       jobs=args.jobs, progress=not args.quiet, report=not args.no_report, track_config=track,
                       skip=args.skip or (), work=Path(args.work) if args.work else None, verify=args.verify,
-                      wait_s=args.wait, command=shlex.join(["rig", "process", *args.sessions, "--out", args.out]))
+                      wait_s=args.wait, command=shlex.join(["rig", "process", *args.sessions, "--out", args.out]),
+                      alias=args.alias)
     print(summary.format())
-    print(f"dataset in {args.out} (manifest.json; quick-look pages in {Path(args.out) / 'reports'})")
+    print(f"dataset in {args.out} (manifest.json, card README.md; quick-look pages in {Path(args.out) / 'reports'})")
     if summary.failed:
         print(f"rig process: {len(summary.failed)} take(s) failed (see the table above)", file=sys.stderr)
         return 1
@@ -83,6 +84,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "package again any take whose clips differ")
     p.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
                    help="wait up to SECONDS for another run writing OUT to end (default: refuse at once, exit 75)")
+    p.add_argument("--alias", choices=("link", "copy"),
+                   help="OUT/real_shot, the name the authors' loader opens: a relative link to real-shot/ (default "
+                        "for a new dataset), or a copy of the clips where the filesystem has no links (default: "
+                        "what the dataset has)")
     p.add_argument("--no-report", action="store_true", help="skip the quick-look pages")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_process)

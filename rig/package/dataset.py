@@ -40,6 +40,7 @@ from nlos_core.config import differences
 from nlos_core.digest import file_digest, hash_bytes_of
 from nlos_core.errors import ConfigError, MediaError
 from nlos_core.version import package_version
+from rig.package.alias import ALIAS, alias_problems
 
 log = logging.getLogger(__name__)
 
@@ -228,16 +229,19 @@ def write_manifest(dataset: Path, manifest: dict[str, Any]) -> None:
     atomic_write(Path(dataset) / MANIFEST, json.dumps(manifest, indent=1) + "\n")
 
 
-# What a dataset folder may hold besides its clips (contracts.md): the public loaders list real-shot/ only.
-_ALIAS = "real_shot"
+# What a dataset folder holds (contracts.md), besides dot-named working folders (.lock, .staging, .work).
+CARD = "README.md"
+DATASET_ENTRIES = (MANIFEST, SUBSET, ALIAS, CARD, "reports")
 
 
 def verify(dataset: Path, wait_s: float = 0.0) -> list[str]:
     """Check the dataset against its manifest -> problems (empty when all verify), under the dataset's shared lock.
 
     Every clip file against its SHA-256 (every byte, no cache); clip folders or files in real-shot/ the manifest
-    does not list (a loader that lists folders would read them); a real_shot/ that is not an alias of real-shot/;
-    clips missing; no clips at all; and the last run: unfinished (killed, interrupted) or partial (takes failed).
+    does not list (a loader that lists folders would read them); a real_shot/ that is not an alias of real-shot/
+    (a link to it, or a copy equal to the manifest: :func:`rig.package.alias.alias_problems`); entries of the
+    dataset folder that are not part of it (:data:`DATASET_ENTRIES`); clips missing; no clips at all; and the
+    last run: unfinished (killed, interrupted) or partial (takes failed).
     """
     dataset = Path(dataset)
     with lock.shared(dataset, wait_s=wait_s, hint="verify it when that run has ended (or --wait SECONDS)"):
@@ -269,10 +273,10 @@ def _verify_unlocked(dataset: Path) -> list[str]:
     clips_dir = dataset / SUBSET
     for extra in sorted(set(_names(clips_dir)) - set(listed)):
         problems.append(f"{clips_dir / extra}: not in the manifest (a loader listing {SUBSET}/ would read it)")
-    alias = dataset / _ALIAS
-    if (alias.exists() or alias.is_symlink()) and not (clips_dir.is_dir() and alias.resolve() == clips_dir.resolve()):
-        problems.append(f"{alias}: not an alias of {SUBSET}/ (the authors' loader opens {_ALIAS}/, and would read "
-                        "other clips): make it a link to it, or remove it")
+    problems += alias_problems(dataset, manifest["clips"])
+    for extra in sorted(n for n in set(_names(dataset)) - set(DATASET_ENTRIES) if not n.startswith(".")):
+        problems.append(f"{dataset / extra}: not part of the dataset (it holds {', '.join(DATASET_ENTRIES)} and "
+                        "dot-named working folders): move it out, or a copy of the dataset carries it along")
     return problems
 
 

@@ -27,15 +27,19 @@ from nlos_core.errors import ConfigError, MediaError, UserError, error_text
 from nlos_core.provenance import read_record
 from rig.groundtruth.io import TrackTable, load_track_csv
 from rig.groundtruth.track import TrackConfig
+from rig.package.alias import held_mode, prepare_alias, refresh_copy
+from rig.package.card import take_facts, write_card
 from rig.package.dataset import (
     SUBSET,
     drop_takes_after,
     kept_prefix,
+    load_manifest,
     next_clip_id,
     open_manifest,
     refresh_manifest,
     write_manifest,
 )
+from rig.package.export import small_dataset_warnings
 from rig.package.take import PackageConfig, TakeInfo, TakeResult, package_take, split_of, write_take_clips
 from rig.pipeline.runrecord import RunRecord, sigterm_as_interrupt
 from rig.pipeline.stages import CODE, load_wall_frames
@@ -120,14 +124,17 @@ def _package_digest(ref: TakeRef, config: PackageConfig) -> str:
 def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None = None, force: bool = False,
             jobs: int = 1, progress: bool = False, report: bool = True, track_config: TrackConfig | None = None,
             skip: Sequence[str] = (), work: Path | None = None, verify: bool = False, wait_s: float = 0.0,
-            command: str = "") -> ProcessSummary:
+            command: str = "", alias: str | None = None) -> ProcessSummary:
     """Process every take of every session into ``dataset``; a failing take is reported, the others go on.
 
     ``skip`` names takes to leave out (``SESSION/TAKE``, the session as typed or by name); ``work`` is where
     per-take results go instead of ``SESSION/processed/``; ``verify`` re-hashes every byte of the clips of the
     takes a rerun keeps (otherwise their files' sizes are checked). The dataset is locked for the whole run
     (nlos_core.lock: a second writer is refused, naming this one, unless it waits ``wait_s``), and the manifest's
-    ``run`` records what was asked and how the run ended (running, complete, partial, interrupted).
+    ``run`` records what was asked and how the run ended (running, complete, partial, interrupted). ``alias``
+    is the form of ``real_shot/`` (rig.package.alias: "link" or "copy"; None keeps the dataset's, a link for a new
+    one). Every run ends by rewriting the card ``DATASET/README.md`` and warning when the dataset is too small for
+    a split, ours or the authors' (rig.package.export.small_dataset_warnings).
     """
     dataset = Path(dataset)
     run = RunRecord([str(s) for s in sessions], {"force": force, "verify": verify, "skip": list(skip),
@@ -137,21 +144,30 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
         try:
             summary = _process_locked(sessions, dataset, run, config=config, force=force, jobs=jobs,
                                       progress=progress, report=report, track_config=track_config, skip=skip,
-                                      work=work, verify=verify)
+                                      work=work, verify=verify, alias=alias)
         except BaseException as exc:  # recorded, then re-raised: Ctrl-C, SIGTERM, a full disk, a bug
             run.end(dataset, "interrupted", reason=str(exc) or type(exc).__name__)
+            with contextlib.suppress(UserError, OSError):  # the card says how it ended, where it can be written
+                if run.record:
+                    write_card(dataset)
             raise
         run.end(dataset, "partial" if run.failed else "complete")
+        write_card(dataset)
+        for warning in small_dataset_warnings(dataset, load_manifest(dataset) or {}):
+            log.warning("%s", warning)
     return summary
 
 
 def _process_locked(sessions: list[Path], dataset: Path, run: RunRecord, *, config: PackageConfig | None,
                     force: bool, jobs: int, progress: bool, report: bool, track_config: TrackConfig | None,
-                    skip: Sequence[str], work: Path | None, verify: bool) -> ProcessSummary:
+                    skip: Sequence[str], work: Path | None, verify: bool, alias: str | None = None) -> ProcessSummary:
     config = config or PackageConfig()
     track_config = track_config or TrackConfig()
     plain = dataset_config(config, track_config)
+    held = held_mode(load_manifest(dataset))  # before --force can start the manifest afresh
     manifest = open_manifest(dataset, plain, force)  # refuse other settings before any heavy work
+    # real_shot/ (the authors' loader's name) before any heavy work: a filesystem without links stops the run now
+    manifest["alias"] = prepare_alias(dataset, alias, held)
     refs_by_session: list[list[TakeRef]] = []
     names: dict[str, Path] = {}
     broken: list[TakeOutcome] = []  # sessions that cannot be read: reported, the others go on
@@ -213,6 +229,8 @@ def _process_locked(sessions: list[Path], dataset: Path, run: RunRecord, *, conf
         o = outcomes[(r.session.label, r.take.name)]
         o.clips = sum(1 for c in manifest["clips"] if (c["session"], c["take"]) == (r.session.label, r.take.name))
         o.notes.append("already in the dataset")
+    if manifest["alias"] == "copy":
+        refresh_copy(dataset, manifest["clips"])
     ordered = [outcomes[(r.session.label, r.take.name)] for refs in refs_by_session for r in refs]
     run.failed = [{"take": f"{o.session}/*", "reason": o.reason} for o in broken]
     run.failed += [{"take": f"{s}/{t}", "reason": o.reason} for (s, t), o in outcomes.items() if o.status == "failed"]
@@ -253,7 +271,7 @@ def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: P
         moves.append((stage / str(k), dataset / SUBSET / clip_id))
         manifest["clips"].append({"id": clip_id, "split": split, **entry, "tracking": stats, "calibration": calib})
     manifest["takes"].append({"session": name, "take": ref.take.name, "split": split, "provenance": digest,
-                              **result.summary})
+                              **result.summary, "recording": take_facts(sess, ref.take.name)})
     refresh_manifest(manifest)
     # The manifest first, then the clip folders, each moved whole: a folder in real-shot/ is always a complete
     # clip (the public loader lists the folders), and a run killed in between leaves the manifest naming clips
