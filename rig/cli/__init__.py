@@ -15,21 +15,8 @@ from typing import Any
 
 from nlos_core.errors import UserError, os_error_text
 from nlos_core.version import package_version
-from rig.cli import (
-    calibrate,
-    cameras,
-    evaluate,
-    export,
-    live,
-    markers,
-    process,
-    pulse,
-    record,
-    sync,
-    track,
-    train,
-    verify,
-)
+from rig.cli import calibrate, cameras, evaluate, live, markers, process, pulse, record, sync, track, train, verify
+from rig.cli import export as export_cli
 
 log = logging.getLogger("rig")
 
@@ -149,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     for module in _COMMAND_MODULES:
         module.register(sub)
-    export.register(sub)  # rig export DATASET --for authors-code OUT
+    export_cli.register(sub)  # rig export DATASET --for authors-code OUT
     return parser
 
 
