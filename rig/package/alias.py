@@ -43,44 +43,51 @@ def _is_ours_link(dataset: Path) -> bool:
     return path.is_symlink() and path.resolve() == (dataset / SUBSET).resolve()
 
 
-def prepare_alias(dataset: Path, mode: str | None, held: str | None) -> str:
-    """Check ``DATASET/real_shot`` and make it a link where that is the form wanted -> the form in effect.
+def prepare_alias(dataset: Path, mode: str | None, held: str | None, clips: list[dict[str, Any]]) -> str:
+    """Check ``DATASET/real_shot`` before a run -> the form in effect ("link" or "copy"); :func:`finish_alias`
+    makes it once the clips are in.
 
-    ``mode`` is what the user asked (None: keep the dataset's ``held`` form, a link for a new dataset). Called
-    before any heavy work, so a filesystem that refuses links, or a file in the way, stops the run at once
-    (MediaError, one line naming the path); a copy is written by :func:`refresh_copy` once the clips are in.
+    ``mode`` is what the user asked (None: keep the dataset's ``held`` form, a link for a new dataset); ``clips``
+    are the manifest's (a folder holding exactly them, as a copy that followed the link leaves, is ours). Called
+    before any heavy work, so a filesystem that refuses links (probed with a dot-named link, removed at once), or a
+    file in the way, stops the run at once (MediaError, one line naming the path).
     """
     dataset = Path(dataset)
     effective = mode or held or "link"
     path = dataset / ALIAS
-    (dataset / SUBSET).mkdir(parents=True, exist_ok=True)  # a link's target exists from the start
     if path.is_symlink():
         if not _is_ours_link(dataset):
             raise MediaError(f"{path}: a link to {os.readlink(path)}, not to {SUBSET}/ (the authors' loader opens "
                              f"{ALIAS}/ and would read other clips): remove it, and rig process makes it an alias")
-        if effective == "link" and os.readlink(path) != SUBSET:  # an absolute link breaks when the dataset moves
-            _make_link(path)
-        return effective
-    if path.is_dir():
-        if held != "copy":
+    elif path.is_dir():
+        if held != "copy" and not is_copy_of(path, clips):
             raise MediaError(f"{path}: a folder that rig process did not make (the manifest records no copy of "
                              f"{SUBSET}/ under that name): move it out of the dataset, and rig process makes "
                              f"{ALIAS}/ an alias of {SUBSET}/")
-        if effective == "link":  # the copy rig process made, replaced by a link as asked
-            _make_link(path)
-        return effective
-    if path.exists():
+    elif path.exists():
         raise MediaError(f"{path}: a file, not an alias of {SUBSET}/ (a link unpacked or checked out where links "
                          f"are not supported becomes such a file): remove it; on a filesystem without symbolic "
                          f"links, --alias copy writes a copy of the clips under that name")
-    if effective == "link":
-        _make_link(path)
+    if effective == "link" and not (path.is_symlink() and os.readlink(path) == SUBSET):
+        _new_link(dataset).unlink()  # can a link be made here at all? Known now, not after hours of work
     return effective
 
 
-def _make_link(path: Path) -> None:
-    """Make ``path`` a relative link to real-shot/, replacing what rig process had there (a link, its copy)."""
-    tmp = path.with_name(".real_shot.link")
+def finish_alias(dataset: Path, effective: str, clips: list[dict[str, Any]]) -> None:
+    """Make ``DATASET/real_shot`` the relative link or the up-to-date copy, once ``real-shot/`` exists."""
+    dataset = Path(dataset)
+    if not (dataset / SUBSET).is_dir():  # nothing packaged yet: nothing to alias
+        return
+    path = dataset / ALIAS
+    if effective == "copy":
+        refresh_copy(dataset, clips)
+    elif not (path.is_symlink() and os.readlink(path) == SUBSET):  # absent, absolute (breaks on a move), a copy
+        _make_link(path)
+
+
+def _new_link(dataset: Path) -> Path:
+    """A relative link ``DATASET/.real_shot.link -> real-shot`` (MediaError naming real_shot where links fail)."""
+    tmp, path = dataset / ".real_shot.link", dataset / ALIAS
     try:
         if tmp.is_symlink() or tmp.exists():
             tmp.unlink()
@@ -90,6 +97,12 @@ def _make_link(path: Path) -> None:
                 if exc.errno in (errno.EPERM, errno.EOPNOTSUPP, errno.ENOSYS, errno.EACCES) else "")
         raise MediaError(f"{path}: cannot be made a link to {SUBSET}/: {exc.strerror or exc}{hint}: run again with "
                          f"--alias copy to write a copy of the clips under that name") from None
+    return tmp
+
+
+def _make_link(path: Path) -> None:
+    """Make ``path`` a relative link to real-shot/, replacing what rig process had there (a link, its copy)."""
+    tmp = _new_link(path.parent)
     old = path.with_name(_OLD)
     try:
         if path.is_dir() and not path.is_symlink():  # rig process's copy: moved away whole, then deleted
@@ -114,6 +127,16 @@ def _copy_current(folder: Path, clip: dict[str, Any]) -> bool:
         return all(hash_bytes_of(folder / n) == d for n, d in sums.items())
     except MediaError:
         return False
+
+
+def is_copy_of(folder: Path, clips: list[dict[str, Any]]) -> bool:
+    """Whether ``folder`` holds exactly the clip folders ``clips``, every file as the manifest records it (what
+    copying a dataset with its links followed, e.g. ``shutil.copytree`` or ``cp -rL``, makes of the link)."""
+    try:
+        names = {p.name for p in folder.iterdir()}
+    except OSError:
+        return False
+    return bool(clips) and names == {c["id"] for c in clips} and all(_copy_current(folder / c["id"], c) for c in clips)
 
 
 def refresh_copy(dataset: Path, clips: list[dict[str, Any]]) -> int:
@@ -151,9 +174,9 @@ def refresh_copy(dataset: Path, clips: list[dict[str, Any]]) -> int:
     return copied
 
 
-def alias_problems(dataset: Path, clips: list[dict[str, Any]]) -> list[str]:
+def alias_problems(dataset: Path, clips: list[dict[str, Any]], held: str | None) -> list[str]:
     """What is wrong with ``DATASET/real_shot`` (for ``rig verify``): [] when it is absent, a link to real-shot/,
-    or a copy holding exactly the manifest's clips, every byte as recorded."""
+    or the copy the manifest records (``held`` "copy") holding exactly its clips, every byte as recorded."""
     dataset = Path(dataset)
     path = dataset / ALIAS
     if path.is_symlink():
@@ -166,6 +189,9 @@ def alias_problems(dataset: Path, clips: list[dict[str, Any]]) -> list[str]:
     if not path.is_dir():
         return [f"{path}: not an alias of {SUBSET}/ (a file; the authors' loader opens {ALIAS}/): make it a link "
                 f"to it, or remove it"]
+    if held != "copy" and not is_copy_of(path, clips):
+        return [f"{path}: not an alias of {SUBSET}/ (a folder the manifest records no copy of; the authors' loader "
+                f"opens {ALIAS}/, and would read other clips): move it away, and rig process makes the alias"]
     problems = []
     listed = {c["id"]: c for c in clips}
     try:

@@ -183,10 +183,14 @@ def render_card(dataset: Path, manifest: dict[str, Any]) -> str:
 
 
 def write_card(dataset: Path) -> Path | None:
-    """Write ``DATASET/README.md`` from the manifest on disk (atomically) -> its path (None: no manifest)."""
+    """Write ``DATASET/README.md`` from the manifest on disk (atomically) -> its path (None: not written).
+
+    Not for a dataset that has never held a clip (a run whose takes all failed leaves only its manifest); one that
+    had a card gets it rewritten even when it holds no clip now, so the card never describes clips that are gone.
+    """
     manifest = load_manifest(Path(dataset))
-    if manifest is None:
-        return None
     path = Path(dataset) / CARD
+    if manifest is None or not (manifest["clips"] or path.exists()):
+        return None
     atomic_write(path, render_card(Path(dataset), manifest))
     return path

@@ -40,7 +40,7 @@ from nlos_core.config import differences
 from nlos_core.digest import file_digest, hash_bytes_of
 from nlos_core.errors import ConfigError, MediaError
 from nlos_core.version import package_version
-from rig.package.alias import ALIAS, alias_problems
+from rig.package.alias import ALIAS, alias_problems, held_mode
 
 log = logging.getLogger(__name__)
 
@@ -273,7 +273,7 @@ def _verify_unlocked(dataset: Path) -> list[str]:
     clips_dir = dataset / SUBSET
     for extra in sorted(set(_names(clips_dir)) - set(listed)):
         problems.append(f"{clips_dir / extra}: not in the manifest (a loader listing {SUBSET}/ would read it)")
-    problems += alias_problems(dataset, manifest["clips"])
+    problems += alias_problems(dataset, manifest["clips"], held_mode(manifest))
     for extra in sorted(n for n in set(_names(dataset)) - set(DATASET_ENTRIES) if not n.startswith(".")):
         problems.append(f"{dataset / extra}: not part of the dataset (it holds {', '.join(DATASET_ENTRIES)} and "
                         "dot-named working folders): move it out, or a copy of the dataset carries it along")

@@ -27,7 +27,7 @@ from nlos_core.errors import ConfigError, MediaError, UserError, error_text
 from nlos_core.provenance import read_record
 from rig.groundtruth.io import TrackTable, load_track_csv
 from rig.groundtruth.track import TrackConfig
-from rig.package.alias import held_mode, prepare_alias, refresh_copy
+from rig.package.alias import finish_alias, held_mode, prepare_alias
 from rig.package.card import take_facts, write_card
 from rig.package.dataset import (
     SUBSET,
@@ -152,7 +152,7 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
                     write_card(dataset)
             raise
         run.end(dataset, "partial" if run.failed else "complete")
-        write_card(dataset)
+        write_card(dataset)  # (not for a dataset that has never held a clip)
         for warning in small_dataset_warnings(dataset, load_manifest(dataset) or {}):
             log.warning("%s", warning)
     return summary
@@ -164,10 +164,10 @@ def _process_locked(sessions: list[Path], dataset: Path, run: RunRecord, *, conf
     config = config or PackageConfig()
     track_config = track_config or TrackConfig()
     plain = dataset_config(config, track_config)
-    held = held_mode(load_manifest(dataset))  # before --force can start the manifest afresh
+    before = load_manifest(dataset) or {}  # the alias as it was, before --force can start the manifest afresh
     manifest = open_manifest(dataset, plain, force)  # refuse other settings before any heavy work
     # real_shot/ (the authors' loader's name) before any heavy work: a filesystem without links stops the run now
-    manifest["alias"] = prepare_alias(dataset, alias, held)
+    manifest["alias"] = prepare_alias(dataset, alias, held_mode(before), before.get("clips", []))
     refs_by_session: list[list[TakeRef]] = []
     names: dict[str, Path] = {}
     broken: list[TakeOutcome] = []  # sessions that cannot be read: reported, the others go on
@@ -229,8 +229,7 @@ def _process_locked(sessions: list[Path], dataset: Path, run: RunRecord, *, conf
         o = outcomes[(r.session.label, r.take.name)]
         o.clips = sum(1 for c in manifest["clips"] if (c["session"], c["take"]) == (r.session.label, r.take.name))
         o.notes.append("already in the dataset")
-    if manifest["alias"] == "copy":
-        refresh_copy(dataset, manifest["clips"])
+    finish_alias(dataset, manifest["alias"], manifest["clips"])
     ordered = [outcomes[(r.session.label, r.take.name)] for refs in refs_by_session for r in refs]
     run.failed = [{"take": f"{o.session}/*", "reason": o.reason} for o in broken]
     run.failed += [{"take": f"{s}/{t}", "reason": o.reason} for (s, t), o in outcomes.items() if o.status == "failed"]
