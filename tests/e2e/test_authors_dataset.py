@@ -34,7 +34,7 @@ TOTAL_LEN = 250  # their TrackingDataset's real_shot length
 BATCH = 32  # their train.py default
 
 
-class AuthorsStyleLoader(Dataset):  # type: ignore[type-arg]
+class AuthorsStyleLoader(Dataset[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]):
     """Items as the authors' TrackingDataset(data_type='real_shot') gives them: (video, route, map_size)."""
 
     def __init__(self, root: Path, route_len: int = ROUTE_LEN, seed: int = 0) -> None:
