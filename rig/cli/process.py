@@ -61,8 +61,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="For every take: tracks the head board and syncs the streams (reusing a result only when "
                     "its inputs' content, settings and code are those it was made from), fills short gaps of the "
                     "trajectory, samples it at every wall frame between the start and stop marks and writes clips "
-                    "to OUT/real-shot/NNNN/{video_128.npy, route.mat} "
-                    "with OUT/manifest.json and a quick-look page per take in OUT/reports/. Re-running resumes.")
+                    "to OUT/real-shot/NNNN/{video_128.npy, route.mat} (OUT/real_shot: an alias, the name the "
+                    "authors' loader opens) with OUT/manifest.json, the card OUT/README.md and a quick-look page "
+                    "per take in OUT/reports/. Re-running resumes.")
     p.add_argument("sessions", nargs="+", help="session folder(s)")
     p.add_argument("--out", required=True, help="dataset folder")
     p.add_argument("--clip-frames", type=_frames(), help="wall frames per clip (default 250)")

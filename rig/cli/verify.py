@@ -22,7 +22,9 @@ def cmd_verify(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("verify", help="check a dataset's clip files against its manifest's SHA-256 checksums",
                        description="Every clip file against the manifest's SHA-256 (every byte); clip folders or "
-                                   "files in real-shot/ the manifest does not list; missing clips; an empty "
+                                   "files in real-shot/ the manifest does not list; a real_shot that is not "
+                                   "an alias of real-shot/ (a link, or a copy equal to the manifest); other "
+                                   "entries in DATASET; missing clips; an empty "
                                    "dataset; the last rig process run unfinished (killed, interrupted) or partial "
                                    "(takes failed). Exit 1 on any of these; 75 while a rig process run writes it.")
     p.add_argument("dataset", help="dataset folder written by rig process")

@@ -156,6 +156,10 @@ def export_for_authors(dataset: Path, out: Path, *, dtype: str = "int16", splits
         manifest = load_manifest(dataset)
         if manifest is None:
             raise UserError(f"{dataset}: no manifest.json (expected a dataset written by rig process)")
+        status = (manifest.get("run") or {}).get("status")
+        if status in ("running", "interrupted"):
+            log.warning("%s: the last rig process run into it did not finish (%s): some clips may be missing; "
+                        "`rig verify %s` says what", dataset, status, dataset)
         clips = [c for c in manifest["clips"] if splits is None or c["split"] in splits]
         if not clips:
             raise UserError(f"{dataset / 'manifest.json'}: no clips" + (f" in {', '.join(splits)}" if splits else ""))
@@ -183,6 +187,10 @@ def _write_export(dataset: Path, out: Path, work: Path, manifest: dict[str, Any]
         src = clip_folder(dataset, clip["id"])
         dst = clips_dir / clip["id"]
         dst.mkdir()
+        for name in (VIDEO, ROUTE):  # what goes out is what the manifest vouches for
+            if clip["sha256"].get(name) != hash_bytes_of(src / name):
+                raise MediaError(f"{src / name}: differs from the manifest's checksum (or is not listed): "
+                                 f"`rig verify {dataset}` says what changed; `rig process` packages it again")
         try:
             video = np.load(src / VIDEO, mmap_mode="r", allow_pickle=False)
         except (OSError, ValueError) as exc:

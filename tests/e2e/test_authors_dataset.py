@@ -140,23 +140,27 @@ def test_export_writes_signed_videos_the_authors_loader_differences_correctly(
     assert float(clip.float().min()) >= 0 and float(clip.float().max()) <= 255  # frames still [0, 255]
 
 
-@pytest.mark.parametrize("where", ["inside", "non-empty"])
-def test_export_refuses_an_out_inside_the_dataset_or_not_empty(processed_example: tuple[Path, Path], tmp_path: Path,
-                                                               capsys: pytest.CaptureFixture[str], where: str) -> None:
-    dataset = processed_example[1]
-    before = _tree(dataset)
+@pytest.mark.parametrize("where", ["inside", "non-empty", "tampered"])
+def test_export_refuses_an_out_inside_the_dataset_not_empty_or_a_changed_clip(
+        processed_example: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str], where: str) -> None:
+    dataset, out = processed_example[1], tmp_path / "out"
     if where == "inside":
         out = dataset / "reports" / "export"
-    else:
-        out = tmp_path / "busy"
+    elif where == "non-empty":
         out.mkdir()
         (out / "notes.txt").write_text("mine")
+    else:
+        dataset = tmp_path / "ds"
+        shutil.copytree(processed_example[1], dataset, symlinks=True)
+        (dataset / SUBSET / "0000" / "route.mat").write_bytes(b"changed")
+    before = _tree(dataset)
     assert main(["export", str(dataset), "--for", "authors-code", str(out)]) == 2
     err = capsys.readouterr().err
-    assert str(out) in err and err.count("\n") == 1 and "Traceback" not in err
-    assert ("inside the dataset" if where == "inside" else "not empty") in err
+    named = {"inside": f"{out}: inside the dataset", "non-empty": f"{out}: exists and is not empty",
+             "tampered": f"{dataset / SUBSET / '0000' / 'route.mat'}: differs from the manifest"}[where]
+    assert named in err and err.count("\n") == 1 and "Traceback" not in err
     assert _tree(dataset) == before and not (dataset / "reports" / "export").exists()
-    assert where == "inside" or sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"] if where == "non-empty" else not out.exists()
 
 
 def test_copy_alias_then_back_to_a_link(processed_example: tuple[Path, Path], tmp_path: Path) -> None:
