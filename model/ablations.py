@@ -13,6 +13,9 @@
   warmed-up model.
 - CNN baseline: each raw frame alone -> ResNet-50 -> 128 features -> the decoder; no recurrence, ``warmup = 0``.
 
+Every model also takes ``decoder_activation`` (``sigmoid``, ``tanh`` or ``none``; default Sigmoid, P-Net's Tanh on
+its velocities) and ``linear_init`` (``normal``: N(0, 0.01) for the encoders' fc and the decoder's linears, the
+default; ``torch``): the authors' code's conventions where the paper is silent (:mod:`model.conventions`).
 Every model takes ``backbone`` (the ResNet) and ``backbone_width`` (its stem and first-stage channels; 64, the
 default, is torchvision's ResNet, narrower ones such as 8 train on a CPU but cannot load ImageNet weights).
 Every model: ``forward(frames (B, T, 3, H, W) in [0, 1], start_xy (B, 2) | None) -> (B, T - warmup, 2)``
@@ -29,6 +32,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from model.conventions import check_choice, decoder, init_linears
 from model.pacnet import backbone as make_backbone
 from model.pacnet import check_encoder_batch
 from model.resnet import ResNet
@@ -47,12 +51,10 @@ __all__ = ["CNNBaseline", "CNet", "OnlineCNN", "OnlineCNet", "OnlinePNet", "PNet
            "decoder"]
 
 
-def decoder(hidden: int) -> nn.Sequential:
-    """The paper's two-layer MLP decoder: hidden -> 64 -> ReLU -> 2."""
-    return nn.Sequential(nn.Linear(hidden, 64), nn.ReLU(inplace=True), nn.Linear(64, 2))
-
-
-def _check_options(hidden: int, warmup: int, layers: int) -> None:
+def _check_options(hidden: int, warmup: int, layers: int, decoder_activation: str = "none",
+                   linear_init: str = "torch") -> None:
+    check_choice("decoder_activation", decoder_activation)
+    check_choice("linear_init", linear_init)
     if hidden < 1 or warmup < 0 or layers < 1:
         raise ValueError(f"hidden and layers must be >= 1 and warmup >= 0, got hidden={hidden}, "
                          f"warmup={warmup}, layers={layers}")
@@ -76,17 +78,20 @@ class CNet(TrackingModel):
     needs_start = False
 
     def __init__(self, hidden: int = 128, warmup: int = 32, backbone: str = "resnet34", layers: int = 2,
-                 backbone_width: int = 64) -> None:
+                 backbone_width: int = 64, decoder_activation: str = "sigmoid", linear_init: str = "normal") -> None:
         super().__init__()
-        _check_options(hidden, warmup, layers)
+        _check_options(hidden, warmup, layers, decoder_activation, linear_init)
         self.hidden, self.warmup, self.layers = hidden, warmup, layers
         self.model_options: dict[str, Any] = {"hidden": hidden, "warmup": warmup, "backbone": backbone,
-                                              "layers": layers, "backbone_width": backbone_width}
+                                              "layers": layers, "backbone_width": backbone_width,
+                                              "decoder_activation": decoder_activation, "linear_init": linear_init}
         self.warmup_encoder = make_backbone(backbone, hidden, backbone_width) if warmup > 0 else None
         self.warmup_gru = nn.GRU(hidden, hidden, num_layers=layers, batch_first=True) if warmup > 0 else None
         self.encoder = make_backbone(backbone, hidden, backbone_width)
         self.gru = nn.GRU(hidden, hidden, num_layers=layers, batch_first=True)
-        self.decoder = decoder(hidden)
+        self.decoder = decoder(hidden, decoder_activation)
+        fcs = [e.fc for e in (self.warmup_encoder, self.encoder) if e is not None]
+        init_linears([*fcs, self.decoder], linear_init)
 
     def forward_chunk(self, frames: Tensor, state: TrackState) -> tuple[Tensor, TrackState]:
         """(B, k, 3, H, W) frames, state -> (B, k', 2) positions of the chunk's tracking-stage frames, new state.
@@ -113,15 +118,17 @@ class PNet(TrackingModel):
     needs_start = True
 
     def __init__(self, hidden: int = 128, warmup: int = 0, backbone: str = "resnet34", layers: int = 2,
-                 backbone_width: int = 64) -> None:
+                 backbone_width: int = 64, decoder_activation: str = "tanh", linear_init: str = "normal") -> None:
         super().__init__()
-        _check_options(hidden, warmup, layers)
+        _check_options(hidden, warmup, layers, decoder_activation, linear_init)
         self.hidden, self.warmup, self.layers = hidden, warmup, layers
         self.model_options: dict[str, Any] = {"hidden": hidden, "warmup": warmup, "backbone": backbone,
-                                              "layers": layers, "backbone_width": backbone_width}
+                                              "layers": layers, "backbone_width": backbone_width,
+                                              "decoder_activation": decoder_activation, "linear_init": linear_init}
         self.encoder = make_backbone(backbone, hidden, backbone_width)
         self.gru = nn.GRU(hidden, hidden, num_layers=layers, batch_first=True)
-        self.decoder = decoder(hidden)
+        self.decoder = decoder(hidden, decoder_activation)
+        init_linears([self.encoder.fc, self.decoder], linear_init)
 
     def initial_state(self, batch: int, start_xy: Tensor | None = None) -> TrackState:
         """Batch size, (B, 2) true position at frame ``warmup`` (required) -> the state before a clip's first frame."""
@@ -170,15 +177,19 @@ class CNNBaseline(TrackingModel):
     needs_start = False
     warmup = 0
 
-    def __init__(self, hidden: int = 128, backbone: str = "resnet50", backbone_width: int = 64) -> None:
+    def __init__(self, hidden: int = 128, backbone: str = "resnet50", backbone_width: int = 64,
+                 decoder_activation: str = "sigmoid", linear_init: str = "normal") -> None:
         super().__init__()
         if hidden < 1:
             raise ValueError(f"hidden must be >= 1, got {hidden}")
+        _check_options(hidden, 0, 1, decoder_activation, linear_init)
         self.hidden = hidden
         self.model_options: dict[str, Any] = {"hidden": hidden, "backbone": backbone,
-                                              "backbone_width": backbone_width}
+                                              "backbone_width": backbone_width,
+                                              "decoder_activation": decoder_activation, "linear_init": linear_init}
         self.encoder = make_backbone(backbone, hidden, backbone_width)
-        self.decoder = decoder(hidden)
+        self.decoder = decoder(hidden, decoder_activation)
+        init_linears([self.encoder.fc, self.decoder], linear_init)
 
     def forward_chunk(self, frames: Tensor, state: TrackState) -> tuple[Tensor, TrackState]:
         """(B, k, 3, H, W) frames, state -> (B, k, 2) their positions, the state with k more frames seen."""

@@ -176,16 +176,22 @@ def _check_types(path: Path, ckpt: Mapping[str, Any]) -> None:
 def load_model(path: Path, map_location: str | torch.device = "cpu") -> tuple[nn.Module, dict[str, Any]]:
     """Checkpoint file -> (model rebuilt with build_model and its weights loaded strictly, the checkpoint dict).
 
+    The model is built with the checkpoint's saved options; a convention option it lacks (decoder_activation,
+    linear_init, warmup_routing: a checkpoint written before they existed) is set to the behaviour it was
+    trained with (no output activation, tracking-cell routing), not to today's defaults.
+
     The model is returned in eval mode on ``map_location``.
     """
     from model import build_model
+    from model.registry import saved_options
 
     ckpt = read_checkpoint(path, map_location)
     spec = ckpt["model"]
     if not isinstance(spec, dict) or "name" not in spec:
         raise ModelInputError(f"{path}: key 'model': expected {{name, options}}, got {spec!r}")
     try:
-        net = build_model(spec["name"], **dict(spec.get("options") or {}))
+        # The saved options win over today's defaults; keys added since it was written mean its old behaviour.
+        net = build_model(spec["name"], **saved_options(spec["name"], dict(spec.get("options") or {})))
     except (ValueError, TypeError) as exc:
         raise ModelInputError(f"{path}: model {spec['name']!r} with options {spec.get('options')} cannot be built "
                               f"by this version: {exc}") from None

@@ -12,12 +12,14 @@ tracker (chunks of one frame).
 from __future__ import annotations
 
 import inspect
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Protocol
 
 from torch import Tensor, nn
 
 from model.ablations import CNet, CNNBaseline, OnlineCNet, OnlineCNN, OnlinePNet, PNet
+from model.conventions import check_choice, is_convention, with_legacy_options
 from model.pacnet import OnlinePACNet, PACNet, PACNetConfig
 from model.resnet import ResNet, load_backbone_weights
 from model.tracking import OnlineModel, TrackingModel
@@ -46,12 +48,19 @@ def model_option_defaults(name: str) -> dict[str, object]:
 
 
 def build_model(name: str, **options: object) -> TrackingModel:
-    """Model name and options (hidden, warmup, backbone, backbone_width, layers; see each model) -> the untrained
-    model. ``backbone_width`` (default 64, torchvision's ResNet) sets the encoders' channels: width, 2w, 4w, 8w."""
+    """Model name and options (hidden, warmup, backbone, backbone_width, layers, decoder_activation, linear_init,
+    warmup_routing; see each model) -> the untrained model. ``backbone_width`` (default 64, torchvision's ResNet)
+    sets the encoders' channels: width, 2w, 4w, 8w. The conventions' defaults follow the authors' code where the
+    paper is silent (:mod:`model.conventions`)."""
     allowed = model_option_defaults(name)
     for key, value in options.items():
         if key not in allowed:
             raise ValueError(f"model {name!r} has no option {key!r} (options: {', '.join(allowed)})")
+        if is_convention(key):
+            try:
+                check_choice(key, value)
+            except ValueError as exc:
+                raise ValueError(f"model {name!r} option {exc}") from None
         if key in _INT_OPTIONS and (isinstance(value, bool) or not isinstance(value, int)):
             raise ValueError(f"model {name!r} option {key!r} must be an integer, got {value!r}")
         if key == "backbone" and not isinstance(value, str):
@@ -60,6 +69,13 @@ def build_model(name: str, **options: object) -> TrackingModel:
         return PACNet(PACNetConfig(**options))  # type: ignore[arg-type]
     net: TrackingModel = _CLASSES[name](**options)
     return net
+
+
+def saved_options(name: str, options: Mapping[str, object]) -> dict[str, object]:
+    """A checkpoint's saved model options -> the options that rebuild the model it was trained as: a convention
+    key the checkpoint lacks (written before the key existed) takes the behaviour of that time
+    (:data:`model.conventions.LEGACY_OPTIONS`), not today's default."""
+    return with_legacy_options(options, model_option_defaults(name))
 
 
 def online(net: nn.Module) -> OnlineTracker:

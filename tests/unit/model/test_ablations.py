@@ -159,7 +159,7 @@ def test_pnet_accumulates_decoded_velocities_from_the_true_start() -> None:
 
 def test_cnet_warmup_state_reaches_the_tracking_stage() -> None:
     torch.manual_seed(2)
-    net = CNet(hidden=8, warmup=3, backbone_width=8).eval()
+    net = CNet(hidden=8, warmup=3, backbone_width=8, linear_init="torch").eval()  # outputs that move
     frames = torch.rand(1, 6, 3, 32, 32)
     other = frames.clone()
     other[:, :3] = torch.rand(1, 3, 3, 32, 32)  # different warm-up frames, same tracking frames
@@ -208,7 +208,7 @@ def test_build_model_errors_name_the_bad_value_and_the_allowed_ones() -> None:
     with pytest.raises(ValueError, match=r"unknown model 'rnn' \(expected one of pacnet, cnet, pnet, cnn\)"):
         build_model("rnn")
     with pytest.raises(ValueError, match=r"model 'cnn' has no option 'warmup' \(options: hidden, backbone, "
-                                         r"backbone_width\)"):
+                                         r"backbone_width, decoder_activation, linear_init\)"):
         build_model("cnn", warmup=3)
     with pytest.raises(ValueError, match=r"'pnet' has no option 'hiden' \(options: hidden, warmup, backbone, layers"):
         build_model("pnet", hiden=8)

@@ -9,7 +9,10 @@ from model import MODEL_NAMES, TrackState, build_model
 from model.tracking import TrackingModel, stages
 
 T, B, SIZE = 10, 2, 32
-NARROW = {"hidden": 8, "backbone": "resnet18", "backbone_width": 8}  # the equivalence does not depend on the width
+# The equivalence depends neither on the width nor on the output's activation; PyTorch's initialisation and a bare
+# linear output give positions that move (the authors' N(0, 0.01) start near the centre). The routing stays the
+# default (the authors': the first tracking difference through the warm-up cell, across a chunk boundary too).
+NARROW = {"hidden": 8, "backbone": "resnet18", "backbone_width": 8, "linear_init": "torch", "decoder_activation": "none"}
 CASES = [("pacnet", {"warmup": 0}), ("pacnet", {"warmup": 4}), ("cnet", {"warmup": 0}), ("cnet", {"warmup": 4}),
          ("pnet", {}), ("pnet", {"warmup": 4}), ("cnn", {})]
 
@@ -38,7 +41,7 @@ def test_chunks_of_1_3_and_the_whole_clip_give_the_same_trajectory(name: str, op
     torch.manual_seed(0)
     net = build_model(name, **NARROW, **options).eval()
     with torch.no_grad():
-        net.decoder[-1].weight.mul_(20.0)  # type: ignore[index]  # positions that move: a wrong recurrence shows
+        net.decoder[2].weight.mul_(20.0)  # type: ignore[index]  # positions that move: a wrong recurrence shows
         frames = torch.rand(B, T, 3, SIZE, SIZE)
         start = torch.rand(B, 2)
         whole = net(frames, start)

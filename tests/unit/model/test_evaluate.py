@@ -28,7 +28,7 @@ def make_checkpoint(path: Path, name: str = "pacnet", **options: object) -> Path
     torch.manual_seed(5)
     net = build_model(name, **options)
     with torch.no_grad():
-        net.decoder[-1].weight.mul_(5.0)  # an untrained net's outputs barely move; make them move
+        net.decoder[2].weight.mul_(5.0)  # an untrained net's outputs barely move; make them move
     save_checkpoint(path, model=net, optimizer=None, scheduler=None, epoch=3, step=12,
                     config={"data": {"image_size": None}}, metrics={}, best={})
     return path

@@ -12,7 +12,9 @@ from model.live import OnlineTracker, fold_batchnorm, track_frames
 
 T = 10
 SIZE = 32
-W8 = {"backbone_width": 8}  # narrow encoders (ResNet channels 8-64): the equivalences do not depend on the width
+# Narrow encoders (ResNet channels 8-64) and PyTorch's initialisation with a bare linear output (positions that
+# move): the equivalences depend on neither.
+W8 = {"backbone_width": 8, "linear_init": "torch", "decoder_activation": "none"}
 
 
 def spread(net: nn.Module, seed: int = 0) -> nn.Module:
@@ -25,7 +27,7 @@ def spread(net: nn.Module, seed: int = 0) -> nn.Module:
                 m.running_var.copy_(torch.rand(m.running_var.shape, generator=g) * 1.5 + 0.5)
                 m.weight.copy_(torch.rand(m.weight.shape, generator=g) + 0.5)
                 m.bias.copy_(torch.rand(m.bias.shape, generator=g) * 0.2 - 0.1)
-        net.decoder[-1].weight.mul_(20.0)  # type: ignore[index]
+        net.decoder[2].weight.mul_(20.0)  # type: ignore[index]
     return net.eval()
 
 

@@ -121,14 +121,17 @@ def test_pacnet_size_and_shapes() -> None:
     narrow = build_model("pacnet", warmup=4, hidden=16, backbone_width=8)
     cell = 2 * resnet_params([2, 2, 2, 2], False, 16, 8) + 2 * gru_cell_params(16, 16)
     assert count(narrow) == 2 * cell + (16 * 64 + 64) + (64 * 2 + 2)
-    assert narrow.model_options == {"hidden": 16, "warmup": 4, "backbone": "resnet18", "backbone_width": 8}
+    assert narrow.model_options == {"hidden": 16, "warmup": 4, "backbone": "resnet18", "backbone_width": 8,
+                                    "decoder_activation": "sigmoid", "linear_init": "normal",
+                                    "warmup_routing": "warmup"}
     build_model("pacnet", **narrow.model_options).load_state_dict(narrow.state_dict())  # strict
     assert count(narrow) < count(net) / 40
 
 
 def test_training_mode_refuses_a_single_image_per_batchnorm_with_a_clear_error() -> None:
     torch.manual_seed(5)
-    net = build_model("pacnet", warmup=2, hidden=8, backbone_width=8).train()
+    # Tracking-cell routing: the warm-up P-encoder sees only the warm-up stage's own W - 1 differences.
+    net = build_model("pacnet", warmup=2, hidden=8, backbone_width=8, warmup_routing="tracking").train()
     # Batch 1 x (W - 1) = 1 warm-up difference frame at 16 px (1 x 1 after layer4): torch would raise its own
     # "Expected more than 1 value per channel when training"; the model says what to change instead.
     with pytest.raises(ModelInputError, match=r"PAC-Net's Warm-up PAC-Cell P-encoder would get a single 16 x 16 px "
