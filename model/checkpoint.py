@@ -13,6 +13,7 @@ A checkpoint is a ``torch.save``-d dict (loadable with ``weights_only=True``)::
     dataset     {path, splits: {train: [ids], val: [...], test: [...]}}
     software    {torch, python, nlos-rig}
     rng         {python, numpy, torch, cuda}: generator states at the end of the epoch
+    interrupted {signal, epoch, steps_into_epoch}: only in RUN/interrupted.pt (a run stopped by a signal)
 """
 
 from __future__ import annotations
@@ -89,10 +90,12 @@ def model_identity(model: nn.Module, config: Mapping[str, Any] | None = None) ->
 def save_checkpoint(path: Path, *, model: nn.Module, optimizer: torch.optim.Optimizer | None,
                     scheduler: Any, epoch: int, step: int, config: Mapping[str, Any],
                     metrics: Mapping[str, Any], best: Mapping[str, Any],
-                    dataset: Mapping[str, Any] | None = None, rng: Mapping[str, Any] | None = None) -> Path:
+                    dataset: Mapping[str, Any] | None = None, rng: Mapping[str, Any] | None = None,
+                    extra: Mapping[str, Any] | None = None) -> Path:
     """Write a checkpoint to ``path`` atomically and durably (MediaError naming it on a full disk) -> ``path``.
 
-    ``rng`` defaults to the generators' current states.
+    ``rng`` defaults to the generators' current states; ``extra`` adds keys (e.g. ``interrupted``: where a signal
+    stopped the run) that readers may ignore.
     """
     path = Path(path)
     ckpt = {
@@ -110,6 +113,8 @@ def save_checkpoint(path: Path, *, model: nn.Module, optimizer: torch.optim.Opti
         "software": _software(),
         "rng": dict(rng) if rng is not None else rng_state(),
     }
+    for key, value in (extra or {}).items():
+        ckpt.setdefault(key, value)
     with atomic_path(path) as tmp:
         torch.save(ckpt, tmp)
     return path

@@ -7,18 +7,19 @@ named. The final configuration is saved as RUN/config.yaml and inside every chec
 
 YAML layout (every key optional)::
 
-    data:  {window: 128, image_size: null, workers: 4, subset: real-shot, video_file: video_128.npy,
+    data:  {window: 128, image_size: null, workers: null, subset: real-shot, video_file: video_128.npy,
             split_file: null, val_window: null, windows_per_clip: 1}
     model: {name: pacnet, options: {warmup: 32}, backbone_weights: null}
     optim: {epochs: 70, batch_size: 32, lr: 3.0e-4, weight_decay: 2.0e-3, alpha_v: 500.0, min_lr: 0.0,
             grad_clip: null}
-    run:   {seed: 0, device: auto, val_every: 1, checkpoint_every: 1, keep_checkpoints: null,
+    run:   {seed: 0, device: auto, val_every: 1, checkpoint_every: 1, keep_checkpoints: 3,
             val_batch_size: 8, amp: false}
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,21 @@ from model.errors import ModelConfigError, ModelFileNotFoundError
 from nlos_core import config as core
 from nlos_core.config import check, non_negative, positive
 from nlos_core.errors import FormatError
+
+
+def default_workers(processes_on_node: int | None = None) -> int:
+    """-> data loader workers per training process: min(4, CPUs / processes on this node - 1), at least 0.
+
+    CPUs are those this process may run on (its affinity, e.g. a cluster job's allocation); processes on the node
+    come from torchrun's LOCAL_WORLD_SIZE unless given.
+    """
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    if processes_on_node is None:
+        processes_on_node = int(os.environ.get("LOCAL_WORLD_SIZE", "1") or 1)
+    return max(0, min(4, cpus // max(1, processes_on_node) - 1))
 
 
 def _is_device(device: str) -> bool:
@@ -47,7 +63,8 @@ class DataConfig:
         window: T', frames per training sample, warm-up frames included (a random window of each clip per
             step, supplement Sec. 2.2; 128 as in the authors' configuration).
         image_size: resize frames to this many pixels square (area averaging); None keeps the stored 128.
-        workers: DataLoader worker processes per training process.
+        workers: DataLoader worker processes per training process; None: :func:`default_workers` (min(4, CPUs - 1),
+            so that a 2-core laptop gets 1 and torch does not warn of more workers than cores).
         subset: the folder of clips inside the dataset (``real-shot``; the public download also has ``render``).
         video_file: the clip file name (``video_128.npy``).
         split_file: JSON/YAML file ``{train: [ids], val: [...], test: [...]}`` (ids or ``"0000-0099"`` ranges);
@@ -58,7 +75,7 @@ class DataConfig:
 
     window: int = field(default=128, metadata=_at_least(2))
     image_size: int | None = field(default=None, metadata=_at_least(8, null=True))
-    workers: int = field(default=4, metadata=_at_least(0))
+    workers: int | None = field(default=None, metadata=_at_least(0, null=True))
     subset: str = "real-shot"
     video_file: str = "video_128.npy"
     split_file: str | None = None
@@ -102,7 +119,8 @@ class RunConfig:
         device: ``auto`` (CUDA if available), ``cpu``, ``cuda`` or ``cuda:N`` (under torchrun: each rank's GPU).
         val_every: validate every N epochs (and after the last).
         checkpoint_every: write RUN/checkpoints/epoch_NNNN.pt every N epochs (RUN/last.pt is written every epoch).
-        keep_checkpoints: keep only the newest K epoch files; None keeps all.
+        keep_checkpoints: keep only the newest K epoch files (best.pt and last.pt are kept apart from them);
+            None keeps all (each is the size of the model and its optimizer state: 545 MB for PAC-Net).
         val_batch_size: clips per validation batch.
         amp: bfloat16 autocast on CUDA (ignored on CPU).
     """
@@ -111,7 +129,7 @@ class RunConfig:
     device: str = field(default="auto", metadata=check(_is_device, "auto, cpu, cuda or cuda:N"))
     val_every: int = field(default=1, metadata=_at_least(1))
     checkpoint_every: int = field(default=1, metadata=_at_least(1))
-    keep_checkpoints: int | None = field(default=None, metadata=_at_least(1, null=True))
+    keep_checkpoints: int | None = field(default=3, metadata=_at_least(1, null=True))
     val_batch_size: int = field(default=8, metadata=_at_least(1))
     amp: bool = False
 

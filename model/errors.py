@@ -24,3 +24,15 @@ class ModelConfigError(ConfigError, ModelInputError):
     A :class:`~nlos_core.errors.ConfigError` (with ``source``, ``key`` and ``problem``) raised by the shared
     strict loader, that is also a :class:`ModelInputError` for callers of the model package.
     """
+
+
+class TrainingInterrupted(UserError):
+    """Training stopped by a signal (Ctrl-C: SIGINT, a cluster's pre-emption: SIGTERM) after saving where it was.
+
+    ``exit_code`` is 128 + the signal's number (130, 143), as a shell reports a process ended by it.
+    """
+
+    def __init__(self, message: str, signum: int) -> None:
+        super().__init__(message)
+        self.signum = signum
+        self.exit_code = 128 + signum

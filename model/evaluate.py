@@ -101,19 +101,19 @@ class EvaluationResult:
         return format_table({self.label: self.mean}) + "\n" + units
 
 
-def _select_split(ids: Mapping[str, list[str]], split: str) -> tuple[str, list[str], list[str]]:
-    """-> (split used, its clip ids, notes): the asked split, else the first non-empty of test, val, train."""
+def _select_split(ids: Mapping[str, list[str]], split: str, dataset: Path | str = "the dataset"
+                  ) -> tuple[str, list[str], list[str]]:
+    """-> (split, its clip ids, notes); ModelInputError naming the split sizes when it has no clips (scoring
+    another split instead would report validation or training clips as test results)."""
     if split not in ids:
         raise ModelInputError(f"split: expected one of {', '.join(ids)}, got {split!r}")
     if ids[split]:
         return split, list(ids[split]), []
-    for other in ("test", "val", "train"):
-        if ids.get(other):
-            note = f"split {split!r} has no clips; evaluated the {other!r} split instead"
-            if other == "train":
-                note += " (the clips the model was trained on: the numbers say little about generalisation)"
-            return other, list(ids[other]), [note]
-    raise ModelInputError("the dataset's splits hold no clips")
+    sizes = ", ".join(f"{name} {len(clips)}" for name, clips in ids.items())
+    others = [name for name in ("val", "train", "test") if ids.get(name)]
+    hint = (f"; pass --split {' or --split '.join(others)} to score "
+            f"{'that' if len(others) == 1 else 'one of those'} instead" if others else "")
+    raise ModelInputError(f"{dataset}: the {split} split has no clips ({sizes} clips){hint}")
 
 
 def _data_settings(ckpt: Mapping[str, Any]) -> dict[str, Any]:
@@ -150,7 +150,7 @@ def evaluate(checkpoint: Path, dataset: Path, *, split: str = "test", batch_size
     """Checkpoint (file or RUN folder) and dataset folder -> per-clip metrics and predictions of ``split``.
 
     Clips of equal length are batched ``batch_size`` at a time (only a speed setting: the metrics are per clip).
-    A split without clips falls back to test, val, then train, with a note in the result.
+    A split without clips is refused (ModelInputError with the split sizes): it does not fall back to another.
     """
     from model.checkpoint import load_model
     from model.data import load_clip, splits, to_frames
@@ -164,7 +164,8 @@ def evaluate(checkpoint: Path, dataset: Path, *, split: str = "test", batch_size
     dev = parse_device(device)
     net, ckpt = load_model(ckpt_path, map_location=dev)
     data = _data_settings(ckpt)
-    used, clip_ids, notes = _select_split(splits(dataset, split_file, data["subset"]), split)
+    used, clip_ids, notes = _select_split(splits(dataset, split_file, data["subset"]), split,
+                                          split_file if split_file is not None else dataset)
     trained = set(((ckpt.get("dataset") or {}).get("splits") or {}).get("train") or [])
     same_data = str((ckpt.get("dataset") or {}).get("path", "")) in (str(dataset), str(dataset.resolve()))
     if used != "train" and same_data and trained & set(clip_ids):

@@ -12,7 +12,16 @@ Run folder (written by rank 0 only)::
     RUN/metrics.png                 the curves
     RUN/last.pt                     the newest checkpoint (resume point)
     RUN/best.pt                     the lowest validation rms_x so far (training loss when there is no val split)
-    RUN/checkpoints/epoch_NNNN.pt   after epoch NNNN (1-based)
+    RUN/checkpoints/epoch_NNNN.pt   after epoch NNNN (1-based); the newest 3 are kept (run.keep_checkpoints)
+    RUN/interrupted.pt              where Ctrl-C or SIGTERM stopped it, mid-epoch (last.pt stays the resume point)
+
+Safe defaults: ``data.workers`` min(4, CPUs - 1); an empty val or test split is a warning naming the split
+sizes; ``--resume --epochs N`` (more than the run's) extends a run, finished or not, with a new cosine from the
+current learning rate (``optim.lr`` given anew on that command, or the run's ``optim.lr`` where the schedule has
+reached ``min_lr``) over the added epochs, which does not equal a run planned that long from the start. Ctrl-C
+(SIGINT) or SIGTERM (a cluster's pre-emption) ends the step under way, saves RUN/interrupted.pt, writes
+metrics.csv and metrics.png and raises :class:`TrainingInterrupted` (exit 130 or 143); a second Ctrl-C stops
+at once.
 
 Several processes: ``torchrun --nproc_per_node N -m model.train --dataset D --out RUN ...`` (also across
 nodes). With WORLD_SIZE > 1 the model is wrapped in DistributedDataParallel (nccl on CUDA, gloo on CPU), a
@@ -30,6 +39,7 @@ import logging
 import math
 import os
 import random
+import signal
 import sys
 import time
 from collections.abc import Iterator, Mapping, Sequence
@@ -44,15 +54,24 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
 from model.checkpoint import place_copy, read_checkpoint, rng_state, save_checkpoint, set_rng_state, unwrap
-from model.config import TrainConfig, config_differences, load_config, read_config_file, write_config
+from model.config import (
+    TrainConfig,
+    config_differences,
+    default_workers,
+    load_config,
+    read_config_file,
+    write_config,
+)
 from model.data import ClipWindows, load_route, splits
-from model.errors import ModelInputError
+from model.errors import ModelInputError, TrainingInterrupted
 
 log = logging.getLogger(__name__)
 
 # Settings that may change when a run is resumed (they do not change what is computed).
 RESUMABLE_CHANGES = frozenset({"data.workers", "run.device", "run.val_batch_size", "run.keep_checkpoints"})
 CSV_NAME, CONFIG_NAME, LAST, BEST = "metrics.csv", "config.yaml", "last.pt", "best.pt"
+INTERRUPTED = "interrupted.pt"
+LOSS_UNITS = "route units²"  # positions are fractions of the room (x / W, y / D): the loss is an MSE of those
 
 
 @dataclass(frozen=True)
@@ -149,13 +168,19 @@ def _device(config: TrainConfig, d: _Dist) -> torch.device:
     return torch.device("cpu")
 
 
-def _build(config: TrainConfig) -> nn.Module:
+def _build(config: TrainConfig, ckpt: Mapping[str, Any] | None = None) -> nn.Module:
+    """-> the config's model; when resuming, the checkpoint's (its saved options win, and an option it lacks
+    means the behaviour it was trained with: :func:`model.registry.saved_options`)."""
     from model import build_model
+    from model.registry import saved_options
 
+    name, options = config.model.name, dict(config.model.options)
+    if ckpt is not None and isinstance(ckpt.get("model"), Mapping) and ckpt["model"].get("name") == name:
+        options = saved_options(name, {**options, **dict(ckpt["model"].get("options") or {})})
     try:
-        return build_model(config.model.name, **config.model.options)
+        return build_model(name, **options)
     except (ValueError, TypeError) as exc:
-        raise ModelInputError(f"model: {config.model.name!r} with options {config.model.options}: {exc}") from None
+        raise ModelInputError(f"model: {name!r} with options {options}: {exc}") from None
 
 
 def _load_backbones(net: nn.Module, path: Path) -> int:
@@ -212,8 +237,7 @@ def _write_history(path: Path, rows: Sequence[Mapping[str, float]]) -> None:
 
 
 def _plot_history(path: Path, rows: Sequence[Mapping[str, float]]) -> None:
-    if not rows:
-        return
+    """metrics.png: training loss and validation RMS_x per epoch (empty axes before the first epoch ends)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -222,9 +246,12 @@ def _plot_history(path: Path, rows: Sequence[Mapping[str, float]]) -> None:
     epochs = [r["epoch"] for r in rows]
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     axes[0].plot(epochs, [r["train_loss"] for r in rows], marker=".", label="train loss")
-    axes[0].set_yscale("log")
+    if rows:
+        axes[0].set_yscale("log")
     axes[0].set_xlabel("epoch")
-    axes[0].set_title("training loss (MSE x + alpha_v MSE v)")
+    axes[0].set_title(f"training loss (MSE x + alpha_v MSE v, {LOSS_UNITS})")
+    if not rows:
+        axes[0].text(0.5, 0.5, "no epoch completed", ha="center", va="center", transform=axes[0].transAxes)
     val = [(r["epoch"], r.get("val_rms_x", math.nan)) for r in rows if math.isfinite(r.get("val_rms_x", math.nan))]
     if val:
         axes[1].plot(*zip(*val, strict=True), marker=".", color="C1")
@@ -298,19 +325,91 @@ def train(config: TrainConfig, dataset: Path, out: Path, *, resume: bool = False
 def _train(config: TrainConfig, dataset: Path, out: Path, resume: bool, progress: bool, d: _Dist,
            until_epoch: int | None) -> TrainResult:
     """The run: set up (or resume), then per epoch train, validate when due, record and save."""
-    run, done = _setup(config, dataset, out, resume, d)
-    stop = config.optim.epochs if until_epoch is None else min(config.optim.epochs, int(until_epoch))
-    for epoch in range(done.epoch, stop):
-        row = _run_epoch(run, done, epoch, progress)
-        improved = _record(run, done, row)
-        _report(run, row, progress)
-        if d.main:
-            _save(run, done, improved)
-        if d.world > 1:
-            dist.barrier()
+    with _Signals() as signals:
+        run, done = _setup(config, dataset, out, resume, d)
+        stop = config.optim.epochs if until_epoch is None else min(config.optim.epochs, int(until_epoch))
+        try:
+            for epoch in range(done.epoch, stop):
+                signals.check(d, epoch, 0)
+                row = _run_epoch(run, done, epoch, progress, signals)
+                improved = _record(run, done, row)
+                _report(run, row, progress)
+                if d.main:
+                    _save(run, done, improved)
+                if d.world > 1:
+                    dist.barrier()
+        except _Stop as where:
+            raise _interrupted(run, done, where) from None
     if d.main:
         _plot_history(out / "metrics.png", done.history)
     return TrainResult(out, done.epoch, done.step, done.best, done.metrics, done.history)
+
+
+class _Stop(Exception):
+    """Raised inside the loop once every rank has seen SIGINT or SIGTERM: the signal, the epoch and its steps."""
+
+    def __init__(self, signum: int, epoch: int, steps: int) -> None:
+        super().__init__(signum, epoch, steps)
+        self.signum, self.epoch, self.steps = signum, epoch, steps
+
+
+class _Signals:
+    """SIGINT and SIGTERM set a flag that the loop checks after every optimizer step (so a step is never cut in
+    half, nor a checkpoint); a second SIGINT raises KeyboardInterrupt at once. Installed in the main thread only
+    (elsewhere signals cannot be caught) and restored on exit."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> _Signals:
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self.signum == signal.SIGINT and signum == signal.SIGINT:
+            raise KeyboardInterrupt  # the second Ctrl-C: no more waiting for the step
+        self.signum = signum
+        log.warning("%s: finishing the current step, then saving (Ctrl-C again to stop at once)",
+                    signal.Signals(signum).name)
+
+    def check(self, d: _Dist, epoch: int, steps: int) -> None:
+        """Raise :class:`_Stop` when a signal came (to this rank or, under torchrun, any rank: all stop together)."""
+        signum = self.signum or 0
+        if d.world > 1:
+            flag = torch.tensor([signum], dtype=torch.int64)
+            if dist.get_backend() == "nccl":
+                flag = flag.cuda()
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            signum = int(flag.item())
+        if signum:
+            raise _Stop(signum, epoch, steps)
+
+
+def _interrupted(run: _Run, done: _Progress, where: _Stop) -> TrainingInterrupted:
+    """Rank 0 saves RUN/interrupted.pt, metrics.csv and metrics.png -> the error that says so (exit 128 + signal)."""
+    name, out = signal.Signals(where.signum).name, run.out
+    if run.d.main:
+        state = {"model": run.net, "optimizer": run.optimizer, "scheduler": run.scheduler, "epoch": done.epoch,
+                 "step": done.step, "config": run.config.to_dict(), "metrics": done.metrics, "best": done.best,
+                 "dataset": run.dataset_info,
+                 "extra": {"interrupted": {"signal": name, "epoch": where.epoch + 1, "steps_into_epoch": where.steps}}}
+        save_checkpoint(out / INTERRUPTED, **state)
+        _write_history(out / CSV_NAME, done.history)
+        _plot_history(out / "metrics.png", done.history)
+    resume = (f"{out / LAST} (epoch {done.epoch}) is the resume point: --resume" if (out / LAST).is_file()
+              else "no epoch was completed, so there is nothing to resume")
+    return TrainingInterrupted(f"interrupted by {name} in epoch {where.epoch + 1} after {where.steps} step(s): saved "
+                               f"{out / INTERRUPTED}, {out / CSV_NAME} and {out / 'metrics.png'}; {resume}",
+                               where.signum)
 
 
 # ---------------------------------------------------------------- set-up
@@ -363,13 +462,11 @@ def _setup(config: TrainConfig, dataset: Path, out: Path, resume: bool, d: _Dist
     dc, oc = config.data, config.optim
     _seed_all(config.run.seed)
     split = splits(dataset, Path(dc.split_file) if dc.split_file else None, dc.subset)
-    if not split["train"]:
-        raise ModelInputError(f"{dataset}: the train split has no clips")
-    net = _build(config)
+    _check_splits(dataset, split)
+    ckpt = _checkpoint_to_resume(config, dataset, out, split) if resume else None
+    net = _build(config, ckpt)
     warmup = model_warmup(net)
     train_ds, val_ds = _datasets(config, dataset, split, warmup)
-
-    ckpt = _checkpoint_to_resume(config, dataset, out, split) if resume else None
     if ckpt is None and config.model.backbone_weights:
         n = _load_backbones(net, Path(config.model.backbone_weights))
         log.info("loaded %s into %d ResNet encoders", config.model.backbone_weights, n)
@@ -380,8 +477,10 @@ def _setup(config: TrainConfig, dataset: Path, out: Path, resume: bool, d: _Dist
     done = _Progress(0, 0, {"metric": best_metric, "value": math.inf, "epoch": 0})
     if ckpt is not None:
         done = _restore(ckpt, net, optimizer, scheduler, done.best, out / CSV_NAME)
+        scheduler = _extend(config, ckpt, optimizer, scheduler, done.epoch, out)
         if done.epoch >= oc.epochs:
-            log.warning("%s: all %d epochs are done already", out, oc.epochs)
+            log.warning("%s: all %d epochs are done already (--epochs N with N > %d extends the run)", out,
+                        oc.epochs, oc.epochs)
     model: nn.Module = net
     if d.world > 1:
         model = nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
@@ -397,6 +496,18 @@ def _setup(config: TrainConfig, dataset: Path, out: Path, resume: bool, d: _Dist
     if ckpt is not None:
         set_rng_state(ckpt["rng"])
     return run, done
+
+
+def _check_splits(dataset: Path, split: Mapping[str, list[str]]) -> None:
+    """ModelInputError without training clips; a warning with the split sizes for an empty val or test split."""
+    sizes = ", ".join(f"{name} {len(ids)}" for name, ids in split.items())
+    if not split["train"]:
+        raise ModelInputError(f"{dataset}: the train split has no clips ({sizes} clips)")
+    consequence = {"val": "no validation metrics, and best.pt follows the training loss",
+                   "test": "`rig evaluate` will refuse to score it (pass --split val or train to score those)"}
+    for name, what in consequence.items():
+        if not split.get(name):
+            log.warning("%s: the %s split has no clips (%s clips): %s", dataset, name, sizes, what)
 
 
 def _check_folders(dataset: Path, out: Path, resume: bool) -> None:
@@ -421,8 +532,7 @@ def _datasets(config: TrainConfig, dataset: Path, split: Mapping[str, list[str]]
                            seed=seed, random=True, subset=dc.subset, video_file=dc.video_file,
                            windows_per_clip=dc.windows_per_clip)
     if not split["val"]:
-        log.warning("%s has no validation clips: best.pt follows the training loss", dataset)
-        return train_ds, None
+        return train_ds, None  # _check_splits warned
     val_window = dc.val_window or min(load_route(dataset / dc.subset / c)[0].shape[0] for c in split["val"])
     if val_window < warmup + 2:
         raise ModelInputError(f"data.val_window: {val_window} frames leave fewer than 2 to track after "
@@ -434,11 +544,21 @@ def _datasets(config: TrainConfig, dataset: Path, split: Mapping[str, list[str]]
 
 def _checkpoint_to_resume(config: TrainConfig, dataset: Path, out: Path, split: Mapping[str, list[str]]
                           ) -> dict[str, Any]:
-    """-> RUN/last.pt; ModelInputError when the run was started with other settings or other splits."""
+    """-> RUN/last.pt; ModelInputError when the run was started with other settings or other splits.
+
+    ``optim.epochs`` may grow (an extension: see :func:`_extend`), and ``optim.lr`` change with it (where the
+    added epochs' cosine starts); nothing else that changes what is computed.
+    """
     ckpt = read_checkpoint(out / LAST)
     saved = read_config_file(out / CONFIG_NAME) if (out / CONFIG_NAME).is_file() else None
     if saved is not None:
         changed = [k for k in config_differences(saved, config) if k not in RESUMABLE_CHANGES]
+        if "optim.epochs" in changed:
+            if config.optim.epochs <= int(ckpt["epoch"]):
+                raise ModelInputError(f"{out / LAST}: optim.epochs {config.optim.epochs} is not more than the "
+                                      f"{ckpt['epoch']} epochs done: to extend the run pass --epochs N with N > "
+                                      f"{ckpt['epoch']}")
+            changed = [k for k in changed if k not in ("optim.epochs", "optim.lr")]
         if changed:
             raise ModelInputError(f"{out / CONFIG_NAME}: the run was started with other settings ({', '.join(changed)}"
                                   f"); resume with the same settings or train into a new folder")
@@ -446,6 +566,33 @@ def _checkpoint_to_resume(config: TrainConfig, dataset: Path, out: Path, split: 
         raise ModelInputError(f"{dataset}: its train/val/test clips differ from those the run in {out} was "
                               "trained on (checkpoint 'dataset.splits'); resume on the same dataset")
     return ckpt
+
+
+def _extend(config: TrainConfig, ckpt: Mapping[str, Any], optimizer: torch.optim.Optimizer, scheduler: Any,
+            epoch: int, out: Path) -> Any:
+    """The restored scheduler, or, where ``optim.epochs`` differs from the checkpoint's, a new cosine over the
+    epochs from ``epoch`` to ``optim.epochs``: from ``optim.lr`` where it was given anew, else from the current
+    learning rate, else (a schedule that has reached ``min_lr``, e.g. a finished run) from ``optim.lr``.
+
+    The new schedule's state is saved with every later checkpoint, so resuming the extended run rebuilds it.
+    """
+    oc = config.optim
+    saved = (ckpt.get("config") or {}).get("optim") or {}
+    old_epochs, old_lr = int(saved.get("epochs", oc.epochs)), float(saved.get("lr", oc.lr))
+    if old_epochs == oc.epochs:
+        return scheduler
+    current = float(optimizer.param_groups[0]["lr"])
+    if oc.lr != old_lr:
+        start, why = oc.lr, "optim.lr given"
+    elif current > oc.min_lr:
+        start, why = current, "the current learning rate"
+    else:
+        start, why = oc.lr, f"optim.lr: the schedule had reached min_lr {oc.min_lr:g}"
+    for group in optimizer.param_groups:
+        group["lr"] = group["initial_lr"] = start
+    log.warning("%s: extending the run from %d to %d epochs: a new cosine from lr %.3g (%s) to %g over the %d "
+                "added epochs", out, old_epochs, oc.epochs, start, why, oc.min_lr, oc.epochs - epoch)
+    return torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=oc.epochs - epoch, eta_min=oc.min_lr)
 
 
 def _restore(ckpt: Mapping[str, Any], net: nn.Module, optimizer: torch.optim.Optimizer, scheduler: Any,
@@ -469,17 +616,18 @@ def _loader(train_ds: ClipWindows, config: TrainConfig, d: _Dist, device: torch.
                     oc.batch_size, d.world, per_rank)
     sampler: DistributedSampler = DistributedSampler(train_ds, num_replicas=d.world, rank=d.rank, shuffle=True,
                                                      seed=config.run.seed)
-    loader = DataLoader(train_ds, batch_size=per_rank, sampler=_EpochKeys(sampler), num_workers=dc.workers,
-                        persistent_workers=dc.workers > 0, pin_memory=device.type == "cuda", drop_last=False)
+    workers = dc.workers if dc.workers is not None else default_workers()
+    loader = DataLoader(train_ds, batch_size=per_rank, sampler=_EpochKeys(sampler), num_workers=workers,
+                        persistent_workers=workers > 0, pin_memory=device.type == "cuda", drop_last=False)
     return sampler, loader
 
 
 # ---------------------------------------------------------------- one epoch
 
-def _run_epoch(run: _Run, done: _Progress, epoch: int, progress: bool) -> dict[str, float]:
+def _run_epoch(run: _Run, done: _Progress, epoch: int, progress: bool, signals: _Signals) -> dict[str, float]:
     """Train epoch ``epoch`` (0-based), validate when due -> its metrics row (the columns of metrics.csv)."""
     t0 = time.perf_counter()
-    row = _train_epoch(run, done, epoch, progress)
+    row = _train_epoch(run, done, epoch, progress, signals)
     number, rc = epoch + 1, run.config.run
     if run.val_ds is not None and (number % rc.val_every == 0 or number == run.config.optim.epochs):
         row.update(_validate_epoch(run, run.val_ds))
@@ -487,7 +635,7 @@ def _run_epoch(run: _Run, done: _Progress, epoch: int, progress: bool) -> dict[s
     return row
 
 
-def _train_epoch(run: _Run, done: _Progress, epoch: int, progress: bool) -> dict[str, float]:
+def _train_epoch(run: _Run, done: _Progress, epoch: int, progress: bool, signals: _Signals) -> dict[str, float]:
     """One pass over the training windows (``done.step`` counts the steps) -> epoch, step, losses and lr."""
     from tqdm import tqdm
 
@@ -499,13 +647,18 @@ def _train_epoch(run: _Run, done: _Progress, epoch: int, progress: bool) -> dict
     sums = torch.zeros(4, dtype=torch.float64)  # loss, loss_x, loss_v (each times batch), samples
     bar = tqdm(run.loader, desc=f"epoch {epoch + 1}/{oc.epochs}", unit="batch", leave=False,
                disable=not (progress and d.main), dynamic_ncols=True)
-    for frames, route in bar:
-        values = _step(run, frames.to(run.device, non_blocking=True), route.to(run.device, non_blocking=True))
-        done.step += 1
-        b = frames.shape[0]
-        sums += torch.cat([values * b, torch.tensor([b], dtype=torch.float64)])
-        bar.set_postfix(loss=f"{values[0].item():.4g}")
-    bar.close()
+    steps = 0
+    try:
+        for frames, route in bar:
+            values = _step(run, frames.to(run.device, non_blocking=True), route.to(run.device, non_blocking=True))
+            done.step += 1
+            steps += 1
+            b = frames.shape[0]
+            sums += torch.cat([values * b, torch.tensor([b], dtype=torch.float64)])
+            bar.set_postfix_str(f"loss {values[0].item():.4g} {LOSS_UNITS}")
+            signals.check(d, epoch, steps)
+    finally:
+        bar.close()
     if d.world > 1:
         reduced = sums.to(run.device)  # nccl reduces CUDA tensors only
         dist.all_reduce(reduced)
@@ -557,9 +710,10 @@ def _report(run: _Run, row: Mapping[str, float], progress: bool) -> None:
     """One line per epoch: to the log, and to the terminal under the progress bar."""
     from tqdm import tqdm
 
-    line = "epoch {}/{}: train loss {:.4g}{}, {:.0f} s".format(
-        int(row["epoch"]), run.config.optim.epochs, row["train_loss"],
-        f", val rms_x {row['val_rms_x']:.4g}" if "val_rms_x" in row else "", row["seconds"])
+    line = "epoch {}/{}: train loss {:.4g} {}{}, lr {:.3g}, {:.0f} s".format(
+        int(row["epoch"]), run.config.optim.epochs, row["train_loss"], LOSS_UNITS,
+        f", val rms_x {row['val_rms_x']:.4g} m (mean per clip)" if "val_rms_x" in row else "", row["lr"],
+        row["seconds"])
     if progress and run.d.main:
         tqdm.write(line)  # one line per epoch stays on the terminal; the bar of the epoch goes
     log.info("%s", line)
@@ -609,7 +763,9 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--window", type=int, help="T': frames per training window, warm-up included (default 128)")
     p.add_argument("--image-size", type=int, help="resize frames to S x S pixels (default: as stored, 128)")
     p.add_argument("--warmup", type=int, help="warm-up frames W (model option; PAC-Net default 32)")
-    p.add_argument("--workers", type=int, help="data loader worker processes (default 4)")
+    p.add_argument("--workers", type=int, help="data loader worker processes (default min(4, CPUs - 1))")
+    p.add_argument("--keep-checkpoints", metavar="N|all",
+                   help="keep the newest N epoch checkpoints besides best.pt and last.pt (default 3; all: keep all)")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--device", help="auto, cpu, cuda or cuda:N (default auto)")
     p.add_argument("--backbone-weights", help="torchvision ImageNet ResNet state dict for every encoder")
@@ -617,8 +773,17 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="any setting by its dotted key, e.g. --set optim.lr=1e-3 --set model.options.warmup=8 "
                         "(over --config, under the options above)")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out at its next epoch")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out at its next epoch (with --epochs N beyond the run's: extend it, "
+                        "a new cosine from the current learning rate over the added epochs)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
+
+def _whole_number(text: str, option: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise ModelInputError(f"{option}: expected a whole number >= 1 or 'all', got {text!r}") from None
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
@@ -628,7 +793,10 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
              "model.options.warmup": args.warmup, "data.workers": args.workers, "run.seed": args.seed,
              "run.device": args.device, "model.backbone_weights": args.backbone_weights,
              "data.split_file": args.split_file}
-    overrides = {k: v for k, v in given.items() if v is not None}
+    overrides: dict[str, Any] = {k: v for k, v in given.items() if v is not None}
+    keep = getattr(args, "keep_checkpoints", None)
+    if keep is not None:
+        overrides["run.keep_checkpoints"] = None if keep == "all" else _whole_number(keep, "--keep-checkpoints")
     path = Path(args.config) if args.config else None
     if path is None and args.resume and (Path(args.out) / CONFIG_NAME).is_file():
         path = Path(args.out) / CONFIG_NAME
@@ -639,12 +807,14 @@ def summary(result: TrainResult) -> str:
     """A few lines for the terminal: epochs, steps, best and last metrics, where the checkpoints are."""
     lines = [f"{result.epochs} epochs, {result.step} steps; run in {result.out}"]
     if result.best.get("epoch"):
-        lines.append(f"best {result.best['metric']} = {result.best['value']:.5g} after epoch {result.best['epoch']}"
-                     f" ({result.best_checkpoint})")
+        unit = "m" if str(result.best["metric"]).startswith("val_rms") else LOSS_UNITS
+        lines.append(f"best {result.best['metric']} = {result.best['value']:.5g} {unit} after epoch "
+                     f"{result.best['epoch']} ({result.best_checkpoint})")
     m = result.metrics
     if m:
-        lines.append("last epoch: train loss {:.5g}{}".format(
-            m.get("train_loss", math.nan), f", val rms_x {m['val_rms_x']:.5g}" if "val_rms_x" in m else ""))
+        lines.append("last epoch: train loss {:.5g} {}{}".format(
+            m.get("train_loss", math.nan), LOSS_UNITS, f", val rms_x {m['val_rms_x']:.5g} m" if "val_rms_x" in m
+            else ""))
     return "\n".join(lines)
 
 
@@ -660,6 +830,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         config = config_from_args(args)
         result = train(config, Path(args.dataset), Path(args.out), resume=args.resume, progress=not args.quiet)
+    except TrainingInterrupted as exc:
+        print(f"model.train: {exc}", file=sys.stderr)
+        return exc.exit_code
     except ModelInputError as exc:
         print(f"model.train: error: {exc}", file=sys.stderr)
         return 2

@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("checkpoint", help="checkpoint file, or a run folder of `rig train` (meaning RUN/best.pt)")
     p.add_argument("dataset", help="dataset folder (manifest.json and real-shot/NNNN/ clips)")
     p.add_argument("--split", default="test", choices=("train", "val", "test"),
-                   help="which split to score (default test; an empty split falls back to val, then train)")
+                   help="which split to score (default test; an empty split is refused, with the split sizes)")
     p.add_argument("--split-file", help="JSON/YAML {train: [...], val: [...], test: [...]} instead of the manifest's")
     p.add_argument("--out", help="output folder (default: RUN/eval-SPLIT, or beside the checkpoint file)")
     p.add_argument("--batch-size", type=int, default=1, help="clips per forward pass (speed only; default 1)")

@@ -6,14 +6,20 @@ For several GPUs or nodes run the same options through ``torchrun -m model.train
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from model.errors import TrainingInterrupted
     from model.train import config_from_args, summary, train
 
     config = config_from_args(args)
-    result = train(config, Path(args.dataset), Path(args.out), resume=args.resume, progress=not args.quiet)
+    try:
+        result = train(config, Path(args.dataset), Path(args.out), resume=args.resume, progress=not args.quiet)
+    except TrainingInterrupted as exc:  # Ctrl-C or SIGTERM: saved where it was; exit 130 or 143
+        print(f"rig train: {exc}", file=sys.stderr)
+        return exc.exit_code
     print(summary(result))
     return 0
 
@@ -30,7 +36,9 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--window", type=int, help="T': frames per training window, warm-up included (default 128)")
     p.add_argument("--image-size", type=int, help="resize frames to S x S pixels (default: as stored, 128)")
     p.add_argument("--warmup", type=int, help="warm-up frames W (model option; PAC-Net default 32)")
-    p.add_argument("--workers", type=int, help="data loader worker processes (default 4)")
+    p.add_argument("--workers", type=int, help="data loader worker processes (default min(4, CPUs - 1))")
+    p.add_argument("--keep-checkpoints", metavar="N|all",
+                   help="keep the newest N epoch checkpoints besides best.pt and last.pt (default 3; all: keep all)")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--device", help="auto, cpu, cuda or cuda:N (default auto)")
     p.add_argument("--backbone-weights", help="torchvision ImageNet ResNet state dict for every encoder")
@@ -38,7 +46,9 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="any setting by its dotted key, e.g. --set optim.lr=1e-3 --set model.options.warmup=8 "
                         "(over --config, under the options above)")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out at its next epoch")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out at its next epoch (with --epochs N beyond the run's: extend it, "
+                        "a new cosine from the current learning rate over the added epochs)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
@@ -47,7 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "train", help="train PAC-Net on a dataset (the paper's recipe; checkpoints every epoch, --resume)",
         description="Trains on the train split of DATASET (manifest.json splits, per take), validates on its "
                     "val split every epoch (RMS_x, mean per clip) and writes RUN/config.yaml, RUN/metrics.csv, "
-                    "RUN/last.pt, RUN/best.pt and RUN/checkpoints/epoch_NNNN.pt. Settings: defaults < --config "
+                    "RUN/last.pt, RUN/best.pt and RUN/checkpoints/epoch_NNNN.pt (the newest 3). Ctrl-C or SIGTERM: "
+                    "saves RUN/interrupted.pt and metrics.png, exits 130 or 143. Settings: defaults < --config "
                     "FILE < --set KEY=VALUE < the options given. Several GPUs: torchrun --nproc_per_node N "
                     "-m model.train --dataset DATASET --out RUN ...")
     p.add_argument("dataset", help="dataset folder written by `rig process` (or the public NLOS-Track layout)")

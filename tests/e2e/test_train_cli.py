@@ -29,6 +29,7 @@ REPO = Path(__file__).resolve().parents[2]
 # Narrow encoders (ResNet-18 of width 8: 8-64 channels instead of 64-512) and hidden 16 keep the steps fast and
 # the checkpoints small (about 1 MB instead of 270 MB); what the tests check does not depend on the width.
 NARROW: dict[str, int] = {"hidden": 16, "backbone_width": 8}
+PLAIN = {"linear_init": "torch", "decoder_activation": "none"}
 
 
 def rows(run: Path) -> list[dict[str, str]]:
@@ -86,8 +87,10 @@ def test_training_steps_reduce_the_loss(example_dataset: Path, tmp_path: Path,
                                        capsys: pytest.CaptureFixture[str]) -> None:
     """`rig train`: ten steps on windows of the five simulator-recorded example clips (warm-up 2) lower the loss."""
     cfg = tmp_path / "train.yaml"
+    # PyTorch's initialisation and a bare linear output: with the authors' N(0, 0.01) start at the room's centre
+    # ten steps barely move the loss (a trainer test, not a conventions test: those are in test_conventions.py).
     cfg.write_text(yaml.safe_dump({"data": {"windows_per_clip": 8, "image_size": 32, "workers": 0},
-                                   "model": {"options": NARROW}, "optim": {"epochs": 1, "batch_size": 4}}))
+                                   "model": {"options": {**NARROW, **PLAIN}}, "optim": {"epochs": 1, "batch_size": 4}}))
     run = tmp_path / "run"
     code = main(["train", str(example_dataset), "--out", str(run), "--config", str(cfg), "--window", "8",
                  "--image-size", "16", "--warmup", "2", "--lr", "2e-3", "--device", "cpu", "-q"])
@@ -99,7 +102,7 @@ def test_training_steps_reduce_the_loss(example_dataset: Path, tmp_path: Path,
     frames = torch.stack([fixed[i][0] for i in range(8)])
     route = torch.stack([fixed[i][1] for i in range(8)])
     torch.manual_seed(config.run.seed)
-    assert config.model.options == {**NARROW, "warmup": 2}
+    assert config.model.options == {**NARROW, **PLAIN, "warmup": 2}
     initial = build_model("pacnet", **config.model.options)  # the run's initial weights (same seed)
     trained, ckpt = load_model(run / "last.pt")
     losses = []
@@ -110,7 +113,8 @@ def test_training_steps_reduce_the_loss(example_dataset: Path, tmp_path: Path,
     assert losses[1] < 0.7 * losses[0], losses
     assert ckpt["config"] == config.to_dict() == yaml.safe_load((run / "config.yaml").read_text())
     assert (ckpt["epoch"], ckpt["step"]) == (1, 10)
-    assert ckpt["model"]["options"] == trained.model_options == {**NARROW, "warmup": 2, "backbone": "resnet18"}
+    assert ckpt["model"]["options"] == trained.model_options == {**NARROW, **PLAIN, "warmup": 2,
+                                                                 "backbone": "resnet18", "warmup_routing": "warmup"}
     assert ckpt["best"] == {"metric": "train_loss", "value": ckpt["metrics"]["train_loss"], "epoch": 1}
     assert [r["epoch"] for r in rows(run)] == ["1"] and float(rows(run)[0]["train_loss"]) > 0
 

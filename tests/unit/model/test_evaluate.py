@@ -15,8 +15,10 @@ from PIL import Image
 from model import build_model
 from model.checkpoint import save_checkpoint
 from model.data import load_clip, to_frames
+from model.errors import ModelInputError
 from model.evaluate import evaluate, resolve_checkpoint, write_outputs
 from model.metrics import METRIC_KEYS, clip_metrics
+from rig.cli import main
 
 TEST4 = "test: ['0000-0003']\nval: ['0004']\ntrain: ['0005']\n"
 # PAC-Net with narrow encoders (ResNet-18 of width 8) and hidden 16: a 3 MB checkpoint instead of 180 MB.
@@ -88,12 +90,23 @@ def test_pnet_starts_at_the_true_position(tmp_path: Path, synthetic_dataset: Pat
     assert np.abs(r.pred[1:] - r.true[1:]).max() > 1e-3
 
 
-def test_empty_split_falls_back_with_a_note(pac_ckpt: Path, synthetic_dataset: Path, tmp_path: Path) -> None:
+def test_an_empty_split_is_refused_not_replaced(pac_ckpt: Path, synthetic_dataset: Path, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """An empty test split: `rig evaluate` exits 2 with one line (the split sizes, the --split to pass), writes
+    nothing; told which split, it scores that one."""
     split = tmp_path / "split.yaml"
     split.write_text("train: ['0000', '0001']\nval: ['0004']\ntest: []\n", encoding="utf-8")
-    result = evaluate(pac_ckpt, synthetic_dataset, split_file=split)
-    assert result.split == "val" and [r.clip_id for r in result.clips] == ["0004"]
-    assert result.notes and "'test' has no clips" in result.notes[0]
+    with pytest.raises(ModelInputError, match=r"split\.yaml: the test split has no clips \(train 2, val 1, test 0 "
+                                              r"clips\); pass --split val or --split train"):
+        evaluate(pac_ckpt, synthetic_dataset, split_file=split)
+    out = tmp_path / "ev"
+    code = main(["evaluate", str(pac_ckpt), str(synthetic_dataset), "--split-file", str(split), "--out", str(out),
+                 "-q"])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert err.startswith("rig evaluate: error: ") and "the test split has no clips" in err and not out.exists()
+    result = evaluate(pac_ckpt, synthetic_dataset, split="val", split_file=split)
+    assert result.split == "val" and [r.clip_id for r in result.clips] == ["0004"] and not result.notes
 
 
 def test_outputs(pac_ckpt: Path, synthetic_dataset: Path, split4: Path, tmp_path: Path) -> None:
