@@ -6,8 +6,10 @@ from __future__ import annotations
 import csv
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -148,3 +150,33 @@ def test_two_processes_with_gloo_write_one_set_of_checkpoints(synthetic_dataset:
     single = validate(net, val, torch.device("cpu"), 1, _Dist(1, 0, 0))
     assert single["rms_x"] == pytest.approx(ckpt["metrics"]["val_rms_x"], rel=1e-5)
     assert single["clips"] == 2
+
+
+def test_sigterm_saves_a_checkpoint_and_the_plots_then_exits_143(synthetic_dataset: Path, tmp_path: Path) -> None:
+    """A cluster's pre-emption: SIGTERM to a real `rig train` process once it has set up (RUN/config.yaml)."""
+    run = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "rig.cli", "train", str(synthetic_dataset), "--out", str(run), "--epochs", "1000",
+           "--window", "8", "--image-size", "16", "--warmup", "0", "--workers", "0", "--batch-size", "4",
+           "--device", "cpu", "--set", "model.options.hidden=16", "--set", "model.options.backbone_width=8", "-q"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 90
+        while not (run / "config.yaml").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert (run / "config.yaml").exists(), proc.communicate(timeout=5)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, err[-2000:]
+    assert "Traceback" not in err
+    lines = [t for t in err.splitlines() if t.startswith("rig train: ")]
+    assert len(lines) == 1 and "interrupted by SIGTERM in epoch" in lines[0] and str(run / "interrupted.pt") in lines[0]
+    ckpt = read_checkpoint(run / "interrupted.pt")
+    assert ckpt["interrupted"]["signal"] == "SIGTERM" and len(rows(run)) == ckpt["epoch"]  # metrics.csv too
+    assert load_model(run / "interrupted.pt")[0].model_name == "pacnet"  # a checkpoint evaluate and live can load
+    assert (run / "metrics.png").stat().st_size > 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # nothing written outside the run folder
+    assert not list(run.rglob("*partial*"))

@@ -185,3 +185,34 @@ def test_layouts_that_do_not_fit_are_refused_by_name() -> None:
         convert_official(sd, warmup=32)
     with pytest.raises(ValueError, match="hidden 16: the authors' decoder"):
         to_official(build_model("pacnet", hidden=16, warmup=0, backbone_width=8))
+
+
+def test_their_trainer_s_metric_arithmetic_is_batch_size_times_ours_with_pcm_swapped() -> None:
+    """Their trainer (utils/trainer.py, utils/metric.py) on a batch: per clip compute_track_metrics(gt, pred),
+    whose parameters are (pred, gt), so PCM runs as pcm(pred, true); the batch's values are summed, and the sum is
+    averaged with weight batch_size. Ours: pcm(true, pred) per clip, then the mean over clips (the README's
+    numbers)."""
+    import numpy as np
+    import similaritymeasures as sm
+
+    from model.metrics import aggregate, clip_metrics
+
+    rng = np.random.default_rng(0)
+    frames, size = 96, np.array([4.0, 3.0])
+    t = np.linspace(0, 1, frames)[:, None]
+    true = [np.hstack([0.5 + 0.3 * np.cos(2 * np.pi * t + b), 0.5 + 0.3 * np.sin(2.6 * np.pi * t + b)])
+            for b in range(4)]
+    pred = [q + np.cumsum(rng.normal(0, 0.004, q.shape), 0) + [0.02, -0.015] for q in true]
+    ours = aggregate([clip_metrics(p, q, size) for p, q in zip(pred, true, strict=True)])
+    sums = np.zeros(3)
+    for p, q in zip(pred, true, strict=True):
+        a, b = p * size, q * size  # their compute_track_metrics(pred=b, gt=a): every call with (a, b)
+        sums += [sm.pcm(a, b) / frames, sm.area_between_two_curves(a, b) / frames, sm.dtw(a, b)[0] / frames]
+    # AverageMeter.update(sum, n=4) once: avg = 4 * sum / 4 = the batch's sum, i.e. 4 x the mean per clip.
+    theirs = dict(zip(("pcm", "area", "dtw"), sums, strict=True))
+    assert theirs["area"] == pytest.approx(4 * ours["area"], rel=1e-9)
+    assert theirs["dtw"] == pytest.approx(4 * ours["dtw"], rel=1e-9)
+    swapped = np.mean([sm.pcm(p * size, q * size) / frames for p, q in zip(pred, true, strict=True)])
+    assert theirs["pcm"] == pytest.approx(4 * swapped) and swapped != pytest.approx(ours["pcm"], rel=1e-3)
+    assert (round(ours["area"], 5), round(ours["dtw"], 5), round(ours["pcm"], 5)) == (0.00458, 0.07478, 0.02912)
+    assert (round(theirs["area"], 4), round(theirs["dtw"], 4), round(theirs["pcm"], 4)) == (0.0183, 0.2991, 0.1158)
