@@ -17,5 +17,5 @@ from model.tracking import OnlineModel, TrackingModel, TrackState
 
 __all__ = ["MODEL_NAMES", "CNNBaseline", "CNet", "OnlineCNN", "OnlineCNet", "OnlineModel", "OnlinePACNet",
            "OnlinePNet", "PACNet", "PACNetConfig", "PNet", "TrackState", "TrackingModel", "aggregate", "build_model",
-           "clip_metrics", "convert_official", "format_table", "load_backbone_weights", "load_pretrained_backbones", "online", "resnet18",
-           "resnet34", "resnet50", "to_official"]
+           "clip_metrics", "convert_official", "format_table", "load_backbone_weights", "load_pretrained_backbones",
+           "online", "resnet18", "resnet34", "resnet50", "to_official"]

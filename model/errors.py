@@ -26,7 +26,7 @@ class ModelConfigError(ConfigError, ModelInputError):
     """
 
 
-class TrainingInterrupted(UserError):
+class TrainingInterrupted(UserError):  # noqa: N818  (not an error: the run stopped as asked)
     """Training stopped by a signal (Ctrl-C: SIGINT, a cluster's pre-emption: SIGTERM) after saving where it was.
 
     ``exit_code`` is 128 + the signal's number (130, 143), as a shell reports a process ended by it.

@@ -77,10 +77,7 @@ def _resnet_layout(backbone: str, outputs: int, width: int = 64) -> dict[str, tu
         w = width * 2**stage
         for b in range(blocks):
             p = f"layer{stage + 1}.{b}"
-            if bottleneck:
-                convs = [(cin, w, 1), (w, w, 3), (w, w * expansion, 1)]
-            else:
-                convs = [(cin, w, 3), (w, w, 3)]
+            convs = [(cin, w, 1), (w, w, 3), (w, w * expansion, 1)] if bottleneck else [(cin, w, 3), (w, w, 3)]
             for k, (ci, co, ks) in enumerate(convs, start=1):
                 table[f"{p}.conv{k}.weight"] = (co, ci, ks, ks)
                 bn(f"{p}.bn{k}", co)

@@ -345,7 +345,7 @@ def _train(config: TrainConfig, dataset: Path, out: Path, resume: bool, progress
     return TrainResult(out, done.epoch, done.step, done.best, done.metrics, done.history)
 
 
-class _Stop(Exception):
+class _Stop(Exception):  # noqa: N818  (control flow, never seen by a caller)
     """Raised inside the loop once every rank has seen SIGINT or SIGTERM: the signal, the epoch and its steps."""
 
     def __init__(self, signum: int, epoch: int, steps: int) -> None:
@@ -398,11 +398,10 @@ def _interrupted(run: _Run, done: _Progress, where: _Stop) -> TrainingInterrupte
     """Rank 0 saves RUN/interrupted.pt, metrics.csv and metrics.png -> the error that says so (exit 128 + signal)."""
     name, out = signal.Signals(where.signum).name, run.out
     if run.d.main:
-        state = {"model": run.net, "optimizer": run.optimizer, "scheduler": run.scheduler, "epoch": done.epoch,
-                 "step": done.step, "config": run.config.to_dict(), "metrics": done.metrics, "best": done.best,
-                 "dataset": run.dataset_info,
-                 "extra": {"interrupted": {"signal": name, "epoch": where.epoch + 1, "steps_into_epoch": where.steps}}}
-        save_checkpoint(out / INTERRUPTED, **state)
+        where_info = {"signal": name, "epoch": where.epoch + 1, "steps_into_epoch": where.steps}
+        save_checkpoint(out / INTERRUPTED, model=run.net, optimizer=run.optimizer, scheduler=run.scheduler,
+                        epoch=done.epoch, step=done.step, config=run.config.to_dict(), metrics=done.metrics,
+                        best=done.best, dataset=run.dataset_info, extra={"interrupted": where_info})
         _write_history(out / CSV_NAME, done.history)
         _plot_history(out / "metrics.png", done.history)
     resume = (f"{out / LAST} (epoch {done.epoch}) is the resume point: --resume" if (out / LAST).is_file()

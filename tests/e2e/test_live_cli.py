@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from model import build_model
-from model.checkpoint import save_checkpoint
+from model.checkpoint import load_model, save_checkpoint
 from nlos_core.atomic import partial_path
 from rig.cli import main
 from rig.live.frames import video_frames
@@ -35,9 +35,11 @@ SIZE = 32
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     torch.manual_seed(2)
-    net = build_model("pacnet", warmup=WARMUP, hidden=8, backbone_width=8)
+    # PyTorch's initialisation and a bare linear output: positions that move (the authors' start at the centre).
+    net = build_model("pacnet", warmup=WARMUP, hidden=8, backbone_width=8, linear_init="torch",
+                      decoder_activation="none")
     with torch.no_grad():
-        net.decoder[-1].weight.mul_(20.0)
+        net.decoder[2].weight.mul_(20.0)
     path = tmp_path_factory.mktemp("ckpt") / "best.pt"
     save_checkpoint(path, model=net, optimizer=None, scheduler=None, epoch=1, step=1, config={}, metrics={}, best={})
     return path
@@ -71,8 +73,7 @@ def test_video_track_has_a_row_per_tracked_frame(checkpoint: Path, example_sessi
     # The positions are the offline model's on the same preprocessed frames, in metres with the room size.
     sess = load_session(example_session)
     frames = np.stack([f.image for f in video_frames(short, spec=sess.cameras.wall, size_px=SIZE)])
-    net = build_model("pacnet", warmup=WARMUP, hidden=8, backbone_width=8)
-    net.load_state_dict(torch.load(checkpoint, weights_only=True)["state_dict"])
+    net, _ = load_model(checkpoint)  # the checkpoint's options (activation, routing), not today's defaults
     with torch.no_grad():
         offline = net.eval()(torch.from_numpy(frames).float().div(255)[None])[0].numpy()
     route = np.array([[float(r["x_route"]), float(r["y_route"])] for r in rows])

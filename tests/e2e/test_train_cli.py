@@ -166,7 +166,7 @@ def test_sigterm_saves_a_checkpoint_and_the_plots_then_exits_143(synthetic_datas
             time.sleep(0.02)
         assert (run / "config.yaml").exists(), proc.communicate(timeout=5)
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=60)
+        _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -80,7 +80,9 @@ def test_clips_load_like_the_public_loader_and_train_pacnet(processed_example: t
     frames = torch.stack([torch.from_numpy(video[:, s:s + T]).permute(1, 0, 2, 3) for s in starts]).float() / 255.0
     target = torch.stack([torch.from_numpy(route[s + W:s + T]) for s in starts]).float()
     torch.manual_seed(0)
-    net = build_model("pacnet", warmup=W, backbone_width=8)  # narrow encoders: the same code, 1/64 the work
+    # Narrow encoders: the same code, 1/64 the work. PyTorch's initialisation and a bare linear output: from the
+    # authors' N(0, 0.01) start at the room centre five steps barely move the loss (0.5 % instead of > 10 %).
+    net = build_model("pacnet", warmup=W, backbone_width=8, linear_init="torch", decoder_activation="none")
     opt = torch.optim.AdamW(net.parameters(), lr=1e-4, weight_decay=2e-3)
     losses = []
     for _ in range(5):

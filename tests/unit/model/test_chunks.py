@@ -12,7 +12,8 @@ T, B, SIZE = 10, 2, 32
 # The equivalence depends neither on the width nor on the output's activation; PyTorch's initialisation and a bare
 # linear output give positions that move (the authors' N(0, 0.01) start near the centre). The routing stays the
 # default (the authors': the first tracking difference through the warm-up cell, across a chunk boundary too).
-NARROW = {"hidden": 8, "backbone": "resnet18", "backbone_width": 8, "linear_init": "torch", "decoder_activation": "none"}
+NARROW = {"hidden": 8, "backbone": "resnet18", "backbone_width": 8, "linear_init": "torch",
+          "decoder_activation": "none"}
 CASES = [("pacnet", {"warmup": 0}), ("pacnet", {"warmup": 4}), ("cnet", {"warmup": 0}), ("cnet", {"warmup": 4}),
          ("pnet", {}), ("pnet", {"warmup": 4}), ("cnn", {})]
 

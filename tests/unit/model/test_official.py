@@ -28,7 +28,7 @@ def random_state(table: dict[str, tuple[int, ...]], seed: int) -> dict[str, Tens
     for k, shape in table.items():
         if k.endswith("num_batches_tracked"):
             sd[k] = torch.tensor(7)
-        elif k.endswith("running_var") or (".bn" in k or "downsample.1" in k) and k.endswith("weight"):
+        elif k.endswith("running_var") or ((".bn" in k or "downsample.1" in k) and k.endswith("weight")):
             sd[k] = torch.rand(shape, generator=g) + 0.5
         elif k.endswith(("running_mean", "bias")):
             sd[k] = torch.rand(shape, generator=g) * 0.2 - 0.1
