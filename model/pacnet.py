@@ -2,9 +2,11 @@
 
 Per frame T: ``h~ = P-GRU(ResNet_P(I_T - I_{T-1}), h)`` (propagate; skipped at the very first frame,
 which has no predecessor), then ``h = C-GRU(ResNet_C(I_T), h~)`` (calibrate), and the position is
-``decoder(h)`` with the decoder 128 -> 64 -> ReLU -> 2. A Warm-up PAC-Cell runs over the first W frames
-from a zero state; its final state starts the Tracking PAC-Cell, whose outputs alone are returned
-(and supervised).
+``decoder(h)`` with the decoder 128 -> 64 -> ReLU -> 2 (then a Sigmoid by default). A Warm-up PAC-Cell runs
+over the first W frames from a zero state; its final state starts the Tracking PAC-Cell, whose outputs alone
+are returned (and supervised). The difference between the last warm-up frame and the first tracking frame goes
+through the Warm-up PAC-Cell's P-Cell by default, as in the authors' code (``warmup_routing``; the conventions
+the paper leaves open are options: :mod:`model.conventions`).
 
 One function, :meth:`PACNet.forward_chunk`, runs the recurrence over a chunk of frames from a
 :class:`model.tracking.TrackState`: :meth:`PACNet.forward` is one chunk over the whole clip (training,

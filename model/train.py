@@ -340,6 +340,8 @@ def _train(config: TrainConfig, dataset: Path, out: Path, resume: bool, progress
                     dist.barrier()
         except _Stop as where:
             raise _interrupted(run, done, where) from None
+        finally:
+            _stop_workers(run.loader)
     if d.main:
         _plot_history(out / "metrics.png", done.history)
     return TrainResult(out, done.epoch, done.step, done.best, done.metrics, done.history)
@@ -580,6 +582,8 @@ def _extend(config: TrainConfig, ckpt: Mapping[str, Any], optimizer: torch.optim
     old_epochs, old_lr = int(saved.get("epochs", oc.epochs)), float(saved.get("lr", oc.lr))
     if old_epochs == oc.epochs:
         return scheduler
+    if oc.epochs <= epoch:  # RUN/config.yaml missing, so _checkpoint_to_resume could not say so
+        raise ModelInputError(f"{out / LAST}: optim.epochs {oc.epochs} is not more than the {epoch} epochs done")
     current = float(optimizer.param_groups[0]["lr"])
     if oc.lr != old_lr:
         start, why = oc.lr, "optim.lr given"
@@ -605,6 +609,25 @@ def _restore(ckpt: Mapping[str, Any], net: nn.Module, optimizer: torch.optim.Opt
                      _read_history(history_csv, epoch))
 
 
+def _stop_workers(loader: DataLoader) -> None:
+    """Shut the loader's persistent workers down now. Left to garbage collection, an interrupted run's workers
+    (kept alive by its traceback's reference cycles) would still be there when the interpreter exits, where
+    multiprocessing stops them with SIGTERM, which they ignore (:func:`_ignore_stop_signals`)."""
+    iterator = getattr(loader, "_iterator", None)  # torch keeps persistent workers' iterator here
+    shutdown = getattr(iterator, "_shutdown_workers", None)
+    if callable(shutdown):
+        shutdown()
+    loader._iterator = None
+
+
+def _ignore_stop_signals(worker_id: int) -> None:
+    """In each data loader worker: leave SIGINT and SIGTERM to the training process. A terminal's Ctrl-C and a
+    cluster's SIGTERM reach the whole process group; a worker they killed would make the loader raise in the
+    middle of the step instead of the trainer saving where it was (the trainer shuts its workers down itself)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 def _loader(train_ds: ClipWindows, config: TrainConfig, d: _Dist, device: torch.device
             ) -> tuple[DistributedSampler, DataLoader]:
     """-> the sampler sharding each epoch's shuffled clips over the ranks, and this rank's loader."""
@@ -617,7 +640,8 @@ def _loader(train_ds: ClipWindows, config: TrainConfig, d: _Dist, device: torch.
                                                      seed=config.run.seed)
     workers = dc.workers if dc.workers is not None else default_workers()
     loader = DataLoader(train_ds, batch_size=per_rank, sampler=_EpochKeys(sampler), num_workers=workers,
-                        persistent_workers=workers > 0, pin_memory=device.type == "cuda", drop_last=False)
+                        persistent_workers=workers > 0, pin_memory=device.type == "cuda", drop_last=False,
+                        worker_init_fn=_ignore_stop_signals if workers > 0 else None)
     return sampler, loader
 
 

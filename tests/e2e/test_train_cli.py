@@ -153,29 +153,31 @@ def test_two_processes_with_gloo_write_one_set_of_checkpoints(synthetic_dataset:
 
 
 def test_sigterm_saves_a_checkpoint_and_the_plots_then_exits_143(synthetic_dataset: Path, tmp_path: Path) -> None:
-    """A cluster's pre-emption: SIGTERM to a real `rig train` process once it has set up (RUN/config.yaml)."""
+    """A cluster's pre-emption: SIGTERM to the process group of a real `rig train` (its data loader worker too)
+    once it has set up (RUN/config.yaml)."""
     run = tmp_path / "run"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
     cmd = [sys.executable, "-m", "rig.cli", "train", str(synthetic_dataset), "--out", str(run), "--epochs", "1000",
-           "--window", "8", "--image-size", "16", "--warmup", "0", "--workers", "0", "--batch-size", "4",
+           "--window", "8", "--image-size", "16", "--warmup", "0", "--workers", "1", "--batch-size", "4",
            "--device", "cpu", "--set", "model.options.hidden=16", "--set", "model.options.backbone_width=8", "-q"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     try:
         deadline = time.monotonic() + 90
-        while not (run / "config.yaml").exists() and proc.poll() is None and time.monotonic() < deadline:
+        while not (run / "last.pt").exists() and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.02)
-        assert (run / "config.yaml").exists(), proc.communicate(timeout=5)
-        proc.send_signal(signal.SIGTERM)
+        assert (run / "last.pt").exists(), proc.communicate(timeout=5)
+        os.killpg(proc.pid, signal.SIGTERM)  # as a scheduler does: the trainer and its worker
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 143, err[-2000:]
     assert "Traceback" not in err
     lines = [t for t in err.splitlines() if t.startswith("rig train: ")]
     assert len(lines) == 1 and "interrupted by SIGTERM in epoch" in lines[0] and str(run / "interrupted.pt") in lines[0]
     ckpt = read_checkpoint(run / "interrupted.pt")
-    assert ckpt["interrupted"]["signal"] == "SIGTERM" and len(rows(run)) == ckpt["epoch"]  # metrics.csv too
+    assert ckpt["interrupted"]["signal"] == "SIGTERM" and ckpt["epoch"] >= 1 and len(rows(run)) == ckpt["epoch"]
     assert load_model(run / "interrupted.pt")[0].model_name == "pacnet"  # a checkpoint evaluate and live can load
     assert (run / "metrics.png").stat().st_size > 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # nothing written outside the run folder

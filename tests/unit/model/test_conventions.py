@@ -96,8 +96,9 @@ def test_warm_up_routing_sends_the_first_tracking_difference_through_the_chosen_
 
 
 def test_a_checkpoint_written_before_the_options_keeps_its_behaviour(tmp_path: Path) -> None:
-    """The checkpoint format of before issue 16: the model's options without the convention keys."""
-    for name in MODEL_NAMES:
+    """The checkpoint format of before issue 16: the model's options without the convention keys (PAC-Net: all
+    three; P-Net: Tanh; C-Net and the CNN take the registry's same path as these two)."""
+    for name in ("pacnet", "pnet"):
         legacy = {k: v for k, v in LEGACY_OPTIONS.items() if k in small(name).model_options}
         old = small(name, **legacy)  # how every model was built then: bare output, tracking-cell routing
         with torch.no_grad():

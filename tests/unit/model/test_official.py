@@ -173,6 +173,13 @@ def test_cnet_and_pnet_give_their_outputs(video: Tensor) -> None:
     assert (theirs[:, -1] - theirs[:, 0]).abs().min() > 1e-3
     torch.testing.assert_close(mine, theirs, rtol=0, atol=1e-5)
     assert set(to_official(net)) == set(sd)
+    # Their NLOS_baseline: a ResNet-34 (not the paper's ResNet-50) and the Sigmoid decoder, frame by frame.
+    sd = random_state(official_layout("cnn", 0, **NARROW), seed=13)
+    net = convert_official(sd)
+    assert net.model_name == "cnn" and net.model_options["backbone"] == "resnet34"
+    with torch.no_grad():
+        theirs = their_decoder(sd, nn.Sigmoid())(encoder(sd, "encoder", resnet34)(frames_of(video)).view(B, T, -1))
+        torch.testing.assert_close(net(ours(video)), theirs, rtol=0, atol=1e-5)
 
 
 def test_layouts_that_do_not_fit_are_refused_by_name() -> None:
