@@ -13,6 +13,7 @@ A checkpoint is a ``torch.save``-d dict (loadable with ``weights_only=True``)::
     dataset     {path, splits: {train: [ids], val: [...], test: [...]}}
     software    {torch, python, nlos-rig}
     rng         {python, numpy, torch, cuda}: generator states at the end of the epoch
+    interrupted {signal, epoch, steps_into_epoch}: only in RUN/interrupted.pt (a run stopped by a signal)
 """
 
 from __future__ import annotations
@@ -89,10 +90,12 @@ def model_identity(model: nn.Module, config: Mapping[str, Any] | None = None) ->
 def save_checkpoint(path: Path, *, model: nn.Module, optimizer: torch.optim.Optimizer | None,
                     scheduler: Any, epoch: int, step: int, config: Mapping[str, Any],
                     metrics: Mapping[str, Any], best: Mapping[str, Any],
-                    dataset: Mapping[str, Any] | None = None, rng: Mapping[str, Any] | None = None) -> Path:
+                    dataset: Mapping[str, Any] | None = None, rng: Mapping[str, Any] | None = None,
+                    extra: Mapping[str, Any] | None = None) -> Path:
     """Write a checkpoint to ``path`` atomically and durably (MediaError naming it on a full disk) -> ``path``.
 
-    ``rng`` defaults to the generators' current states.
+    ``rng`` defaults to the generators' current states; ``extra`` adds keys (e.g. ``interrupted``: where a signal
+    stopped the run) that readers may ignore.
     """
     path = Path(path)
     ckpt = {
@@ -110,6 +113,8 @@ def save_checkpoint(path: Path, *, model: nn.Module, optimizer: torch.optim.Opti
         "software": _software(),
         "rng": dict(rng) if rng is not None else rng_state(),
     }
+    for key, value in (extra or {}).items():
+        ckpt.setdefault(key, value)
     with atomic_path(path) as tmp:
         torch.save(ckpt, tmp)
     return path
@@ -176,16 +181,22 @@ def _check_types(path: Path, ckpt: Mapping[str, Any]) -> None:
 def load_model(path: Path, map_location: str | torch.device = "cpu") -> tuple[nn.Module, dict[str, Any]]:
     """Checkpoint file -> (model rebuilt with build_model and its weights loaded strictly, the checkpoint dict).
 
+    The model is built with the checkpoint's saved options; a convention option it lacks (decoder_activation,
+    linear_init, warmup_routing: a checkpoint written before they existed) is set to the behaviour it was
+    trained with (no output activation, tracking-cell routing), not to today's defaults.
+
     The model is returned in eval mode on ``map_location``.
     """
     from model import build_model
+    from model.registry import saved_options
 
     ckpt = read_checkpoint(path, map_location)
     spec = ckpt["model"]
     if not isinstance(spec, dict) or "name" not in spec:
         raise ModelInputError(f"{path}: key 'model': expected {{name, options}}, got {spec!r}")
     try:
-        net = build_model(spec["name"], **dict(spec.get("options") or {}))
+        # The saved options win over today's defaults; keys added since it was written mean its old behaviour.
+        net = build_model(spec["name"], **saved_options(spec["name"], dict(spec.get("options") or {})))
     except (ValueError, TypeError) as exc:
         raise ModelInputError(f"{path}: model {spec['name']!r} with options {spec.get('options')} cannot be built "
                               f"by this version: {exc}") from None

@@ -6,8 +6,10 @@ from __future__ import annotations
 import csv
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -29,6 +31,7 @@ REPO = Path(__file__).resolve().parents[2]
 # Narrow encoders (ResNet-18 of width 8: 8-64 channels instead of 64-512) and hidden 16 keep the steps fast and
 # the checkpoints small (about 1 MB instead of 270 MB); what the tests check does not depend on the width.
 NARROW: dict[str, int] = {"hidden": 16, "backbone_width": 8}
+PLAIN = {"linear_init": "torch", "decoder_activation": "none"}
 
 
 def rows(run: Path) -> list[dict[str, str]]:
@@ -86,8 +89,10 @@ def test_training_steps_reduce_the_loss(example_dataset: Path, tmp_path: Path,
                                        capsys: pytest.CaptureFixture[str]) -> None:
     """`rig train`: ten steps on windows of the five simulator-recorded example clips (warm-up 2) lower the loss."""
     cfg = tmp_path / "train.yaml"
+    # PyTorch's initialisation and a bare linear output: with the authors' N(0, 0.01) start at the room's centre
+    # ten steps barely move the loss (a trainer test, not a conventions test: those are in test_conventions.py).
     cfg.write_text(yaml.safe_dump({"data": {"windows_per_clip": 8, "image_size": 32, "workers": 0},
-                                   "model": {"options": NARROW}, "optim": {"epochs": 1, "batch_size": 4}}))
+                                   "model": {"options": {**NARROW, **PLAIN}}, "optim": {"epochs": 1, "batch_size": 4}}))
     run = tmp_path / "run"
     code = main(["train", str(example_dataset), "--out", str(run), "--config", str(cfg), "--window", "8",
                  "--image-size", "16", "--warmup", "2", "--lr", "2e-3", "--device", "cpu", "-q"])
@@ -99,7 +104,7 @@ def test_training_steps_reduce_the_loss(example_dataset: Path, tmp_path: Path,
     frames = torch.stack([fixed[i][0] for i in range(8)])
     route = torch.stack([fixed[i][1] for i in range(8)])
     torch.manual_seed(config.run.seed)
-    assert config.model.options == {**NARROW, "warmup": 2}
+    assert config.model.options == {**NARROW, **PLAIN, "warmup": 2}
     initial = build_model("pacnet", **config.model.options)  # the run's initial weights (same seed)
     trained, ckpt = load_model(run / "last.pt")
     losses = []
@@ -110,7 +115,8 @@ def test_training_steps_reduce_the_loss(example_dataset: Path, tmp_path: Path,
     assert losses[1] < 0.7 * losses[0], losses
     assert ckpt["config"] == config.to_dict() == yaml.safe_load((run / "config.yaml").read_text())
     assert (ckpt["epoch"], ckpt["step"]) == (1, 10)
-    assert ckpt["model"]["options"] == trained.model_options == {**NARROW, "warmup": 2, "backbone": "resnet18"}
+    assert ckpt["model"]["options"] == trained.model_options == {**NARROW, **PLAIN, "warmup": 2,
+                                                                 "backbone": "resnet18", "warmup_routing": "warmup"}
     assert ckpt["best"] == {"metric": "train_loss", "value": ckpt["metrics"]["train_loss"], "epoch": 1}
     assert [r["epoch"] for r in rows(run)] == ["1"] and float(rows(run)[0]["train_loss"]) > 0
 
@@ -144,3 +150,35 @@ def test_two_processes_with_gloo_write_one_set_of_checkpoints(synthetic_dataset:
     single = validate(net, val, torch.device("cpu"), 1, _Dist(1, 0, 0))
     assert single["rms_x"] == pytest.approx(ckpt["metrics"]["val_rms_x"], rel=1e-5)
     assert single["clips"] == 2
+
+
+def test_sigterm_saves_a_checkpoint_and_the_plots_then_exits_143(synthetic_dataset: Path, tmp_path: Path) -> None:
+    """A cluster's pre-emption: SIGTERM to the process group of a real `rig train` (its data loader worker too)
+    once it has set up (RUN/config.yaml)."""
+    run = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "rig.cli", "train", str(synthetic_dataset), "--out", str(run), "--epochs", "1000",
+           "--window", "8", "--image-size", "16", "--warmup", "0", "--workers", "1", "--batch-size", "4",
+           "--device", "cpu", "--set", "model.options.hidden=16", "--set", "model.options.backbone_width=8", "-q"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 90
+        while not (run / "last.pt").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert (run / "last.pt").exists(), proc.communicate(timeout=5)
+        os.killpg(proc.pid, signal.SIGTERM)  # as a scheduler does: the trainer and its worker
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 143, err[-2000:]
+    assert "Traceback" not in err
+    lines = [t for t in err.splitlines() if t.startswith("rig train: ")]
+    assert len(lines) == 1 and "interrupted by SIGTERM in epoch" in lines[0] and str(run / "interrupted.pt") in lines[0]
+    ckpt = read_checkpoint(run / "interrupted.pt")
+    assert ckpt["interrupted"]["signal"] == "SIGTERM" and ckpt["epoch"] >= 1 and len(rows(run)) == ckpt["epoch"]
+    assert load_model(run / "interrupted.pt")[0].model_name == "pacnet"  # a checkpoint evaluate and live can load
+    assert (run / "metrics.png").stat().st_size > 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # nothing written outside the run folder
+    assert not list(run.rglob("*partial*"))
