@@ -37,6 +37,8 @@ def cmd_process(args: argparse.Namespace) -> int:
         options["clean"] = {"max_fill": args.max_fill}
     if args.high_precision:
         options["high_precision"] = True
+    if args.sampling is not None:
+        options["sampling"] = args.sampling
     config = load_dataclass(PackageConfig, options, "rig process options")
     from rig.groundtruth.track import TrackConfig
 
@@ -72,6 +74,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="tracking: accept a position from this many markers (default: all, the paper's rule)")
     p.add_argument("--high-precision", action="store_true",
                    help="also write video_128_f16.npy, the area average before rounding to 8 bits")
+    p.add_argument("--sampling", choices=("akima", "linear"),
+                   help="the route between measured ceiling frames: a spline through them (akima, the default) or "
+                        "straight lines (linear); gap-filled frames are linear either way")
     p.add_argument("--force", action="store_true", help="start afresh a dataset made with other settings")
     p.add_argument("--jobs", type=int, default=1, help="worker processes for tracking and sync of several sessions")
     p.add_argument("--skip", action="append", metavar="SESSION/TAKE",

@@ -19,7 +19,7 @@ from nlos_core.config import check, non_negative
 from nlos_core.errors import ConfigError
 from rig.groundtruth.clean import CleanConfig, CleanTrack, clean_track
 from rig.groundtruth.io import TrackTable
-from rig.package.clips import WallRoute, clip_ranges, on_sensor_axis, route_at_wall_frames, walk_window
+from rig.package.clips import SAMPLINGS, WallRoute, clip_ranges, on_sensor_axis, route_at_wall_frames, walk_window
 from rig.package.dataset import Clip, write_clip
 from rig.package.frames import quantize_frames
 from rig.session.manifest import Session
@@ -42,6 +42,8 @@ class PackageConfig:
             camera pixels were noisy enough to dither (most), or for any analysis of the faint signal.
         guard_frames: frames left out next to each mark, beyond those the pulses lit.
         clean: trajectory cleaning (rig.groundtruth.clean.CleanConfig: max_fill, max_speed_m_s, max_height_dev_m).
+        sampling: the route between measured ceiling frames: ``akima`` (default: a spline through the measured
+            run) or ``linear`` (rig.package.clips); gap-filled frames are linear either way.
         val_fraction, test_fraction: share of takes assigned to the val and test splits (by take, never
             splitting one take's clips).
     """
@@ -52,6 +54,7 @@ class PackageConfig:
     high_precision: bool = False
     guard_frames: int = field(default=1, metadata=non_negative())
     clean: CleanConfig = field(default_factory=CleanConfig)
+    sampling: str = field(default="akima", metadata=check(lambda v: v in SAMPLINGS, "akima or linear"))
     val_fraction: float = field(default=0.1, metadata=check(lambda v: 0 <= v < 1, "a fraction in [0, 1)"))
     test_fraction: float = field(default=0.1, metadata=check(lambda v: 0 <= v < 1, "a fraction in [0, 1)"))
 
@@ -135,7 +138,7 @@ def package_take(frames: np.ndarray, track: TrackTable, sync: SyncMap, sync_data
         raise ValueError(f"frames must be (N, {config.size_px}, {config.size_px}, 3), got {frames.shape}")
     xyz_s, valid_s = on_sensor_axis(track.position_room_m, track.valid, sync.ceiling.sensor_of_video)
     cleaned = clean_track(xyz_s, valid_s, info.ceiling_fps, config.clean)
-    route = route_at_wall_frames(cleaned, sync, n_wall)
+    route = route_at_wall_frames(cleaned, sync, n_wall, config.sampling)
     window = walk_window(np.array(sync_data["wall"]["pulse_onsets"]), np.array(sync_data["wall"]["pulse_ends"]),
                          info.pulses_per_mark, n_wall, config.guard_frames)
     ranges = clip_ranges(route.usable, window, config.clip_frames, config.stride)
