@@ -628,3 +628,43 @@ __all__ = ["COMMON_DICTIONARIES", "CalibrationConfig", "CharucoView", "CharucoVi
            "NotEnoughViewsError", "RejectedView", "SelectionConfig", "board_outline_px", "board_sharpness",
            "calibrate_views", "count_markers", "coverage_fraction", "detect_charuco", "diagnose_detection",
            "grid_cells_of", "grid_shape", "select_views", "view_points"]
+
+
+def intrinsics_covariance(views: Sequence[CharucoView], spec: CharucoSpec, camera: CameraIntrinsics,
+                          free: Sequence[bool] | np.ndarray | None = None) -> np.ndarray:
+    """V views and the intrinsics calibrated from them -> (9, 9) covariance of fx fy cx cy k1 k2 p1 p2 k3.
+
+    The full least-squares covariance ``s^2 (J^T J)^-1`` of the bundle over the intrinsics and every view's pose
+    (its intrinsics block: the views' poses are marginalized, not held), ``s^2`` the residuals' variance per
+    coordinate. OpenCV's ``stdDeviationsIntrinsics`` is the square root of this diagonal; the off-diagonal terms
+    (fx with fy, the k's with each other) matter when propagating. ``free``: which of the 9 were fitted (a held
+    parameter, e.g. k3 held at 0, has no variance); default: all.
+    """
+    free_mask = np.ones(9, bool) if free is None else np.asarray(free, bool)
+    idx = np.flatnonzero(free_mask)
+    p = len(idx)
+    V = len(views)
+    N = np.zeros((p + 6 * V, p + 6 * V))
+    sse, n_obs = 0.0, 0
+    for v, view in enumerate(views):
+        obj, img = view_points(view, spec)
+        ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok:
+            continue
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rvec, tvec)
+        px, jac = cv2.projectPoints(obj.reshape(-1, 1, 3), rvec, tvec, camera.K, camera.dist)
+        sse += float(np.sum((px.reshape(-1, 2) - img.reshape(-1, 2)) ** 2))
+        n_obs += img.size
+        # projectPoints' columns: rvec (3), tvec (3), fx fy (2), cx cy (2), k1 k2 p1 p2 k3 (5).
+        J_int = jac[:, 6:15][:, idx]
+        J_pose = jac[:, :6]
+        s = slice(p + 6 * v, p + 6 * v + 6)
+        N[:p, :p] += J_int.T @ J_int
+        N[:p, s] += J_int.T @ J_pose
+        N[s, :p] += J_pose.T @ J_int
+        N[s, s] += J_pose.T @ J_pose
+    dof = max(n_obs - (p + 6 * V), 1)
+    cov_free = (sse / dof) * np.linalg.pinv(N)[:p, :p]
+    cov = np.zeros((9, 9))
+    cov[np.ix_(idx, idx)] = cov_free
+    return cov

@@ -9,7 +9,7 @@ calibration succeeded, and every file is written through a temporary name and a 
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
@@ -29,8 +29,10 @@ from calibration.intrinsics import (
     SelectionConfig,
     calibrate_views,
     diagnose_detection,
+    intrinsics_covariance,
     select_views,
 )
+from calibration.budget import INTRINSIC_NAMES
 from nlos_core.atomic import atomic_path
 from nlos_core.errors import MediaError, UserError
 from rig.media.video import iter_frames, probe_video
@@ -197,6 +199,7 @@ def calibrate_intrinsics(source: Path, board_path: Path, out_path: Path, *, came
     }
     if names:
         extra["images_used"] = [names[int(f)] for f in result.frames_used]
+    extra["intrinsics_covariance"] = _covariance_entry(result, chosen, spec)
     camera = replace(result.camera, extra=extra)
     result = replace(result, camera=camera)
     plot_path = out_path.with_name(f"{out_path.stem}_coverage.png") if plot else None
@@ -205,6 +208,17 @@ def calibrate_intrinsics(source: Path, board_path: Path, out_path: Path, *, came
     save_camera_info(out_path, camera)
     log.info("wrote %s (RMS %.3f px)", out_path, result.rms_px)
     return IntrinsicsRun(result, tuple(chosen), len(views), with_board, size, source, names, out_path, plot_path)
+
+
+def _covariance_entry(result: IntrinsicsResult, chosen: Sequence[CharucoView], spec: CharucoSpec
+                      ) -> dict[str, object]:
+    """camera_info's ``intrinsics_covariance``: the full covariance of the 9 parameters over the views used
+    (a parameter OpenCV held, e.g. k3 at 0, has none)."""
+    used = {int(f) for f in result.frames_used}
+    views = [v for v in chosen if v.frame in used]
+    cov = intrinsics_covariance(views, spec, result.camera, free=np.asarray(result.std_intrinsics) > 0)
+    return {"names": list(INTRINSIC_NAMES), "matrix": [[float(f"{x:.6g}") for x in row] for row in cov],
+            "notes": "covariance of fx fy cx cy (px) and k1 k2 p1 p2 k3 from the ChArUco bundle (views' poses free)"}
 
 
 def write_coverage_plot(path: Path, result: IntrinsicsResult, views: tuple[CharucoView, ...] | list[CharucoView],

@@ -240,9 +240,10 @@ def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: P
     stage = staging / f"{name}-{ref.take.name}"
     frames = load_wall_frames(p.wall_frames, config.size_px)
     track = load_track_csv(p.track_csv)
-    result = package_take(frames, track, load_sync(p.sync_json), json.loads(p.sync_json.read_text(encoding="utf-8")),
-                          TakeInfo.of(sess, ref.take.name), config)
+    sync_map, sync_data = load_sync(p.sync_json), json.loads(p.sync_json.read_text(encoding="utf-8"))
+    result = package_take(frames, track, sync_map, sync_data, TakeInfo.of(sess, ref.take.name), config)
     written = write_take_clips(result, stage)
+    budgets = _label_budgets(sess, ref.take.name, result, track, sync_data, sync_map, config)
     stats = _tracking_stats(track)
     calib = _calibration_errors(sess)
     split = split_of(name, ref.take.name, config)
@@ -251,7 +252,10 @@ def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: P
     for k, entry in enumerate(written):
         clip_id = f"{next_clip_id(manifest):04d}"
         moves.append((stage / str(k), dataset / SUBSET / clip_id))
-        manifest["clips"].append({"id": clip_id, "split": split, **entry, "tracking": stats, "calibration": calib})
+        budget = {} if budgets is None else {"label_error_mm": budgets[k],
+                                             "label_error_flagged": budgets[k]["rms"] > sess.quality.max_route_error_mm}
+        manifest["clips"].append({"id": clip_id, "split": split, **entry, "tracking": stats, "calibration": calib,
+                                  **budget})
     manifest["takes"].append({"session": name, "take": ref.take.name, "split": split, "provenance": digest,
                               **result.summary})
     refresh_manifest(manifest)
@@ -286,6 +290,27 @@ def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: P
         except (UserError, OSError) as exc:  # the clips are in: the take is packaged, only its page is missing
             no_report = f"no quick-look page ({error_text(exc)})"
     return result, no_report
+
+
+def _label_budgets(sess: Session, take: str, result: TakeResult, track: TrackTable, sync_data: dict[str, Any],
+                   sync_map: Any, config: PackageConfig) -> list[dict[str, Any]] | None:
+    """Each clip's error budget (rig.package.budget); None (and a log line) where it cannot be computed."""
+    from rig.package.budget import session_calibration_map, take_label_budgets
+
+    if not result.entries:
+        return []
+    try:
+        subject = sess.take(take).subject or sess.subject or None
+        cmap = session_calibration_map(sess, sess.head_height_m(subject))
+        budgets, _ = take_label_budgets(cmap, result, track, sync_data, sync_map, config.sampling)
+    except (UserError, OSError, ValueError, np.linalg.LinAlgError) as exc:
+        log.warning("%s/%s: no error budget: %s", sess.label, take, exc)
+        return None
+    for b in budgets:
+        if b["rms"] > sess.quality.max_route_error_mm:
+            log.warning("%s/%s: expected route error %.1f mm RMS exceeds quality.max_route_error_mm (%g mm)",
+                        sess.label, take, b["rms"], sess.quality.max_route_error_mm)
+    return budgets
 
 
 def _no_clip_advice(result: TakeResult, config: PackageConfig, track_config: TrackConfig) -> str:

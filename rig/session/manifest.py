@@ -156,6 +156,14 @@ class Subject:
 
 
 @dataclass(frozen=True)
+class Quality:
+    """What a take's labels must reach (``quality`` in session.yaml); a take whose error budget exceeds it is
+    flagged by ``rig check`` and in the dataset's manifest."""
+
+    max_route_error_mm: float = field(default=5.0, metadata=_finite_positive("a route error > 0 mm (finite)"))
+
+
+@dataclass(frozen=True)
 class Take:
     """One recorded take: its videos and (where recorded live) per-frame timestamps."""
 
@@ -193,6 +201,7 @@ class Session:
     walking_area_m: tuple[float, float, float, float] | None = field(
         default=None, metadata=check(_area_ok, "[x0, y0, x1, y1] room metres with x0 < x1 and y0 < y1 (finite)"))
     subjects: dict[str, Subject] = field(default_factory=dict)
+    quality: Quality = field(default_factory=Quality)
     takes: tuple[Take, ...] = ()
     folder: Path = field(default=Path("."), init=False, compare=False)
 

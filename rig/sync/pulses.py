@@ -307,6 +307,8 @@ def fit_pulse(signal: StreamSignal, first: int, last: int, pulse_frames: float |
             a, b = max(gap_on[0], gap_end[0] - pulse_frames), min(gap_on[1], gap_end[1] - pulse_frames)
             if a < b:
                 lo, hi = min(lo, a), max(hi, b)
+    elif pulse_frames is not None and s < 1.0 and np.ptp(off) < 1e-9:
+        lo, hi = _widen_at_exposure_ends(lo, hi, float(pulse_frames), s, float(off[0]))
     onset = (lo + hi) / 2.0
     # The length that best fits at the chosen onset.
     near = int(np.argmin(np.abs(ons_f - onset)))
@@ -325,6 +327,34 @@ def _worst_frame(y: np.ndarray, t: np.ndarray, win: np.ndarray, shutter: float, 
         coef = np.linalg.lstsq(X, y[:, b], rcond=None)[0]
         resid[:, b] = y[:, b] - X @ coef
     return float(np.abs(resid.mean(axis=1)).max())
+
+
+# An edge placed within this fraction of the shutter of an exposure's end lit that frame by so little that a
+# lossy codec's error (or noise) could have made it: it may as well lie in the dark gap beyond. Seen on the
+# example preset (MJPG, 0.35 shutter): onsets fitted 0.002-0.003 frames inside an exposure with a stated
+# uncertainty of 0.002 frames were 0.07-0.11 frames early, the true edge in the gap.
+_NEAR_GAP_FRACTION = 0.05
+
+
+def _widen_at_exposure_ends(lo: float, hi: float, pulse_frames: float, shutter: float, offset: float
+                            ) -> tuple[float, float]:
+    """A narrow onset interval ``[lo, hi]`` -> the same, or widened where an edge sits at an exposure's end.
+
+    Each edge (the onset, and the end ``onset + pulse_frames``) allows the onsets ``[lo, hi]``, joined with the
+    dark gap beside it when it lies within ``_NEAR_GAP_FRACTION`` of the shutter of that gap; the onset lies in
+    what both edges allow (an edge well inside an exposure keeps pinning it to ``[lo, hi]``).
+    """
+    near = _NEAR_GAP_FRACTION * shutter
+    allowed = []
+    for d in (0.0, pulse_frames):
+        a, b = lo, hi
+        for x in (lo + d - near, hi + d + near):
+            g = _gap(x, shutter, offset)
+            if g is not None:
+                a, b = min(a, g[0] - d), max(b, g[1] - d)
+        allowed.append((a, b))
+    a, b = max(allowed[0][0], allowed[1][0]), min(allowed[0][1], allowed[1][1])
+    return (a, b) if a <= lo and b >= hi else (lo, hi)
 
 
 def _gap(x: float, shutter: float, offset: float) -> tuple[float, float] | None:

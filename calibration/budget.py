@@ -1,0 +1,208 @@
+"""How the calibration's uncertainty and the tracker's pixel noise become room-position error at head height.
+
+Pure functions of the calibration (numpy and OpenCV only): each source's uncertainty is propagated, to first
+order, to the x-y position the tracker reports for a head board lying level at head height, on a grid over the
+walking area. Each propagation gives ``(G, 2, 2)`` covariances (m^2) of the room x-y at the ``G`` grid points.
+
+Sources:
+- ``intrinsics``: the ChArUco solve's covariance of ``fx fy cx cy k1 k2 p1 p2 k3`` (camera_info
+  ``intrinsics_covariance``). The room pose was solved with the same intrinsics from the floor board, so an
+  intrinsics error moves the room pose too, in the direction that keeps the floor board where it was seen; the
+  propagation re-solves the room pose from the floor board's (nominal) pixels for each perturbed intrinsics,
+  then re-tracks the head board (without floor observations: the room pose held).
+- ``room_pose``: the covariance of ``camera_to_room`` (rotation vector [3] rad, translation [3] m), from
+  room.yaml ``camera_to_room_covariance`` or estimated for one floor-board image by :func:`single_image_pose_
+  covariance` (pixel noise only: a board pose measured with a tape adds its own error, which only the joint
+  room calibration states).
+- ``tracker``: per-frame noise of the head board's corners (``sigma_px``, from the track's reprojection
+  residuals) through the board pose's least-squares solve.
+
+Axis order: points are rows; parameters in the order given above.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from calibration.boards import MarkerBoard
+from calibration.camera import CameraIntrinsics
+from calibration.room import RigidTransform
+
+INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+#: Finite-difference steps of the intrinsics (relative for fx, fy; px for cx, cy; absolute for k, p).
+_STEPS = np.array([1e-4, 1e-4, 0.05, 0.05, 1e-4, 1e-4, 1e-5, 1e-5, 1e-4])
+
+
+def intrinsic_vector(cam: CameraIntrinsics) -> np.ndarray:
+    """-> (9,) fx, fy, cx, cy, k1, k2, p1, p2, k3."""
+    K = cam.K
+    return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], cam.dist])
+
+
+def with_intrinsics(cam: CameraIntrinsics, theta: np.ndarray) -> CameraIntrinsics:
+    """(9,) parameters -> the camera with them (skew 0)."""
+    fx, fy, cx, cy = (float(v) for v in theta[:4])
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return CameraIntrinsics(cam.width_px, cam.height_px, K, np.asarray(theta[4:9], float), cam.name)
+
+
+def pose_vector(T: RigidTransform) -> np.ndarray:
+    """camera_to_room -> (6,) rotation vector (rad) and translation (m), the covariance's parameters."""
+    rvec, _ = cv2.Rodrigues(T.rotation)
+    return np.concatenate([rvec.reshape(3), T.translation_m])
+
+
+def pose_from_vector(v: np.ndarray) -> RigidTransform:
+    """(6,) rotation vector and translation -> the transform."""
+    R, _ = cv2.Rodrigues(np.asarray(v[:3], float).reshape(3, 1))
+    return RigidTransform(R, np.asarray(v[3:6], float))
+
+
+def head_grid_m(walking_area_m: tuple[float, float, float, float], head_height_m: float, n: int = 9
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """-> (xs (nx,), ys (ny,), points (ny * nx, 3) m): a grid over the walking area at head height, rows by y."""
+    x0, y0, x1, y1 = walking_area_m
+    nx = max(3, n)
+    ny = max(3, int(round(n * (y1 - y0) / max(x1 - x0, 1e-9))))
+    xs, ys = np.linspace(x0, x1, nx), np.linspace(y0, y1, ny)
+    gx, gy = np.meshgrid(xs, ys)
+    return xs, ys, np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, head_height_m)])
+
+
+def _board_points(board: MarkerBoard) -> np.ndarray:
+    return board.corners_board_m().reshape(-1, 3)
+
+
+def _cam_from_level_board(T_room_from_cam: RigidTransform, point_room_m: np.ndarray) -> RigidTransform:
+    """A head board lying level at ``point_room_m`` (u along x, w up) -> its pose in the camera frame."""
+    return T_room_from_cam.inverse().compose(RigidTransform(np.eye(3), np.asarray(point_room_m, float)))
+
+
+def _project(cam: CameraIntrinsics, T_cam_from_obj: RigidTransform, obj_m: np.ndarray) -> np.ndarray:
+    rvec, _ = cv2.Rodrigues(T_cam_from_obj.rotation)
+    px, _ = cv2.projectPoints(obj_m.reshape(-1, 1, 3), rvec, T_cam_from_obj.translation_m, cam.K, cam.dist)
+    return px.reshape(-1, 2)
+
+
+def _solve(cam: CameraIntrinsics, obj_m: np.ndarray, px: np.ndarray, guess: RigidTransform) -> RigidTransform:
+    """Least-squares pose of ``obj_m`` seen at ``px``, started at ``guess`` (Levenberg-Marquardt)."""
+    rvec, _ = cv2.Rodrigues(guess.rotation)
+    tvec = guess.translation_m.reshape(3, 1).copy()
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+    r, t = cv2.solvePnPRefineLM(obj_m.reshape(-1, 1, 3).astype(np.float64), px.reshape(-1, 1, 2).astype(np.float64),
+                                cam.K, cam.dist, rvec.copy(), tvec, criteria)
+    R, _ = cv2.Rodrigues(r)
+    return RigidTransform(R, t.reshape(3))
+
+
+def _tracked_xy(cam: CameraIntrinsics, T_room_from_cam: RigidTransform, board_m: np.ndarray,
+                px_per_point: list[np.ndarray], guesses: list[RigidTransform]) -> np.ndarray:
+    """The tracker's x-y (G, 2) m of head boards seen at ``px_per_point`` with this calibration."""
+    out = np.empty((len(px_per_point), 2))
+    for g, (px, guess) in enumerate(zip(px_per_point, guesses, strict=True)):
+        T = _solve(cam, board_m, px, guess)
+        out[g] = T_room_from_cam.apply(T.translation_m[None, :])[0, :2]
+    return out
+
+
+@dataclass(frozen=True)
+class FloorObservation:
+    """What the room solve saw: floor points (N, 3) room m (e.g. the floor board's marker corners at its
+    measured pose) and where they appeared, (N, 2) px."""
+
+    points_room_m: np.ndarray
+    pixels_px: np.ndarray
+
+
+def floor_observation(cam: CameraIntrinsics, T_room_from_cam: RigidTransform, floor_board: MarkerBoard,
+                      T_room_from_floor_board: RigidTransform) -> FloorObservation:
+    """The floor board's corners at their measured pose, and their pixels as this calibration projects them."""
+    pts = T_room_from_floor_board.apply(_board_points(floor_board))
+    return FloorObservation(pts, _project(cam, T_room_from_cam.inverse(), pts))
+
+
+def intrinsics_covariance_xy(cam: CameraIntrinsics, cov_intrinsics: np.ndarray, T_room_from_cam: RigidTransform,
+                             head_board: MarkerBoard, points_room_m: np.ndarray,
+                             floor: FloorObservation | None = None) -> np.ndarray:
+    """(9, 9) covariance of the intrinsics -> (G, 2, 2) covariance of the tracked x-y at ``points_room_m`` (G, 3).
+
+    With ``floor`` the room pose is re-solved from the floor's pixels for each perturbed intrinsics (it was solved
+    with them); without, it is held.
+    """
+    board_m = _board_points(head_board)
+    cams = [_cam_from_level_board(T_room_from_cam, p) for p in points_room_m]
+    px = [_project(cam, T, board_m) for T in cams]
+    theta0 = intrinsic_vector(cam)
+    steps = _STEPS * np.where(np.arange(9) < 2, theta0, 1.0)
+    T_cam_from_room = T_room_from_cam.inverse()
+    J = np.zeros((len(points_room_m), 2, 9))
+    for i in range(9):
+        xy = []
+        for sign in (1.0, -1.0):
+            theta = theta0.copy()
+            theta[i] += sign * steps[i]
+            c = with_intrinsics(cam, theta)
+            T_room = T_room_from_cam
+            if floor is not None:
+                T_room = _solve(c, floor.points_room_m, floor.pixels_px, T_cam_from_room).inverse()
+            xy.append(_tracked_xy(c, T_room, board_m, px, cams))
+        J[:, :, i] = (xy[0] - xy[1]) / (2.0 * steps[i])
+    return np.einsum("gai,ij,gbj->gab", J, np.asarray(cov_intrinsics, float), J)
+
+
+def room_pose_covariance_xy(cov_pose: np.ndarray, T_room_from_cam: RigidTransform, points_room_m: np.ndarray
+                            ) -> np.ndarray:
+    """(6, 6) covariance of camera_to_room (rotation vector, translation) -> (G, 2, 2) covariance of the x-y
+    the tracker reports at ``points_room_m`` (G, 3) (the board seen where it is, mapped by the perturbed pose)."""
+    p_cam = T_room_from_cam.inverse().apply(np.asarray(points_room_m, float))
+    v0 = pose_vector(T_room_from_cam)
+    J = np.zeros((len(p_cam), 2, 6))
+    h = np.array([1e-6] * 3 + [1e-6] * 3)
+    for i in range(6):
+        vp, vm = v0.copy(), v0.copy()
+        vp[i] += h[i]
+        vm[i] -= h[i]
+        J[:, :, i] = (pose_from_vector(vp).apply(p_cam)[:, :2] - pose_from_vector(vm).apply(p_cam)[:, :2]) / (2 * h[i])
+    return np.einsum("gai,ij,gbj->gab", J, np.asarray(cov_pose, float), J)
+
+
+def single_image_pose_covariance(cam: CameraIntrinsics, T_room_from_cam: RigidTransform, floor: FloorObservation,
+                                 sigma_px: float) -> np.ndarray:
+    """-> (6, 6) covariance of camera_to_room (rotation vector, translation) solved from one image of ``floor``
+    with independent pixel noise ``sigma_px`` per coordinate: ``sigma^2 (J^T J)^-1``, J the Jacobian of the
+    floor points' pixels with respect to the pose parameters (intrinsics and floor points held exact)."""
+    v0 = pose_vector(T_room_from_cam)
+    J = np.zeros((floor.points_room_m.size // 3 * 2, 6))
+    for i in range(6):
+        vp, vm = v0.copy(), v0.copy()
+        vp[i] += 1e-6
+        vm[i] -= 1e-6
+        J[:, i] = (_project(cam, pose_from_vector(vp).inverse(), floor.points_room_m).ravel()
+                   - _project(cam, pose_from_vector(vm).inverse(), floor.points_room_m).ravel()) / 2e-6
+    return float(sigma_px) ** 2 * np.linalg.inv(J.T @ J)
+
+
+def tracker_covariance_xy(cam: CameraIntrinsics, T_room_from_cam: RigidTransform, head_board: MarkerBoard,
+                          points_room_m: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Per-frame corner noise ``sigma_px`` -> (G, 2, 2) covariance of one frame's x-y at ``points_room_m`` (G, 3):
+    the board pose's least-squares covariance ``sigma^2 (J^T J)^-1`` (J from cv2.projectPoints), its origin's part
+    rotated into the room."""
+    board_m = _board_points(head_board).reshape(-1, 1, 3)
+    R2 = T_room_from_cam.rotation[:2]
+    out = np.zeros((len(points_room_m), 2, 2))
+    for g, p in enumerate(points_room_m):
+        T = _cam_from_level_board(T_room_from_cam, p)
+        rvec, _ = cv2.Rodrigues(T.rotation)
+        _, jac = cv2.projectPoints(board_m, rvec, T.translation_m, cam.K, cam.dist)
+        Jp = jac[:, :6]
+        cov = float(sigma_px) ** 2 * np.linalg.inv(Jp.T @ Jp)
+        out[g] = R2 @ cov[3:6, 3:6] @ R2.T
+    return out
+
+
+def radial_std_m(cov_xy: np.ndarray) -> np.ndarray:
+    """(..., 2, 2) covariances -> (...) RMS of the x-y error's length, m (sqrt of the trace)."""
+    return np.sqrt(np.maximum(np.trace(cov_xy, axis1=-2, axis2=-1), 0.0))
