@@ -66,7 +66,7 @@ def head_grid_m(walking_area_m: tuple[float, float, float, float], head_height_m
     """-> (xs (nx,), ys (ny,), points (ny * nx, 3) m): a grid over the walking area at head height, rows by y."""
     x0, y0, x1, y1 = walking_area_m
     nx = max(3, n)
-    ny = max(3, int(round(n * (y1 - y0) / max(x1 - x0, 1e-9))))
+    ny = max(3, round(n * (y1 - y0) / max(x1 - x0, 1e-9)))
     xs, ys = np.linspace(x0, x1, nx), np.linspace(y0, y1, ny)
     gx, gy = np.meshgrid(xs, ys)
     return xs, ys, np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, head_height_m)])

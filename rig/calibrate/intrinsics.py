@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from calibration.boards import CharucoSpec, load_charuco
+from calibration.budget import INTRINSIC_NAMES
 from calibration.camera import save_camera_info
 from calibration.intrinsics import (
     CalibrationConfig,
@@ -32,7 +33,6 @@ from calibration.intrinsics import (
     intrinsics_covariance,
     select_views,
 )
-from calibration.budget import INTRINSIC_NAMES
 from nlos_core.atomic import atomic_path
 from nlos_core.errors import MediaError, UserError
 from rig.media.video import iter_frames, probe_video

@@ -433,3 +433,44 @@ def take_label_budgets(cmap: CalibrationMap | None, result: Any, track: Any, syn
                            wall_sensor, float(sync_data["wall"]["fps"]), float(sync_data["ceiling"]["fps"]),
                            c.xyz_m, c.measured, c.filled, sigma, sync_data, result.ranges, sampling)
     return budgets, sigma
+
+
+def processed_take_budget(sess: Any, take: str, track_csv: Path, sync_json: Path, cmap: CalibrationMap | None,
+                          sampling: str = "akima") -> dict[str, Any]:
+    """A take's budget from its processed track and sync (as `rig process` left them), over the usable wall frames
+    between its marks -> ``label_error_mm`` of that stretch (the clips are cut from it)."""
+    import json
+
+    from rig.groundtruth.clean import clean_track
+    from rig.groundtruth.io import load_track_csv
+    from rig.package.clips import on_sensor_axis, route_at_wall_frames, walk_window
+    from rig.sync.io import load_sync
+
+    track = load_track_csv(track_csv)
+    sync = load_sync(sync_json)
+    data = json.loads(Path(sync_json).read_text(encoding="utf-8"))
+    xyz_s, valid_s = on_sensor_axis(track.position_room_m, track.valid, sync.ceiling.sensor_of_video)
+    cleaned = clean_track(xyz_s, valid_s, sess.cameras.ceiling.fps)
+    n_wall = len(sync.wall.sensor_of_video)
+    route = route_at_wall_frames(cleaned, sync, n_wall, sampling)
+    a, b = walk_window(np.array(data["wall"]["pulse_onsets"]), np.array(data["wall"]["pulse_ends"]),
+                       sess.pulse_light.pulses, n_wall)
+    keep = np.zeros(n_wall, bool)
+    keep[a:b] = route.usable[a:b]
+    if not keep.any():
+        raise ValueError("no usable wall frame between the marks")
+    sigma = tracker_sigma_px(track.reproj_px, track.valid)
+    wall_sensor = sync.wall.to_sensor(np.arange(n_wall) + 0.5)
+    u, v, h = sync_half_widths(data)
+    sync_std = mapping_std_frames(u, v, h, wall_sensor)
+    sigma_track_m = float(np.sqrt(np.median(sigma ** 2 * cmap.var_m2["tracker"]) / 2.0)) if cmap else 0.0
+    samp, gap = sampling_errors_m(cleaned.xyz_m, cleaned.measured, cleaned.filled, route.ceiling_sensor - 0.5,
+                                  sampling, sigma_track_m)
+    xy = route.xyz_m[:, :2]
+    speed = np.linalg.norm(np.gradient(np.nan_to_num(xy), axis=0), axis=1) * float(data["wall"]["fps"])
+    var = route_variances(cmap, xy[keep], sigma, speed[keep], sync_std[keep], float(data["ceiling"]["fps"]),
+                          samp[keep], gap[keep])
+    out = summarize(var, route.interpolated[keep])
+    out["sigma_px"] = round(sigma, 4)
+    out["route_xy_m"] = xy[keep]
+    return out

@@ -19,7 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
 from scipy.interpolate import Akima1DInterpolator
 
 from rig.groundtruth.clean import CleanTrack
@@ -107,7 +106,6 @@ def route_at_wall_frames(track_by_sensor: CleanTrack, sync: SyncMap, n_wall: int
     # Ceiling sample k is at coordinate k + 0.5: interpolate between k0 = floor(c - 0.5) and k0 + 1.
     pos = c - 0.5
     k0 = np.floor(pos).astype(np.int64)
-    frac = pos - k0
     n = len(track_by_sensor.xyz_m)
     inside = (k0 >= 0) & (k0 + 1 < n)
     a, b = np.clip(k0, 0, n - 1), np.clip(k0 + 1, 0, n - 1)

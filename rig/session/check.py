@@ -294,6 +294,7 @@ def check_session(folder: Path, *, progress: bool = False) -> SessionReport:
     _check_boards(sess, missing, findings)
     calibration = _check_calibration(sess, missing, findings)
     setup = _check_walking_area(sess, findings)
+    setup += _check_label_budget(sess, findings)
     takes = tuple(_check_take(sess, i, take, missing, findings, progress) for i, take in enumerate(sess.takes))
     _check_unfinished_recordings(sess, findings)
     report = SessionReport(sess.folder, tuple(findings.problems), sess, takes, calibration, todo_list(sess), setup)
@@ -466,6 +467,77 @@ def _check_walking_area(sess: Session, findings: _Findings) -> tuple[str, ...]:
     return (f"walking area {[round(v, 3) for v in area]} m{'' if sess.walking_area_m else ' (default)'}, "
             f"{top.fraction_in_view:.0%} in the ceiling view at {high:g} m; smallest marker {marker} at "
             f"{low:g} m (the detector needs {bottom.limit.side_px:.1f} px)",)
+
+
+LABEL_MAP = "label_error_map.png"
+"""The map of the expected label error over the walking area, in the session's processed/ folder."""
+
+
+def _check_label_budget(sess: Session, findings: _Findings) -> tuple[str, ...]:
+    """The error budget of the labels (rig.package.budget): of the calibration over the walking area, and of
+    every take already tracked and synced (processed/<take>/); a take over ``quality.max_route_error_mm`` is a
+    warning. Writes the map (PNG) into processed/ where that folder can be written. -> summary lines."""
+    from rig.package.budget import processed_take_budget, session_calibration_map, write_budget_map
+    from rig.session.layout import PROCESSED
+
+    try:
+        cmap = session_calibration_map(sess)
+    except (*_CHECK_ERRORS, ValueError, np.linalg.LinAlgError):
+        return ()  # a broken calibration file is reported by its own check
+    if cmap is None:
+        return ()
+    limit = sess.quality.max_route_error_mm
+    lines = []
+    routes, sigmas = [], []
+    processed = sess.folder / PROCESSED
+    for take in sess.takes:
+        folder = processed / take.name
+        if not ((folder / "track.csv").is_file() and (folder / "sync.json").is_file()):
+            continue
+        try:
+            b = processed_take_budget(sess, take.name, folder / "track.csv", folder / "sync.json", cmap)
+        except (*_CHECK_ERRORS, ValueError, KeyError, np.linalg.LinAlgError) as exc:
+            lines.append(f"label error   {take.name}: no budget ({exc})")
+            continue
+        routes.append(b.pop("route_xy_m"))
+        sigmas.append(b["sigma_px"])
+        srcs = ", ".join(f"{k} {v:.1f}" for k, v in b["sources"].items())
+        lines.append(f"label error   {take.name}: expected route error {b['rms']:.1f} mm RMS, {b['p95']:.1f} mm "
+                     f"p95 ({srcs} mm)")
+        if b["rms"] > limit:
+            worst = max(b["sources"], key=lambda k: b["sources"][k])
+            findings.warning(sess.manifest, "quality.max_route_error_mm",
+                             f"take {take.name}: expected route error {b['rms']:.1f} mm RMS exceeds {limit:g} mm; the "
+                             f"largest source is {worst} ({b['sources'][worst]:.1f} mm): {_BUDGET_ADVICE[worst]}",
+                             f"takes[{take.name}]")
+    sigma = float(np.median(sigmas)) if sigmas else 0.05
+    cal = {k: 1000 * float(np.sqrt(np.mean(v * (sigma ** 2 if k == "tracker" else 1.0))))
+           for k, v in cmap.var_m2.items()}
+    total = np.sqrt(sum(v * (sigma ** 2 if k == "tracker" else 1.0) for k, v in cmap.var_m2.items()))
+    iy, ix = np.unravel_index(int(np.argmax(total)), total.shape)
+    text = ", ".join(f"{k} {v:.1f}" for k, v in cal.items())
+    head = (f"label error   calibration at head height {cmap.head_height_m:g} m: {1000 * float(np.sqrt(np.mean(total ** 2))):.1f}"
+            f" mm RMS over the walking area ({text} mm), weakest at x {cmap.xs_m[ix]:.2f}, y {cmap.ys_m[iy]:.2f} m "
+            f"({1000 * float(total[iy, ix]):.1f} mm)")
+    notes = [f"              {k}: {v}" for k, v in cmap.notes.items() if "not counted" in v or "estimated" in v]
+    try:
+        processed.mkdir(exist_ok=True)
+        path = write_budget_map(processed / LABEL_MAP, cmap, sigma, routes_xy_m=routes)
+        notes.append(f"              map: {_short(path, sess.folder)}")
+    except OSError as exc:
+        notes.append(f"              no map ({processed}: {exc.strerror or exc})")
+    return (head, *notes, *lines)
+
+
+_BUDGET_ADVICE = {
+    "intrinsics": "film the ChArUco board closer and into every corner of the image (`rig calibrate intrinsics`)",
+    "room_pose": "calibrate the room from more floor-board placements spread over the floor, or measured floor "
+                 "points (`rig calibrate room`)",
+    "tracker": "a larger head board or a sharper ceiling image (shorter exposure, focus)",
+    "sync": "use trains of pulses (pulse_light.pulses: 3) so the marks pin the clocks down",
+    "sampling": "a faster ceiling camera (cameras.ceiling.fps)",
+    "gap_fill": "keep the head board in view (hands off it); fewer gaps to fill",
+}
 
 
 def _check_intrinsics(sess: Session, path: Path, key: str, findings: _Findings) -> str:
