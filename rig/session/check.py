@@ -516,8 +516,9 @@ def _check_label_budget(sess: Session, findings: _Findings) -> tuple[str, ...]:
     total = np.sqrt(sum(v * (sigma ** 2 if k == "tracker" else 1.0) for k, v in cmap.var_m2.items()))
     iy, ix = np.unravel_index(int(np.argmax(total)), total.shape)
     text = ", ".join(f"{k} {v:.1f}" for k, v in cal.items())
-    head = (f"label error   calibration at head height {cmap.head_height_m:g} m: {1000 * float(np.sqrt(np.mean(total ** 2))):.1f}"
-            f" mm RMS over the walking area ({text} mm), weakest at x {cmap.xs_m[ix]:.2f}, y {cmap.ys_m[iy]:.2f} m "
+    rms_mm = 1000 * float(np.sqrt(np.mean(total ** 2)))
+    head = (f"label error   calibration at head height {cmap.head_height_m:g} m: {rms_mm:.1f} mm RMS "
+            f"over the walking area ({text} mm), weakest at x {cmap.xs_m[ix]:.2f}, y {cmap.ys_m[iy]:.2f} m "
             f"({1000 * float(total[iy, ix]):.1f} mm)")
     notes = [f"              {k}: {v}" for k, v in cmap.notes.items() if "not counted" in v or "estimated" in v]
     try:
