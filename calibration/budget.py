@@ -82,9 +82,9 @@ def _cam_from_level_board(T_room_from_cam: RigidTransform, point_room_m: np.ndar
 
 
 def _project(cam: CameraIntrinsics, T_cam_from_obj: RigidTransform, obj_m: np.ndarray) -> np.ndarray:
-    rvec, _ = cv2.Rodrigues(T_cam_from_obj.rotation)
-    px, _ = cv2.projectPoints(obj_m.reshape(-1, 1, 3), rvec, T_cam_from_obj.translation_m, cam.K, cam.dist)
-    return px.reshape(-1, 2)
+    # Points moved into the camera frame first: a rotation vector from cv2.Rodrigues loses precision near a half
+    # turn, which is where a camera looking down at the floor is.
+    return cam.project(T_cam_from_obj.apply(np.asarray(obj_m, float).reshape(-1, 3)))
 
 
 def _solve(cam: CameraIntrinsics, obj_m: np.ndarray, px: np.ndarray, guess: RigidTransform) -> RigidTransform:

@@ -62,6 +62,12 @@ def test_cli_writes_camera_info_with_provenance_and_a_plot(tmp_path: Path, video
     assert raw["views_rejected"] == [] and raw["source"] == "charuco.avi" and raw["board"] == board.name
     assert raw["views_used"] == raw["frames_used"] == len(raw["view_frames"]) >= 20
     assert 0.8 < raw["coverage"] <= 1.0 and "calibrated_at" in raw and raw["warnings"] == []
+    # The agreed extra key: the full covariance of the 9 parameters; the true values within a few of its sigmas.
+    cov = raw["intrinsics_covariance"]
+    assert cov["names"][:4] == ["fx", "fy", "cx", "cy"] and len(cov["matrix"]) == len(cov["names"]) == 9
+    std = np.sqrt(np.diag(np.array(cov["matrix"])))
+    assert 0 < std[0] < 3 and 0 < std[2] < 3
+    assert abs(cam.K[0, 0] - truth.K[0, 0]) < 4 * std[0] and abs(cam.K[0, 2] - truth.K[0, 2]) < 4 * std[2]
     plot = tmp_path / "cal" / "ceiling_camera_info_coverage.png"
     with Image.open(plot) as im:
         assert im.size[0] > 600
