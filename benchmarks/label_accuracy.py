@@ -105,7 +105,8 @@ def computed_copy(session: Path, dest: Path) -> tuple[Path, dict[str, Any]]:
     cam = load_camera_info(cal / "ceiling_camera_info.yaml")
     T_true = load_room(session / "truth" / "room.yaml").T_room_from_cam
     T = load_room(cal / "room.yaml").T_room_from_cam
-    return dest, {"fx_pct": 100 * (cam.K[0, 0] / true_cam.K[0, 0] - 1), "fy_pct": 100 * (cam.K[1, 1] / true_cam.K[1, 1] - 1),
+    return dest, {"fx_pct": 100 * (cam.K[0, 0] / true_cam.K[0, 0] - 1),
+                  "fy_pct": 100 * (cam.K[1, 1] / true_cam.K[1, 1] - 1),
                   "camera_mm": 1000 * float(np.linalg.norm(T.translation_m - T_true.translation_m)),
                   "rotation_deg": rotation_angle_deg(T.rotation, T_true.rotation), "placements": len(sources)}
 
@@ -145,7 +146,8 @@ def compare(session: Path, dataset: Path) -> dict[str, Any]:
     return {"clips": len(manifest["clips"]), "measured_frames": len(m), "gap_frames": len(g),
             "measured_rms_mm": rms(m), "measured_p99_mm": float(np.percentile(m, 99)) if len(m) else None,
             "measured_max_mm": float(m.max()) if len(m) else None, "gap_rms_mm": rms(g),
-            "budget_rms_mm": budget_rms, "budget_sources_mm": {k: round(float(np.sqrt(v)), 2) for k, v in sources.items()}}
+            "budget_rms_mm": budget_rms,
+            "budget_sources_mm": {k: round(float(np.sqrt(v)), 2) for k, v in sources.items()}}
 
 
 def fmt(v: float | None, digits: int = 2) -> str:

@@ -476,7 +476,7 @@ LABEL_MAP = "label_error_map.png"
 def _check_label_budget(sess: Session, findings: _Findings) -> tuple[str, ...]:
     """The error budget of the labels (rig.package.budget): of the calibration over the walking area, and of
     every take already tracked and synced (processed/<take>/); a take over ``quality.max_route_error_mm`` is a
-    warning. Writes the map (PNG) into processed/ where that folder can be written. -> summary lines."""
+    warning. Writes the map (PNG) into processed/ where the session has that folder. -> summary lines."""
     from rig.package.budget import processed_take_budget, session_calibration_map, write_budget_map
     from rig.session.layout import PROCESSED
 
@@ -521,12 +521,16 @@ def _check_label_budget(sess: Session, findings: _Findings) -> tuple[str, ...]:
             f"over the walking area ({text} mm), weakest at x {cmap.xs_m[ix]:.2f}, y {cmap.ys_m[iy]:.2f} m "
             f"({1000 * float(total[iy, ix]):.1f} mm)")
     notes = [f"              {k}: {v}" for k, v in cmap.notes.items() if "not counted" in v or "estimated" in v]
-    try:
-        processed.mkdir(exist_ok=True)
-        path = write_budget_map(processed / LABEL_MAP, cmap, sigma, routes_xy_m=routes)
-        notes.append(f"              map: {_short(path, sess.folder)}")
-    except OSError as exc:
-        notes.append(f"              no map ({processed}: {exc.strerror or exc})")
+    if not sigmas:
+        notes.append(f"              tracker: {sigma:g} px corner noise assumed until a take is tracked")
+    if not processed.is_dir():  # a check writes nothing into a session that has no outputs yet
+        notes.append(f"              map: after `rig process`, in {_short(processed, sess.folder)}/{LABEL_MAP}")
+    else:
+        try:
+            path = write_budget_map(processed / LABEL_MAP, cmap, sigma, routes_xy_m=routes)
+            notes.append(f"              map: {_short(path, sess.folder)}")
+        except OSError as exc:
+            notes.append(f"              no map ({processed}: {exc.strerror or exc})")
     return (head, *notes, *lines)
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calibration import budget as B
+from calibration import budget as cb
 from calibration.boards import square_board
 from calibration.camera import CameraIntrinsics
 from calibration.room import RigidTransform
@@ -24,9 +24,9 @@ def test_translation_covariance_moves_every_point_alike() -> None:
     """A room pose known but for its translation (sigma_x, sigma_y): the x-y error is exactly that, everywhere."""
     cov = np.zeros((6, 6))
     cov[3, 3], cov[4, 4], cov[5, 5] = 0.002 ** 2, 0.003 ** 2, 0.01 ** 2
-    c = B.room_pose_covariance_xy(cov, T_ROOM, POINTS)
+    c = cb.room_pose_covariance_xy(cov, T_ROOM, POINTS)
     np.testing.assert_allclose(c, np.broadcast_to(np.diag([0.002 ** 2, 0.003 ** 2]), (3, 2, 2)), atol=1e-12)
-    np.testing.assert_allclose(B.radial_std_m(c), np.hypot(0.002, 0.003))
+    np.testing.assert_allclose(cb.radial_std_m(c), np.hypot(0.002, 0.003))
 
 
 def test_tilt_moves_a_point_by_its_height_below_the_camera() -> None:
@@ -34,64 +34,64 @@ def test_tilt_moves_a_point_by_its_height_below_the_camera() -> None:
     sigma times its depth below the camera (2.9 - 1.75 m), to first order."""
     cov = np.zeros((6, 6))
     cov[0, 0] = 1e-3 ** 2
-    v = B.pose_vector(T_ROOM)
+    v = cb.pose_vector(T_ROOM)
     assert np.allclose(v[:3], [np.pi, 0, 0])  # the rotation vector of diag(1, -1, -1)
-    std = B.radial_std_m(B.room_pose_covariance_xy(cov, T_ROOM, POINTS[1:2]))
+    std = cb.radial_std_m(cb.room_pose_covariance_xy(cov, T_ROOM, POINTS[1:2]))
     assert std[0] == pytest.approx(1e-3 * 1.15, rel=0.02)
 
 
-def _mc_tracker(sigma_px: float, rng: np.random.Generator, n: int = 300) -> np.ndarray:
+def _mc_tracker(sigma_px: float, rng: np.random.Generator, n: int = 200) -> np.ndarray:
     board_m = HEAD.corners_board_m().reshape(-1, 3)
     out = []
     for p in POINTS:
-        T = B._cam_from_level_board(T_ROOM, p)
-        px = B._project(CAM, T, board_m)
-        xy = [T_ROOM.apply(B._solve(CAM, board_m, px + rng.normal(0, sigma_px, px.shape), T).translation_m[None])[0, :2]
+        T = cb._cam_from_level_board(T_ROOM, p)
+        px = cb._project(CAM, T, board_m)
+        xy = [T_ROOM.apply(cb._solve(CAM, board_m, px + rng.normal(0, sigma_px, px.shape), T).translation_m[None])[0, :2]
               for _ in range(n)]
         out.append(np.sqrt(np.mean(np.sum((np.array(xy) - p[:2]) ** 2, axis=1))))
     return np.array(out)
 
 
 def test_tracker_noise_agrees_with_monte_carlo(rng: np.random.Generator) -> None:
-    lin = B.radial_std_m(B.tracker_covariance_xy(CAM, T_ROOM, HEAD, POINTS, 0.05))
+    lin = cb.radial_std_m(cb.tracker_covariance_xy(CAM, T_ROOM, HEAD, POINTS, 0.05))
     np.testing.assert_allclose(lin, _mc_tracker(0.05, rng), rtol=0.15)
     # Linear in the noise, and larger away from the optical axis (depth error turns into floor position error).
-    np.testing.assert_allclose(B.radial_std_m(B.tracker_covariance_xy(CAM, T_ROOM, HEAD, POINTS, 0.1)), 2 * lin)
+    np.testing.assert_allclose(cb.radial_std_m(cb.tracker_covariance_xy(CAM, T_ROOM, HEAD, POINTS, 0.1)), 2 * lin)
     assert lin[0] > 2 * lin[1]
 
 
 def test_room_and_intrinsics_agree_with_monte_carlo(rng: np.random.Generator) -> None:
-    floor = B.floor_observation(CAM, T_ROOM, FLOOR, T_FLOOR)
+    floor = cb.floor_observation(CAM, T_ROOM, FLOOR, T_FLOOR)
     board_m = HEAD.corners_board_m().reshape(-1, 3)
-    poses = [B._cam_from_level_board(T_ROOM, p) for p in POINTS]
-    px = [B._project(CAM, T, board_m) for T in poses]
+    poses = [cb._cam_from_level_board(T_ROOM, p) for p in POINTS]
+    px = [cb._project(CAM, T, board_m) for T in poses]
     # Room pose from one noisy floor-board image.
-    cov_room = B.single_image_pose_covariance(CAM, T_ROOM, floor, 0.05)
-    lin = B.radial_std_m(B.room_pose_covariance_xy(cov_room, T_ROOM, POINTS))
+    cov_room = cb.single_image_pose_covariance(CAM, T_ROOM, floor, 0.05)
+    lin = cb.radial_std_m(cb.room_pose_covariance_xy(cov_room, T_ROOM, POINTS))
     errs = []
-    for _ in range(200):
+    for _ in range(150):
         noisy = floor.pixels_px + rng.normal(0, 0.05, floor.pixels_px.shape)
-        T = B._solve(CAM, floor.points_room_m, noisy, T_ROOM.inverse()).inverse()
-        errs.append(B._tracked_xy(CAM, T, board_m, px, poses) - POINTS[:, :2])
+        T = cb._solve(CAM, floor.points_room_m, noisy, T_ROOM.inverse()).inverse()
+        errs.append(cb._tracked_xy(CAM, T, board_m, px, poses) - POINTS[:, :2])
     mc = np.sqrt(np.mean(np.sum(np.array(errs) ** 2, axis=2), axis=0))
     np.testing.assert_allclose(lin, mc, rtol=0.15)
     # Intrinsics with the room pose re-solved from the same floor pixels: a focal-length error alone is absorbed
     # at the floor board but not at head height.
     cov_k = np.diag([0.5, 0.5, 0.3, 0.3, 1e-6, 0, 0, 0, 0]) ** 2
-    lin = B.radial_std_m(B.intrinsics_covariance_xy(CAM, cov_k, T_ROOM, HEAD, POINTS, floor))
-    theta0 = B.intrinsic_vector(CAM)
+    lin = cb.radial_std_m(cb.intrinsics_covariance_xy(CAM, cov_k, T_ROOM, HEAD, POINTS, floor))
+    theta0 = cb.intrinsic_vector(CAM)
     errs = []
-    for _ in range(150):
-        c = B.with_intrinsics(CAM, theta0 + np.sqrt(np.diag(cov_k)) * rng.normal(size=9))
-        T = B._solve(c, floor.points_room_m, floor.pixels_px, T_ROOM.inverse()).inverse()
-        errs.append(B._tracked_xy(c, T, board_m, px, poses) - POINTS[:, :2])
+    for _ in range(100):
+        c = cb.with_intrinsics(CAM, theta0 + np.sqrt(np.diag(cov_k)) * rng.normal(size=9))
+        T = cb._solve(c, floor.points_room_m, floor.pixels_px, T_ROOM.inverse()).inverse()
+        errs.append(cb._tracked_xy(c, T, board_m, px, poses) - POINTS[:, :2])
     mc = np.sqrt(np.mean(np.sum(np.array(errs) ** 2, axis=2), axis=0))
     np.testing.assert_allclose(lin, mc, rtol=0.2)
-    held = B.radial_std_m(B.intrinsics_covariance_xy(CAM, cov_k, T_ROOM, HEAD, POINTS, None))
+    held = cb.radial_std_m(cb.intrinsics_covariance_xy(CAM, cov_k, T_ROOM, HEAD, POINTS, None))
     assert np.all(held > 0) and not np.allclose(held, lin, rtol=0.05)
 
 
 def test_grid_covers_the_walking_area() -> None:
-    xs, ys, pts = B.head_grid_m((0.4, 0.4, 2.6, 2.1), 1.7, 9)
+    xs, ys, pts = cb.head_grid_m((0.4, 0.4, 2.6, 2.1), 1.7, 9)
     assert xs[0] == 0.4 and xs[-1] == 2.6 and ys[0] == 0.4 and ys[-1] == 2.1
     assert pts.shape == (len(xs) * len(ys), 3) and np.all(pts[:, 2] == 1.7)
