@@ -46,8 +46,8 @@ def _mc_tracker(sigma_px: float, rng: np.random.Generator, n: int = 200) -> np.n
     for p in POINTS:
         T = cb._cam_from_level_board(T_ROOM, p)
         px = cb._project(CAM, T, board_m)
-        xy = [T_ROOM.apply(cb._solve(CAM, board_m, px + rng.normal(0, sigma_px, px.shape), T).translation_m[None])[0, :2]
-              for _ in range(n)]
+        solved = [cb._solve(CAM, board_m, px + rng.normal(0, sigma_px, px.shape), T) for _ in range(n)]
+        xy = [T_ROOM.apply(s.translation_m[None])[0, :2] for s in solved]
         out.append(np.sqrt(np.mean(np.sum((np.array(xy) - p[:2]) ** 2, axis=1))))
     return np.array(out)
 
