@@ -33,8 +33,13 @@ def cmd_process(args: argparse.Namespace) -> int:
     check_output_folders({"--out": Path(args.out), **({"--work": Path(args.work)} if args.work else {})})
     options: dict[str, object] = {k: v for k, v in (("clip_frames", args.clip_frames), ("stride", args.stride))
                                   if v is not None}
+    clean: dict[str, object] = {}
     if args.max_fill is not None:
-        options["clean"] = {"max_fill": args.max_fill}
+        clean["max_fill"] = args.max_fill
+    if args.fill is not None:
+        clean["fill"] = args.fill
+    if clean:
+        options["clean"] = clean
     if args.high_precision:
         options["high_precision"] = True
     if args.sampling is not None:
@@ -74,6 +79,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="tracking: accept a position from this many markers (default: all, the paper's rule)")
     p.add_argument("--high-precision", action="store_true",
                    help="also write video_128_f16.npy, the area average before rounding to 8 bits")
+    p.add_argument("--fill", choices=("linear", "cubic"),
+                   help="gap filling: the paper's straight line (linear, the default) or the cubic through the two "
+                        "measured frames on each side of the gap")
     p.add_argument("--sampling", choices=("akima", "linear"),
                    help="the route between measured ceiling frames: a spline through them (akima, the default) or "
                         "straight lines (linear); gap-filled frames are linear either way")

@@ -361,3 +361,21 @@ def test_cleaning_fills_nine_but_not_ten() -> None:
     cleaned = clean_track(np.where(valid[:, None], xyz, np.nan), valid, 25.0, CleanConfig())
     assert cleaned.filled[10:19].all() and not cleaned.filled[30:40].any()
     assert np.allclose(cleaned.xyz_m[10:19], xyz[10:19])
+
+
+def test_cubic_fill_follows_a_curve_the_straight_line_cuts() -> None:
+    """``fill="cubic"``: the cubic through two measured frames each side reproduces a cubic path exactly; the
+    default (the paper's straight line) does not, and a gap with one measured frame on a side stays straight."""
+    from rig.groundtruth.clean import fill_gaps
+
+    t = np.arange(30.0)
+    path = np.column_stack([0.001 * t ** 3 - 0.02 * t ** 2, 0.01 * t])
+    known = np.ones(30, dtype=bool)
+    known[10:15] = False
+    known[1] = False  # a gap with a single known frame (0) before it
+    cubic, filled = fill_gaps(path, known, 10, "cubic")
+    linear, _ = fill_gaps(path, known, 10)
+    np.testing.assert_allclose(cubic[10:15], path[10:15], atol=1e-12)
+    assert np.abs(linear[10:15, 0] - path[10:15, 0]).max() > 0.01
+    np.testing.assert_allclose(cubic[1], linear[1])
+    assert filled[10:15].all() and filled[1]
