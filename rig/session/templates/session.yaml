@@ -81,6 +81,9 @@ pulse_light:                       # the serial-driven light that flashes in bot
   pulses: 1                        # pulses fired at each start and stop mark (a short train pins the sync
                                    # down when a camera's short exposure leaves gaps between frames)
 
+quality:                           # what the labels must reach
+  max_route_error_mm: 5.0          # a take whose expected route error (RMS, mm; `rig check`) exceeds this is flagged
+
 # Recorded takes, in order. Replace [] with entries like this one (names: letters, digits, '_', '-', '.'):
 #   - name: walk01
 #     wall: raw/walk01/wall.rawv                         # wall video
