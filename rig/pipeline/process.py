@@ -256,8 +256,10 @@ def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: P
                                              "label_error_flagged": budgets[k]["rms"] > sess.quality.max_route_error_mm}
         manifest["clips"].append({"id": clip_id, "split": split, **entry, "tracking": stats, "calibration": calib,
                                   **budget})
+    flagged = {} if not budgets else {"label_error_flagged": any(b["rms"] > sess.quality.max_route_error_mm
+                                                                 for b in budgets)}
     manifest["takes"].append({"session": name, "take": ref.take.name, "split": split, "provenance": digest,
-                              **result.summary})
+                              **result.summary, **flagged})
     refresh_manifest(manifest)
     # The manifest first, then the clip folders, each moved whole: a folder in real-shot/ is always a complete
     # clip (the public loader lists the folders), and a run killed in between leaves the manifest naming clips

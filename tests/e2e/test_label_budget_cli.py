@@ -17,8 +17,9 @@ SOURCES = {"intrinsics", "room_pose", "tracker", "sync", "sampling", "gap_fill"}
 
 
 def test_manifest_records_each_clips_budget(example_dataset: Path) -> None:
-    clips = json.loads((example_dataset / "manifest.json").read_text())["clips"]
-    assert clips
+    manifest = json.loads((example_dataset / "manifest.json").read_text())
+    clips = manifest["clips"]
+    assert clips and [t["label_error_flagged"] for t in manifest["takes"]] == [False]
     for clip in clips:
         b = clip["label_error_mm"]
         assert set(b["sources"]) == SOURCES and 0 < b["rms"] <= b["p95"]
