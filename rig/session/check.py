@@ -482,8 +482,12 @@ def _check_label_budget(sess: Session, findings: _Findings) -> tuple[str, ...]:
 
     try:
         cmap = session_calibration_map(sess)
+    except FormatError as exc:
+        if exc.key in ("intrinsics_covariance", "camera_to_room_covariance"):  # no other check reads these keys
+            findings.warning(Path(exc.source), exc.key, f"{exc.problem}: the labels' error budget leaves it out")
+        return ()  # a broken calibration file is otherwise reported by its own check
     except (*_CHECK_ERRORS, ValueError, np.linalg.LinAlgError):
-        return ()  # a broken calibration file is reported by its own check
+        return ()
     if cmap is None:
         return ()
     limit = sess.quality.max_route_error_mm
