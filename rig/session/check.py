@@ -484,7 +484,8 @@ def _check_label_budget(sess: Session, findings: _Findings) -> tuple[str, ...]:
         cmap = session_calibration_map(sess)
     except FormatError as exc:
         if exc.key in ("intrinsics_covariance", "camera_to_room_covariance"):  # no other check reads these keys
-            findings.warning(Path(exc.source), exc.key, f"{exc.problem}: no error budget for the labels until it is fixed")
+            findings.warning(Path(exc.source), exc.key,
+                             f"{exc.problem}: no error budget for the labels until it is fixed")
         return ()  # a broken calibration file is otherwise reported by its own check
     except (*_CHECK_ERRORS, ValueError, np.linalg.LinAlgError):
         return ()
