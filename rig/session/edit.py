@@ -20,6 +20,7 @@ from nlos_core.atomic import atomic_path, partial_path
 from nlos_core.config import parse_yaml
 from nlos_core.errors import ConfigError
 from rig.session.manifest import Session, load_session, manifest_path
+from rig.session.yamledit import manifest_lock
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +53,12 @@ def append_take(session: Path, entry: dict[str, Any], *, replace: bool = False) 
     (the takes list is then rewritten as a block list; comments elsewhere are kept).
     """
     path = manifest_path(Path(session))
+    # The session's lock, shared with every other edit of session.yaml (rig preview's regions and settings).
+    with manifest_lock(path.parent):
+        return _append_locked(path, entry, replace=replace)
+
+
+def _append_locked(path: Path, entry: dict[str, Any], *, replace: bool) -> Session:
     text = path.read_text(encoding="utf-8")
     data = parse_yaml(text, path) or {}
     takes = data.get("takes") or []
@@ -70,7 +77,7 @@ def append_take(session: Path, entry: dict[str, Any], *, replace: bool = False) 
     if [t.get("name") for t in check.get("takes") or []] != [*[n for n in names if n != entry["name"]],
                                                              entry["name"]]:
         raise RuntimeError(f"{path}: editing the takes list went wrong; session.yaml left unchanged")
-    return _validate_and_replace(path, new_text)
+    return validate_and_replace(path, new_text)
 
 
 def _entry_lines(entry: dict[str, Any], indent: str) -> str:
@@ -137,7 +144,7 @@ def _rewrite_takes(text: str, takes: list[dict[str, Any]]) -> str:
     return text[:match.start()] + block + text[end:]
 
 
-def _validate_and_replace(path: Path, new_text: str) -> Session:
+def validate_and_replace(path: Path, new_text: str, *, what: str = "") -> Session:
     """Replace session.yaml by ``new_text`` only if that loads as a session (checked under the temporary name)."""
     partial = partial_path(path)
     try:
@@ -148,8 +155,11 @@ def _validate_and_replace(path: Path, new_text: str) -> Session:
         source = path if exc.source == str(partial) else exc.source
         raise ConfigError(source, exc.key, f"{exc.problem} (session.yaml left unchanged)") from None
     object.__setattr__(sess, "folder", path.parent)
-    log.info("registered take %s in %s", sess.takes[-1].name if sess.takes else "?", path)
+    if what:
+        log.info("set %s in %s", what, path)
+    else:
+        log.info("registered take %s in %s", sess.takes[-1].name if sess.takes else "?", path)
     return sess
 
 
-__all__ = ["append_take", "take_entry"]
+__all__ = ["append_take", "take_entry", "validate_and_replace"]
