@@ -98,7 +98,8 @@ class _Train:
 class SimulatedPulseLight:
     """The device side of the protocol on the master end of a pty; start with :meth:`start` (or ``with``)."""
 
-    def __init__(self, fault: DeviceFault | str | None = None, *, device_us_at_start: int = 0) -> None:
+    def __init__(self, fault: DeviceFault | str | None = None, *, device_us_at_start: int = 0,
+                 led_file: str | os.PathLike[str] | None = None) -> None:
         if isinstance(fault, str):
             if fault not in PRESETS:
                 raise ValueError(f"unknown fault preset {fault!r}; presets: {', '.join(PRESETS)}")
@@ -123,6 +124,21 @@ class SimulatedPulseLight:
         self._booted = self.fault.boot_s is None
         self._last_seq = 0
         self._train: _Train | None = None
+        # Where the LED's state goes ("1"/"0", replaced atomically), for a simulated camera in another process to
+        # draw the light from (rig.sim.led_camera); None: nowhere.
+        self.led_file = None if led_file is None else os.fspath(led_file)
+        self._write_led(False)
+
+    def _write_led(self, on: bool) -> None:
+        if self.led_file is None:
+            return
+        tmp = f"{self.led_file}.tmp"
+        try:
+            with open(tmp, "w", encoding="ascii") as f:
+                f.write("1\n" if on else "0\n")
+            os.replace(tmp, self.led_file)
+        except OSError as exc:
+            log.warning("sim pulse light: cannot write the LED state to %s: %s", self.led_file, exc)
 
     # -- lifecycle ----------------------------------------------------------------------------------------------
 
@@ -299,6 +315,7 @@ class SimulatedPulseLight:
                     tr.base_ns += tr.period_ns
             elif not tr.led_on and now >= tr.base_ns:
                 tr.led_on = True
+                self._write_led(True)
                 on_us = self.device_us(now)
                 tr.onsets_us.append(on_us)
                 self.pulses.append(SimPulse(tr.seq, tr.fired, tr.pulse_ns // 1_000_000, on_us, now))
@@ -309,6 +326,7 @@ class SimulatedPulseLight:
 
     def _led_off(self, tr: _Train, now: int) -> None:
         tr.led_on = False
+        self._write_led(False)
         for i in range(len(self.pulses) - 1, -1, -1):
             p = self.pulses[i]
             if p.seq == tr.seq and p.off_ns is None:
@@ -365,9 +383,33 @@ class SimulatedPulseLight:
 
 
 @contextlib.contextmanager
-def simulated_pulse_light(fault: DeviceFault | str | None = None, *,
-                          device_us_at_start: int = 0) -> Iterator[SimulatedPulseLight]:
-    """``with simulated_pulse_light(fault) as dev:`` open ``dev.port`` with the real driver; see the module doc."""
-    dev = SimulatedPulseLight(fault, device_us_at_start=device_us_at_start)
+def simulated_pulse_light(fault: DeviceFault | str | None = None, *, device_us_at_start: int = 0,
+                          led_file: str | os.PathLike[str] | None = None) -> Iterator[SimulatedPulseLight]:
+    """``with simulated_pulse_light(fault) as dev:`` open ``dev.port`` with the real driver; see the module doc.
+
+    ``led_file``: a file the LED's state is written to ("1" on, "0" off), for :mod:`rig.sim.led_camera`.
+    """
+    dev = SimulatedPulseLight(fault, device_us_at_start=device_us_at_start, led_file=led_file)
     with dev:
         yield dev
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m rig.sim.pulse_device [--led-file F]``: play the board until Ctrl-C (for demos of rig preview)."""
+    import argparse
+    import signal
+
+    p = argparse.ArgumentParser(prog="python -m rig.sim.pulse_device", description=main.__doc__)
+    p.add_argument("--led-file", help="write the LED's state here (for rig preview --sim-led)")
+    args = p.parse_args(argv)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with simulated_pulse_light(led_file=args.led_file) as dev:
+        print(f"simulated pulse light on {dev.port} (set pulse_light.port to it); Ctrl-C stops it", flush=True)
+        stop.wait()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
