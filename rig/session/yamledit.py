@@ -25,9 +25,10 @@ from typing import Any
 
 from ruamel.yaml import YAML
 from ruamel.yaml.error import YAMLError
-from ruamel.yaml.nodes import MappingNode, Node, ScalarNode
+from ruamel.yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
 from nlos_core import lock
+from nlos_core.config import parse_yaml
 from nlos_core.errors import ConfigError
 from rig.session.manifest import Session, manifest_path
 
@@ -103,13 +104,16 @@ def _replace_value(text: str, key: ScalarNode, value_node: Node, value: Any) -> 
         indent = " " * value_node.start_mark.column
         body = f"\n{indent}".join(f"{k}: {format_value(v)}" for k, v in value.items())
         return text[:start] + body + keep + text[end:]
-    if isinstance(value_node, MappingNode) and not value_node.flow_style:
-        # A block mapping replaced by a scalar or list: the value moves onto the key's line.
+    if isinstance(value_node, (MappingNode, SequenceNode)) and not value_node.flow_style:
+        # A block collection replaced by a flow value: the value moves onto the key's line (after which the comment
+        # that was there stays); the comment lines after the block stay.
         span = text[start:end]
         m = _TAIL.search(span)
         keep = span[m.start():] if m else ""
         colon = text.index(":", key.end_mark.index) + 1
-        return text[:colon] + " " + format_value(value) + keep + text[end:]
+        comment = re.search(r"#[^\n]*", text[colon:start])
+        note = f"  {comment.group(0)}" if comment else ""
+        return text[:colon] + " " + format_value(value) + note + keep + text[end:]
     new = format_value(value)
     gap = re.match(r"[ \t]+(?=#)", text[end:])
     if gap:  # keep the comment after the value in its column where the new value leaves room
@@ -180,6 +184,7 @@ def set_session_keys(session: Path, values: Mapping[KeyPath, Any], *, command: s
         new_text = text
         for key_path, value in values.items():
             new_text = set_text_value(new_text, key_path, value, path=path)
+        parse_yaml(new_text, path)  # an edit that broke the YAML is named against session.yaml itself
         sess = validate_and_replace(path, new_text, what=", ".join(".".join(k) for k in values))
     return sess
 
