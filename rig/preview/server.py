@@ -20,6 +20,7 @@ import secrets
 import shutil
 import threading
 import time
+from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 from importlib import resources
@@ -61,6 +62,8 @@ class CameraView:
     signal_jpeg: bytes | None = None
     seq: int = 0
     info: dict[str, Any] = field(default_factory=dict)
+    # The last few JPEGs by seq: the page asks for the frame its overlay was computed on, so the two agree.
+    recent: deque[tuple[int, bytes]] = field(default_factory=lambda: deque(maxlen=8))
 
 
 class Views:
@@ -125,6 +128,7 @@ class Views:
         jpeg = encode_jpeg(small)
         with self.lock:
             view.jpeg, view.seq, view.info = jpeg, snap.seq, info
+            view.recent.append((snap.seq, jpeg))
             if signal_jpeg is not None:
                 view.signal_jpeg = signal_jpeg
 
@@ -144,8 +148,9 @@ def _ceiling_analyser(sess: Session) -> CeilingAnalyser | None:
             return None
 
     board = optional(load_board, sess.boards.head)
-    charuco = optional(load_charuco, sess.boards.charuco)
     cam = optional(load_camera_info, sess.calibration.ceiling_intrinsics)
+    # The ChArUco corners and their coverage help only before the intrinsics exist (and cost a detection a frame).
+    charuco = optional(load_charuco, sess.boards.charuco) if cam is None else None
     room = optional(load_room, sess.calibration.room)
     return CeilingAnalyser(board, charuco, cam, room, sess.cameras.ceiling.resolution)
 
@@ -241,14 +246,20 @@ class PreviewServer:
         page = page.replace("/*CONFIG*/null", json.dumps(config))
         return web.Response(text=page, content_type="text/html", headers={"Cache-Control": "no-store"})
 
-    def _jpeg(self, cam: str, view: str) -> tuple[bytes | None, int]:
+    def _jpeg(self, cam: str, view: str, seq: int | None = None) -> tuple[bytes | None, int]:
         v = self.views.views[cam]
         with self.views.lock:
+            if seq is not None and view == "frame":
+                for s, data in v.recent:
+                    if s == seq:
+                        return data, s
             return (v.signal_jpeg if view == "signal" else v.jpeg), v.seq
 
     async def _frame(self, request: web.Request) -> web.Response:
+        """One JPEG: the newest, or with ``?seq=N`` the frame the state's overlay of that seq was computed on."""
         cam = self._camera(request)
-        data, _ = self._jpeg(cam, request.match_info["view"])
+        seq = request.query.get("seq")
+        data, _ = self._jpeg(cam, request.match_info["view"], int(seq) if seq and seq.isdigit() else None)
         if data is None:
             raise web.HTTPServiceUnavailable(text="no frame yet\n")
         return web.Response(body=data, content_type="image/jpeg", headers={"Cache-Control": "no-store"})
