@@ -18,7 +18,7 @@ from calibration.camera import CameraIntrinsics
 from calibration.detect import MarkerDetector, to_gray
 from calibration.headpose import estimate_board_pose
 from calibration.intrinsics import CharucoViewDetector, grid_cells_of, grid_shape
-from calibration.room import RoomCalibration
+from calibration.room import RigidTransform, RoomCalibration
 from calibration.room_pose import project_room_points
 
 log = logging.getLogger(__name__)
@@ -155,7 +155,7 @@ class CeilingAnalyser:
         self._bits = None if board is None else int(aruco_dictionary(board.dictionary).markerSize)
         self._charuco = None if charuco is None else CharucoViewDetector(charuco)
         self.coverage_seen: set[int] = set()
-        self._prior = None
+        self._prior: RigidTransform | None = None
 
     def analyse(self, image: np.ndarray) -> CeilingOverlay:
         out = CeilingOverlay()

@@ -178,7 +178,8 @@ class CameraFeed:
             raise CameraError(f"camera {self.name}: the settings were not applied within {timeout_s:g} s")
         if isinstance(out[0], BaseException):
             raise out[0]
-        return out[0]  # type: ignore[no-any-return]
+        report: SettingsReport = out[0]
+        return report
 
     def _serve_requests(self, cam: Camera) -> None:
         while self._requests:

@@ -348,7 +348,8 @@ class PreviewServer:
         try:
             body = await request.json()
             cam = self._camera(request, str(body["camera"]))
-            asked = {k: SETTING_KEYS[k](v) if v is not None else None for k, v in dict(body["settings"]).items()}
+            asked: dict[str, Any] = {k: SETTING_KEYS[k](v) if v is not None else None
+                                     for k, v in dict(body["settings"]).items()}
         except (ValueError, KeyError, TypeError) as exc:
             return web.json_response({"ok": False, "error": f"bad settings: {exc}"}, status=400)
         feed = self.feeds[cam]
@@ -364,7 +365,7 @@ class PreviewServer:
                 raise CameraError(f"camera {cam}: settings cannot change while rig record records")
             report = await loop.run_in_executor(None, self._locked, lambda: feed.apply(new_spec))
             if body.get("save"):
-                values = {("cameras", cam, "settings", k): v for k, v in asked.items()}
+                values: dict[tuple[str, ...], Any] = {("cameras", cam, "settings", k): v for k, v in asked.items()}
                 self.sess = await loop.run_in_executor(
                     None, self._locked, lambda: set_session_keys(self.session, values, command="rig preview"))
             else:

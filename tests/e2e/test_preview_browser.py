@@ -80,8 +80,8 @@ def preview(sim_session: Path, tmp_path_factory: pytest.TempPathFactory) -> Iter
         text = yaml.safe_dump(data, sort_keys=False, width=4096, default_flow_style=None)
         # Comments and a layout to keep: one line of its own, one after a value.
         text = text.replace("cameras:\n", f"{COMMENT}\ncameras:\n", 1)
-        text = re.sub(r"(\n  ceiling:\n(?:    .*\n)*?    pulse_roi_px:.*)\n", r"\1   # where the ceiling sees the LED\n",
-                      text, count=1)
+        text = re.sub(r"(\n  ceiling:\n(?:    .*\n)*?    pulse_roi_px:.*)\n",
+                      r"\1   # where the ceiling sees the LED\n", text, count=1)
         path.write_text(text)
         before = _files(root)
         env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
