@@ -17,7 +17,6 @@ from nlos_core.errors import UserError, os_error_text
 from nlos_core.version import package_version
 from rig.cli import calibrate, cameras, evaluate, live, markers, process, pulse, record, sync, track, train, verify
 from rig.cli import preview as preview_cli
-from rig.cli import preview as preview_cli
 
 log = logging.getLogger("rig")
 
@@ -25,7 +24,6 @@ log = logging.getLogger("rig")
 # Each module adds its subcommand(s) with ``register(subparsers)``; their work is imported lazily.
 _COMMAND_MODULES = (calibrate, markers, track, sync, process, verify, train, pulse, cameras, record, evaluate, live)
 _COMMAND_MODULES = (*_COMMAND_MODULES, preview_cli)  # type: ignore[assignment]  # rig preview (issue 17)
-_COMMAND_MODULES = (*_COMMAND_MODULES, preview_cli)
 
 
 def _verbose_option() -> argparse.ArgumentParser:
