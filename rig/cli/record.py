@@ -42,10 +42,20 @@ def cmd_record(args: argparse.Namespace) -> int:
         raise ConfigError("rig record", "--take", "expected --take NAME (the take's folder name under raw/)")
     if args.duration is not None and not args.duration > 0:
         raise ConfigError("rig record", "--duration", f"expected seconds > 0, got {args.duration}")
-    result = record_take(Path(args.session), args.take, duration_s=args.duration, config=_config(args),
-                         pulses=not args.no_pulses, skip=frozenset(args.skip_check or ()),
-                         skip_preflight=args.skip_preflight, overwrite=args.overwrite, subject=args.subject,
-                         outfit=args.outfit, notes=args.notes or "", status_out=sys.stderr, echo=sys.stdout)
+    preview = None
+    if args.preview:  # the live page, fed by the grab threads through taps that never block them
+        from rig.preview.tap import RecordingPreview
+
+        preview = RecordingPreview(Path(args.session), port=args.preview_port).start()
+    try:
+        result = record_take(Path(args.session), args.take, duration_s=args.duration, config=_config(args),
+                             pulses=not args.no_pulses, skip=frozenset(args.skip_check or ()),
+                             skip_preflight=args.skip_preflight, overwrite=args.overwrite, subject=args.subject,
+                             outfit=args.outfit, notes=args.notes or "", status_out=sys.stderr, echo=sys.stdout,
+                             frame_tap=None if preview is None else preview.offer)
+    finally:
+        if preview is not None:
+            preview.stop()
     if result.ok:
         print(f"take {args.take} recorded in {result.folder}; check it with `rig check {args.session}`")
         return 0
@@ -89,6 +99,10 @@ def register(sub: Any) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="seconds to record (default: until Ctrl-C)")
     p.add_argument("--recover", metavar="TAKE", help="make an interrupted or failed take whole and register it")
     p.add_argument("--no-pulses", action="store_true", help="fire no pulses (mark the take by hand)")
+    p.add_argument("--preview", action="store_true",
+                   help="serve the live page (as rig preview) of the frames the recorder grabs; prints its URL")
+    p.add_argument("--preview-port", type=int, default=0, metavar="PORT",
+                   help="with --preview: TCP port on 127.0.0.1 (default 0: any free one)")
     p.add_argument("--skip-preflight", action="store_true", help="record without any check first")
     p.add_argument("--skip-check", action="append", choices=_CHECKS, metavar="CHECK",
                    help=f"skip one preflight check ({', '.join(_CHECKS)}); may repeat")

@@ -38,7 +38,7 @@ from rig.record.config import LIVE_CODECS, RecordConfig
 from rig.record.memory import frame_bytes, queue_sizes, total_ram_bytes
 from rig.record.preflight import CAMERAS, Preflight, run_preflight
 from rig.record.status import StatusDisplay, disk_free, format_summary, status_line
-from rig.record.stream import CameraStream, TimestampLog, WriteHook, open_sink, video_name
+from rig.record.stream import CameraStream, FrameTapHook, TimestampLog, WriteHook, open_sink, video_name
 from rig.session.edit import append_take, take_entry
 from rig.session.manifest import CameraSpec, PulseLight, Session, load_session
 from rig.session.take import (
@@ -128,13 +128,15 @@ def record_take(session: Path, take: str, *, duration_s: float | None = None, co
                 pulses: bool = True, skip: frozenset[str] = frozenset(), skip_preflight: bool = False,
                 overwrite: bool = False, subject: str | None = None, outfit: str | None = None, notes: str = "",
                 status_out: TextIO | None = None, echo: TextIO | None = None,
-                camera_factory: CameraFactory | None = None, before_write: WriteHook | None = None) -> TakeResult:
+                camera_factory: CameraFactory | None = None, before_write: WriteHook | None = None,
+                frame_tap: FrameTapHook | None = None) -> TakeResult:
     """Record take ``take`` of the session at ``session``; -> its result (also printed to ``echo``).
 
     ``camera_factory(name, spec)`` -> an unopened rig.capture Camera replaces :func:`rig.capture.open_camera`
     for the take itself (benchmarks use it for simulated cameras; the preflight still opens the real ones).
     ``before_write(camera, frame number)`` runs in each writer thread before each frame is written (benchmarks
-    and tests stall the writer with it).
+    and tests stall the writer with it). ``frame_tap(camera, frame)`` gets each grabbed frame on the grab thread
+    (``rig record --preview``); it must return at once.
 
     Raises UserError before anything is written for a refused take name, a failed preflight or a camera
     that cannot be opened; once recording, problems end the take and show in the result's ``state``.
@@ -166,7 +168,7 @@ def record_take(session: Path, take: str, *, duration_s: float | None = None, co
 
         keep_frame_memory()
     recorder = _Recorder(sess, take, folder, cfg, duration_s=duration_s, pulses=use_pulses, status_out=status_out,
-                         before_write=before_write)
+                         before_write=before_write, frame_tap=frame_tap)
     recorder.open(overwrite=overwrite, camera_factory=camera_factory)
     try:
         recorder.run(pre)
@@ -196,9 +198,11 @@ class _Recorder:
     """The running take: cameras, streams, pulse light, the manifest (one instance per take)."""
 
     def __init__(self, sess: Session, take: str, folder: Path, cfg: RecordConfig, *, duration_s: float | None,
-                 pulses: bool, status_out: TextIO | None, before_write: WriteHook | None = None) -> None:
+                 pulses: bool, status_out: TextIO | None, before_write: WriteHook | None = None,
+                 frame_tap: FrameTapHook | None = None) -> None:
         self.sess, self.take, self.folder, self.cfg = sess, take, folder, cfg
         self.before_write = before_write
+        self.frame_tap = frame_tap
         self.warnings: list[str] = []
         self.duration_s = duration_s
         self.pulses = pulses
@@ -269,7 +273,7 @@ class _Recorder:
                     cam, camera, sink, TimestampLog(self.folder / ts_name), queue_frames=sizes[cam].frames,
                     stall_timeout_s=self.cfg.stall_timeout_s, fsync_every_s=self.cfg.fsync_every_s,
                     wait_when_full=fast, priority="normal" if fast else self.cfg.priority,
-                    before_write=self.before_write)
+                    before_write=self.before_write, frame_tap=self.frame_tap)
                 self.manifest["streams"][cam] = {
                     "video": name, "codec": spec.codec, "timestamps": ts_name, "fps": spec.fps,
                     "resolution": list(spec.resolution), "source": str(spec.source), "finalized": False,

@@ -184,6 +184,9 @@ class StreamStats:
 
 
 WriteHook = Callable[[str, int], None]
+FrameTapHook = Callable[[str, Any], None]
+"""``(camera name, frame)``, called by the grab thread for each frame it grabs; it must return at once (the live
+preview's tap, :class:`rig.preview.feed.FrameTap`, drops its copy of the frame rather than wait)."""
 """``(camera name, frame number)``, called by the writer before it writes each frame (benchmarks and tests
 inject a writer stall with it: a real sleep in the real writer thread)."""
 
@@ -198,8 +201,10 @@ class CameraStream:
 
     def __init__(self, name: str, camera: Any, sink: FrameSink, timestamps: TimestampLog, *, queue_frames: int,
                  stall_timeout_s: float, fsync_every_s: float, wait_when_full: bool = False,
-                 priority: Priority = "normal", before_write: WriteHook | None = None) -> None:
+                 priority: Priority = "normal", before_write: WriteHook | None = None,
+                 frame_tap: FrameTapHook | None = None) -> None:
         self.name = name
+        self.frame_tap = frame_tap
         self.camera = camera
         self.sink = sink
         self.timestamps = timestamps
@@ -300,6 +305,12 @@ class CameraStream:
                 st.dropped_queue += 1
                 self._record_drop("queue", 1, sensor, t_ns)
         st.max_queue = max(st.max_queue, self.queue.qsize())
+        if self.frame_tap is not None:
+            try:
+                self.frame_tap(self.name, frame)
+            except Exception:  # the preview must never end a recording: it is switched off instead
+                log.exception("camera %s: the live preview's tap failed; the preview stops showing it", self.name)
+                self.frame_tap = None
 
     def _record_drop(self, where: str, count: int, sensor: int, t_ns: int) -> None:
         t_s = (t_ns - self.started_ns) / 1e9
@@ -389,5 +400,6 @@ class CameraStream:
                 "error": None if self.error is None else str(self.error), "error_kind": self.error_kind}
 
 
-__all__ = ["CameraStream", "EncodedSink", "FrameSink", "RawSink", "StreamStats", "TimestampLog", "WriteHook",
+__all__ = ["CameraStream", "EncodedSink", "FrameSink", "FrameTapHook", "RawSink", "StreamStats", "TimestampLog",
+           "WriteHook",
            "open_sink", "video_name"]
