@@ -162,9 +162,22 @@ def writer_stall(stall_s: float, at_s: float, fps: dict[str, float]) -> Any:
     return hook
 
 
+def open_preview(session: Path, duration_s: float) -> tuple[Any, Any]:
+    """``rig record --preview``'s page server and a headless Chromium page pulling both views (its own process,
+    benchmarks/headless_page.py) -> (preview, page process)."""
+    import subprocess
+
+    from rig.preview.tap import RecordingPreview
+
+    preview = RecordingPreview(session, port=0).start()
+    page = subprocess.Popen([sys.executable, str(Path(__file__).parent / "headless_page.py"), str(preview.url),
+                             str(max(duration_s - 4.0, 1.0))], stdout=subprocess.PIPE, text=True)
+    return preview, page
+
+
 def run_once(session: Path, take: str, duration_s: float, images: dict[str, np.ndarray],
-             config: RecordConfig, *, stall_s: float = 0.0, stall_at_s: float = 3.0, load: int = 0
-             ) -> dict[str, Any]:
+             config: RecordConfig, *, stall_s: float = 0.0, stall_at_s: float = 3.0, load: int = 0,
+             preview: bool = False) -> dict[str, Any]:
     cams: dict[str, SimulatedCamera] = {}
 
     def factory(name: str, spec: CameraSpec) -> SimulatedCamera:
@@ -173,19 +186,29 @@ def run_once(session: Path, take: str, duration_s: float, images: dict[str, np.n
 
     fps = {"wall": float(WALL["fps"]), "ceiling": float(CEILING["fps"])}  # type: ignore[arg-type]
     procs = start_load(load)
+    live, page = open_preview(session, duration_s) if preview else (None, None)
     try:
         usage0 = resource.getrusage(resource.RUSAGE_SELF)
         t0 = time.monotonic()
         result = record_take(session, take, duration_s=duration_s, config=config, pulses=False,
                              skip_preflight=True, camera_factory=factory, status_out=sys.stderr,
-                             before_write=writer_stall(stall_s, stall_at_s, fps))
+                             before_write=writer_stall(stall_s, stall_at_s, fps),
+                             frame_tap=None if live is None else live.offer)
         wall_s = time.monotonic() - t0
     finally:
         stop_load(procs)
+        page_out = ""
+        if page is not None:
+            page_out = page.communicate(timeout=60)[0]
+        if live is not None:
+            live.stop()
     usage1 = resource.getrusage(resource.RUSAGE_SELF)
     cpu_s = (usage1.ru_utime - usage0.ru_utime) + (usage1.ru_stime - usage0.ru_stime)
     m = result.manifest
     row: dict[str, Any] = {"state": m["state"], "recorded_s": m.get("recorded_s"), "cpu_cores": cpu_s / wall_s}
+    if live is not None:
+        row["preview"] = {"page": page_out.strip().splitlines()[-1] if page_out.strip() else "no page output",
+                          "tap_skipped": {c: t.skipped for c, t in live.taps.items()}}
     total_bytes = 0
     for cam in ("wall", "ceiling"):
         s = m["streams"][cam]
@@ -221,6 +244,9 @@ def main() -> int:
     ap.add_argument("--compare", action="store_true",
                     help=f"alternate the recorder before issue 13 ({BEFORE}) and now, run by run")
     ap.add_argument("--set", action="append", metavar="KEY=VALUE", help="any RecordConfig setting, for every run")
+    ap.add_argument("--preview", action="store_true",
+                    help="alternate, run by run, without and with rig record --preview's page open in headless "
+                         "Chromium pulling both views")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     base = args.out or Path(tempfile.mkdtemp(prefix="record_bench_"))
@@ -231,10 +257,12 @@ def main() -> int:
     wall_res, ceiling_res = scaled(WALL, args.scale)["resolution"], scaled(CEILING, args.scale)["resolution"]
     images = {"wall": _images(tuple(wall_res), 1), "ceiling": _images(tuple(ceiling_res), 2)}
     variants = ["before", "now"] if args.compare else ["now"]
+    if args.preview:
+        variants = [*variants, *(f"{v}+preview" for v in variants)]
     base_cfg = {**to_plain(RecordConfig(keep_frame_memory=not args.no_keep_frame_memory)),
                 **parse_assignments(args.set or [], "--set")}
-    configs = {v: load_dataclass(RecordConfig, apply_overrides(base_cfg, BEFORE if v == "before" else {}, "bench"),
-                                 "bench") for v in variants}
+    configs = {v: load_dataclass(RecordConfig, apply_overrides(base_cfg, BEFORE if v.startswith("before") else {},
+                                                               "bench"), "bench") for v in variants}
     rows: dict[str, list[dict[str, Any]]] = {v: [] for v in variants}
     print(f"wall {wall_res[0]}x{wall_res[1]} at {WALL['fps']} fps RAW, ceiling {ceiling_res[0]}x{ceiling_res[1]} "
           f"at {CEILING['fps']} fps MJPG (scale {args.scale:g}); {args.duration:g} s takes; writer stall "
@@ -243,7 +271,7 @@ def main() -> int:
         for i in range(args.runs * len(variants)):
             variant = variants[i % len(variants)]
             row = run_once(session, f"bench{i:02d}", args.duration, images, configs[variant], stall_s=args.stall_s,
-                           stall_at_s=args.stall_at_s, load=args.load)
+                           stall_at_s=args.stall_at_s, load=args.load, preview=variant.endswith("+preview"))
             rows[variant].append(row)
             print(f"run {i} ({variant}): {row}", flush=True)
             if not args.keep:  # free the disk and forget the take again

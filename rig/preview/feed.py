@@ -135,17 +135,19 @@ class FrameTap(FrameSink):
 class CameraFeed:
     """Reads camera ``name`` on a thread into a :class:`FrameSink`; see the module's text.
 
-    ``wrap`` may put a layer round the opened camera (the simulated pulse light's LED, for demos and tests).
+    ``wrap`` may put a layer round the opened camera (the simulated pulse light's LED, for demos and tests);
+    ``opener()`` -> an unopened Camera replaces :func:`rig.capture.factory.open_camera` (benchmarks).
     """
 
     def __init__(self, name: str, spec: CameraSpec, folder: Path, *,
-                 wrap: Callable[[Camera], Camera] | None = None) -> None:
+                 wrap: Callable[[Camera], Camera] | None = None, opener: Callable[[], Camera] | None = None) -> None:
         self.name = name
         self.spec = spec
         self.folder = Path(folder)
         self.sink = FrameSink(name, spec.pulse_roi_px)
         self.is_file = source_kind(spec.source) == "file"
         self._wrap = wrap
+        self._opener = opener
         self._camera: Camera | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"preview-{name}", daemon=True)
@@ -155,7 +157,8 @@ class CameraFeed:
         self.restarts = 0
 
     def _open(self) -> Camera:
-        cam = open_camera(self.spec, name=self.name, folder=self.folder, replay="realtime")
+        cam = self._opener() if self._opener is not None else open_camera(self.spec, name=self.name,
+                                                                            folder=self.folder, replay="realtime")
         if self._wrap is not None:
             cam = self._wrap(cam)
         cam.open()
