@@ -23,7 +23,8 @@ def main() -> int:
         page = browser.new_page(viewport={"width": 1400, "height": 1600})
         page.goto(url)
         page.wait_for_function("() => Object.values(window.previewState.cameras).every(c => c.info)", timeout=30000)
-        shown = "() => Object.fromEntries(Object.entries(window.previewState.cameras).map(([k, c]) => [k, c.shown || 0]))"
+        shown = ("() => Object.fromEntries(Object.entries(window.previewState.cameras)"
+                 ".map(([k, c]) => [k, c.shown || 0]))")
         first = page.evaluate(shown)
         print("ready", flush=True)
         time.sleep(seconds)

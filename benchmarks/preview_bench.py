@@ -28,11 +28,11 @@ from typing import Any
 from aiohttp import web
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from record_bench import CEILING, WALL, SimulatedCamera, _images, make_session, scaled  # noqa: E402
+from record_bench import CEILING, WALL, SimulatedCamera, _images, make_session, scaled
 
-from rig.preview.feed import CameraFeed  # noqa: E402
-from rig.preview.server import PreviewServer  # noqa: E402
-from rig.session.manifest import load_session  # noqa: E402
+from rig.preview.feed import CameraFeed
+from rig.preview.server import PreviewServer
+from rig.session.manifest import load_session
 
 
 def cpu_s() -> float:
