@@ -16,6 +16,7 @@ import contextlib
 import dataclasses
 import json
 import logging
+import os
 import secrets
 import shutil
 import threading
@@ -69,8 +70,9 @@ class CameraView:
 class Views:
     """Makes every camera's pictures and analysis at ``fps`` on its own thread (see the module's text)."""
 
-    def __init__(self, sinks: dict[str, FrameSink], sess: Session, fps: float) -> None:
+    def __init__(self, sinks: dict[str, FrameSink], sess: Session, fps: float, *, nice: int = 0) -> None:
         self.sinks = sinks
+        self.nice = nice
         self.fps = fps
         self.views = {name: CameraView() for name in sinks}
         self.lock = threading.Lock()
@@ -91,6 +93,7 @@ class Views:
             self._thread.join(timeout=5.0)
 
     def _run(self) -> None:
+        lower_thread_priority(self.nice)
         period = 1.0 / self.fps
         next_t = time.monotonic()
         while not self._stop.is_set():
@@ -131,6 +134,16 @@ class Views:
             view.recent.append((snap.seq, jpeg))
             if signal_jpeg is not None:
                 view.signal_jpeg = signal_jpeg
+
+
+def lower_thread_priority(nice: int) -> None:
+    """Make the calling thread yield the CPU to the others (Linux: a thread's own nice value); 0: leave it."""
+    if nice <= 0:
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except (OSError, AttributeError) as exc:  # not Linux, or not permitted: the preview just competes as usual
+        log.debug("preview: cannot lower the thread's priority: %s", exc)
 
 
 def _ceiling_analyser(sess: Session) -> CeilingAnalyser | None:
@@ -193,7 +206,7 @@ class PreviewServer:
 
     def __init__(self, session: Path, feeds: dict[str, Any], *, fps: float = 5.0,
                  pulse: Callable[[], dict[str, Any]] | None = None, recording: bool = False,
-                 token: str | None = None) -> None:
+                 token: str | None = None, nice: int = 0) -> None:
         self.session = Path(session)
         self.sess = load_session(self.session, require_files=False)
         self.feeds = feeds
@@ -203,7 +216,7 @@ class PreviewServer:
         self.recording = recording
         self.fired: list[dict[str, Any]] = []
         self.checks: list[dict[str, Any]] = []
-        self.views = Views({n: f.sink for n, f in feeds.items()}, self.sess, fps)
+        self.views = Views({n: f.sink for n, f in feeds.items()}, self.sess, fps, nice=nice)
         self.started_ns = time.monotonic_ns()
         self._lock = threading.Lock()  # one action at a time (fire, settings, session.yaml)
         self.closing = False  # set when the server stops: the streams end

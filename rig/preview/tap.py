@@ -20,10 +20,13 @@ from aiohttp import web
 from nlos_core.errors import UserError
 from rig.preview.feed import FrameTap
 from rig.preview.run import LOOPBACK, check_host
-from rig.preview.server import CAMERAS, PreviewServer
+from rig.preview.server import CAMERAS, PreviewServer, lower_thread_priority
 from rig.session.manifest import load_session
 
 log = logging.getLogger(__name__)
+
+#: The nice value of the preview's threads while rig record records.
+RECORDING_NICE = 10
 
 
 class _Tapped:
@@ -40,8 +43,9 @@ class RecordingPreview:
     def __init__(self, session: Path, *, host: str = LOOPBACK, port: int = 0, fps: float = 5.0) -> None:
         sess = load_session(Path(session), require_files=False)
         self.taps = {cam: FrameTap(cam, getattr(sess.cameras, cam).pulse_roi_px) for cam in CAMERAS}
+        # The page's work yields the CPU to the recorder's writers (nice 10): while recording, the take comes first.
         self.server = PreviewServer(sess.folder, {c: _Tapped(t) for c, t in self.taps.items()}, fps=fps,
-                                    recording=True)
+                                    recording=True, nice=RECORDING_NICE)
         self.host, self.port = host, port
         self.url: str | None = None
         self._ready = threading.Event()
@@ -70,6 +74,7 @@ class RecordingPreview:
         return self
 
     def _run(self) -> None:
+        lower_thread_priority(RECORDING_NICE)
         try:
             asyncio.run(self._serve())
         except BaseException as exc:  # reported by start() in the recorder's thread

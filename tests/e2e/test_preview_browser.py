@@ -250,3 +250,29 @@ def test_requests_without_the_token_are_refused(preview: Preview) -> None:
                              body={"camera": "wall", "kind": "pulse_roi", "points": [[3, 3], [3, 9]]})
     assert status == 400 and "empty" in reply
     assert (preview.session / "session.yaml").read_text() == text
+
+
+def test_settings_are_applied_read_back_and_saved_and_checks_have_verdicts(preview: Preview) -> None:
+    path = preview.session / "session.yaml"
+    before = path.read_text()
+    status, reply = _request(preview, "/api/settings", method="POST",
+                             body={"camera": "wall", "settings": {"exposure_ms": 12.5}, "save": False})
+    assert status == 200, reply
+    got = json.loads(reply)
+    names = {r["name"]: r for r in got["readback"]}
+    assert names["exposure_ms"]["asked"] == 12.5 and "not applicable to a video file" in names["exposure_ms"]["note"]
+    assert path.read_text() == before  # applied, not saved
+    status, reply = _request(preview, "/api/settings", method="POST",
+                             body={"camera": "wall", "settings": {"exposure_ms": 12.5, "gain": 1.5}, "save": True})
+    assert status == 200 and json.loads(reply)["saved"], reply
+    data = yaml.safe_load(path.read_text())
+    assert data["cameras"]["wall"]["settings"]["exposure_ms"] == 12.5
+    assert data["cameras"]["wall"]["settings"]["gain"] == 1.5
+    assert COMMENT in path.read_text()
+    status, reply = _request(preview, "/api/settings", method="POST",
+                             body={"camera": "wall", "settings": {"exposure_ms": -1}, "save": True})
+    assert status in (400, 409) and "exposure_ms" in reply
+    status, reply = _request(preview, "/api/checks", method="POST", body={})
+    checks = {c["name"]: c for c in json.loads(reply)["checks"]}
+    assert {"wall settings", "ceiling settings", "wall rate", "ceiling rate", "disk", "head board"} <= set(checks)
+    assert all(isinstance(c["ok"], bool) and c["message"] for c in checks.values())
