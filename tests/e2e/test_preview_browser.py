@@ -138,7 +138,7 @@ def page(preview: Preview) -> Iterator[Any]:
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     with sync_api.sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--disable-gpu"])
-        pg = browser.new_page(viewport={"width": 1400, "height": 1000})
+        pg = browser.new_page(viewport={"width": 1500, "height": 1000})
         pg.goto(preview.url)
         pg.wait_for_function("() => Object.values(window.previewState.cameras).every(c => c.info && c.frames > 3)",
                              timeout=20000)
