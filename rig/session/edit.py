@@ -16,11 +16,10 @@ from typing import Any
 
 import yaml
 
-from nlos_core.atomic import atomic_path, partial_path
 from nlos_core.config import parse_yaml
 from nlos_core.errors import ConfigError
-from rig.session.manifest import Session, load_session, manifest_path
-from rig.session.yamledit import manifest_lock
+from rig.session.manifest import Session, manifest_path
+from rig.session.yamledit import manifest_lock, validate_and_replace
 
 log = logging.getLogger(__name__)
 
@@ -142,24 +141,6 @@ def _rewrite_takes(text: str, takes: list[dict[str, Any]]) -> str:
     match, end = found
     block = "takes:\n" + lines if takes else "takes: []\n"
     return text[:match.start()] + block + text[end:]
-
-
-def validate_and_replace(path: Path, new_text: str, *, what: str = "") -> Session:
-    """Replace session.yaml by ``new_text`` only if that loads as a session (checked under the temporary name)."""
-    partial = partial_path(path)
-    try:
-        with atomic_path(path) as tmp:
-            tmp.write_text(new_text, encoding="utf-8")
-            sess = load_session(tmp)
-    except ConfigError as exc:  # name the real manifest, not the temporary file
-        source = path if exc.source == str(partial) else exc.source
-        raise ConfigError(source, exc.key, f"{exc.problem} (session.yaml left unchanged)") from None
-    object.__setattr__(sess, "folder", path.parent)
-    if what:
-        log.info("set %s in %s", what, path)
-    else:
-        log.info("registered take %s in %s", sess.takes[-1].name if sess.takes else "?", path)
-    return sess
 
 
 __all__ = ["append_take", "take_entry", "validate_and_replace"]

@@ -28,9 +28,10 @@ from ruamel.yaml.error import YAMLError
 from ruamel.yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
 from nlos_core import lock
+from nlos_core.atomic import atomic_path, partial_path
 from nlos_core.config import parse_yaml
 from nlos_core.errors import ConfigError
-from rig.session.manifest import Session, manifest_path
+from rig.session.manifest import Session, load_session, manifest_path
 
 log = logging.getLogger(__name__)
 
@@ -169,15 +170,30 @@ def set_text_value(text: str, key_path: KeyPath, value: Any, *, path: Path = Pat
     raise ValueError("empty key path")
 
 
+def validate_and_replace(path: Path, new_text: str, *, what: str = "") -> Session:
+    """Replace session.yaml by ``new_text`` only if that loads as a session (checked under the temporary name)."""
+    partial = partial_path(path)
+    try:
+        with atomic_path(path) as tmp:
+            tmp.write_text(new_text, encoding="utf-8")
+            sess = load_session(tmp)
+    except ConfigError as exc:  # name the real manifest, not the temporary file
+        source = path if exc.source == str(partial) else exc.source
+        raise ConfigError(source, exc.key, f"{exc.problem} (session.yaml left unchanged)") from None
+    object.__setattr__(sess, "folder", path.parent)
+    if what:
+        log.info("set %s in %s", what, path)
+    else:
+        log.info("registered take %s in %s", sess.takes[-1].name if sess.takes else "?", path)
+    return sess
+
+
 def set_session_keys(session: Path, values: Mapping[KeyPath, Any], *, command: str | None = None) -> Session:
     """Set ``values`` ({("cameras", "wall", "pulse_roi_px"): [x, y, w, h], ...}) in session.yaml -> the Session.
 
     Under the session's lock; the new text must load as a session (ConfigError naming the key otherwise, and
     session.yaml is left unchanged).
     """
-    # Imported here: rig.session.edit imports this module for the lock.
-    from rig.session.edit import validate_and_replace
-
     path = manifest_path(Path(session))
     with manifest_lock(path.parent, command=command):
         text = path.read_text(encoding="utf-8")
@@ -189,4 +205,5 @@ def set_session_keys(session: Path, values: Mapping[KeyPath, Any], *, command: s
     return sess
 
 
-__all__ = ["MANIFEST_LOCK_WAIT_S", "format_value", "manifest_lock", "set_session_keys", "set_text_value"]
+__all__ = ["MANIFEST_LOCK_WAIT_S", "format_value", "manifest_lock", "set_session_keys", "set_text_value",
+           "validate_and_replace"]
