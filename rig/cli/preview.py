@@ -10,7 +10,8 @@ def cmd_preview(args: argparse.Namespace) -> int:
     from rig.preview.run import run_preview
 
     return run_preview(Path(args.session), host=args.host, port=args.port, fps=args.fps,
-                       sim_led=Path(args.sim_led) if args.sim_led else None)
+                       sim_led=Path(args.sim_led) if args.sim_led else None,
+                       model=Path(args.model) if args.model else None)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -32,4 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sim-led", metavar="FILE",
                    help="draw the simulated pulse light's LED (python -m rig.sim.pulse_device --led-file FILE) into "
                         "the frames, for demos and tests without hardware")
+    p.add_argument("--model", metavar="RUN",
+                   help="a trained run (or checkpoint): track the person from the wall camera live and draw it on the "
+                        "room map next to the head board's measured position, with the running error")
     p.set_defaults(func=cmd_preview)

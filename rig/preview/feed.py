@@ -78,6 +78,8 @@ class FrameSink:
         self._t_ns = 0
         self.trace: deque[tuple[int, float]] = deque(maxlen=TRACE_LEN)
         self.error: str | None = None
+        # Called with every frame, on the reading thread; each must return at once (the live tracker's queue).
+        self.listeners: list[Callable[[Frame], None]] = []
 
     def _put_locked(self, frame: Frame) -> None:
         now = frame.t_host_after_ns
@@ -96,6 +98,8 @@ class FrameSink:
     def put(self, frame: Frame) -> None:
         with self.lock:
             self._put_locked(frame)
+        for listener in self.listeners:
+            listener(frame)
 
     def restart_counting(self) -> None:
         """A file source started again from its first frame: its sensor numbers start again too."""

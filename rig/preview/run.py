@@ -127,7 +127,7 @@ async def serve(server: PreviewServer, host: str, port: int) -> None:
 
 
 def run_preview(session: Path, *, host: str = LOOPBACK, port: int = DEFAULT_PORT, fps: float = 5.0,
-                sim_led: Path | None = None) -> int:
+                sim_led: Path | None = None, model: Path | None = None) -> int:
     """The ``rig preview`` command; -> exit code. Releases the cameras and the serial port however it ends."""
     if not 0 < fps <= 30:
         raise ConfigError("command line", "--fps", f"expected 0 < fps <= 30, got {fps}")
@@ -137,9 +137,17 @@ def run_preview(session: Path, *, host: str = LOOPBACK, port: int = DEFAULT_PORT
     warning = check_host(host)
     if warning:
         print(warning, file=sys.stderr)
+    tracking = None
+    if model is not None:
+        from rig.preview.tracking import load_tracking
+
+        tracking = load_tracking(model, sess)
     feeds = open_feeds(sess, sim_led)
     firer = PulseFirer(sess)
-    server = PreviewServer(sess.folder, feeds, fps=fps, pulse=firer)
+    server = PreviewServer(sess.folder, feeds, fps=fps, pulse=firer, tracking=tracking)
+    if tracking is not None:
+        feeds["wall"].sink.listeners.append(tracking.offer)
+        tracking.start()
     server.views.start()
     try:
         asyncio.run(serve(server, host, port))
@@ -147,6 +155,8 @@ def run_preview(session: Path, *, host: str = LOOPBACK, port: int = DEFAULT_PORT
         server.views.stop()
         for feed in feeds.values():
             feed.stop()
+        if tracking is not None:
+            tracking.stop()
         firer.close()
     print("rig preview: stopped; cameras and pulse light released", flush=True)
     return 0

@@ -80,6 +80,7 @@ class Views:
         self.ceiling = _ceiling_analyser(sess)
         self.overlay = _room_overlay(sess)
         self.cpu_s = 0.0
+        self.board_listener: Callable[[int, list[float] | None], None] | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="preview-views", daemon=True)
 
@@ -120,12 +121,15 @@ class Views:
         h, w = image.shape[:2]
         small = downscale(image, STREAM_WIDTH_PX)
         info: dict[str, Any] = {"width": w, "height": h, "frames": snap.frames, "dropped": snap.dropped,
+                                "t_ns": snap.t_ns,
                                 "fps": round(snap.fps, 2), "histogram": histogram(small)}
         signal_jpeg = None
         if name == "wall":
             signal_jpeg = encode_jpeg(self.signal.update(small))
         if name == "ceiling" and self.ceiling is not None:
             info["overlay"] = self.ceiling.analyse(image).as_dict()
+            if self.board_listener is not None:
+                self.board_listener(snap.t_ns, info["overlay"]["board_room_m"])
             if self.overlay is not None:
                 info["room"] = self.overlay
         jpeg = encode_jpeg(small)
@@ -206,7 +210,7 @@ class PreviewServer:
 
     def __init__(self, session: Path, feeds: dict[str, Any], *, fps: float = 5.0,
                  pulse: Callable[[], dict[str, Any]] | None = None, recording: bool = False,
-                 token: str | None = None, nice: int = 0) -> None:
+                 token: str | None = None, nice: int = 0, tracking: Any = None) -> None:
         self.session = Path(session)
         self.sess = load_session(self.session, require_files=False)
         self.feeds = feeds
@@ -217,6 +221,9 @@ class PreviewServer:
         self.fired: list[dict[str, Any]] = []
         self.checks: list[dict[str, Any]] = []
         self.views = Views({n: f.sink for n, f in feeds.items()}, self.sess, fps, nice=nice)
+        self.tracking = tracking  # rig.preview.tracking.LiveTracking, or None
+        if tracking is not None:
+            self.views.board_listener = tracking.board_seen
         self.started_ns = time.monotonic_ns()
         self._lock = threading.Lock()  # one action at a time (fire, settings, session.yaml)
         self.closing = False  # set when the server stops: the streams end
@@ -255,6 +262,7 @@ class PreviewServer:
     async def _index(self, request: web.Request) -> web.Response:
         page = resources.files("rig.preview").joinpath("static/index.html").read_text(encoding="utf-8")
         config = {"token": self.token, "cameras": list(self.feeds), "fps": self.fps, "recording": self.recording,
+                  "tracking": self.tracking is not None,
                   "session": self.sess.label if hasattr(self.sess, "label") else str(self.session)}
         page = page.replace("/*CONFIG*/null", json.dumps(config))
         return web.Response(text=page, content_type="text/html", headers={"Cache-Control": "no-store"})
@@ -317,6 +325,8 @@ class PreviewServer:
         body = {"now_ns": time.monotonic_ns(), "cameras": cams, "fired": self.fired[-10:], "checks": self.checks,
                 "pulse_light": self.pulse is not None, "recording": self.recording,
                 "cpu_s": round(self.views.cpu_s, 3)}
+        if self.tracking is not None:
+            body["tracking"] = self.tracking.state()
         return web.json_response(body, dumps=lambda o: json.dumps(o, default=_plain))
 
     async def _fire(self, request: web.Request) -> web.Response:

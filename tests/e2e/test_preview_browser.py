@@ -75,6 +75,16 @@ def preview(sim_session: Path, tmp_path_factory: pytest.TempPathFactory) -> Iter
     data["cameras"]["wall"]["source"] = data["takes"][0]["wall"]
     data["cameras"]["ceiling"]["source"] = data["takes"][0]["ceiling"]
     led = root / "led.state"
+    import torch
+
+    from model import build_model
+    from model.checkpoint import save_checkpoint
+
+    torch.manual_seed(2)  # an untrained PAC-Net: what it tracks is noise, but it tracks live
+    ckpt = root / "run" / "best.pt"
+    ckpt.parent.mkdir()
+    save_checkpoint(ckpt, model=build_model("pacnet", warmup=4, hidden=8, backbone_width=8), optimizer=None,
+                    scheduler=None, epoch=1, step=1, config={}, metrics={}, best={})
     with simulated_pulse_light(led_file=led) as dev:
         data["pulse_light"].update(port=dev.port, pulses=1, pulse_s=0.3)
         text = yaml.safe_dump(data, sort_keys=False, width=4096, default_flow_style=None)
@@ -86,7 +96,7 @@ def preview(sim_session: Path, tmp_path_factory: pytest.TempPathFactory) -> Iter
         before = _files(root)
         env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
         proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "preview", str(session), "--port", "0",
-                                 "--sim-led", str(led)], cwd=root, env=env, stdout=subprocess.PIPE,
+                                 "--sim-led", str(led), "--model", str(ckpt.parent)], cwd=root, env=env, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, preexec_fn=_ctrl_c_as_in_a_terminal)
         out: list[str] = []
         err: list[str] = []
@@ -170,6 +180,14 @@ def test_frames_change_in_both_views_with_the_marker_overlay(page: Any) -> None:
     assert "board x" in info  # intrinsics and room.yaml exist: the board's room position shows
     assert "clipped" not in page.inner_text("#wall-info")  # histogram text is drawn on its canvas
     page.screenshot(path=str(ARTIFACTS / "preview_views.png"), full_page=True)
+
+
+def test_model_tracks_live_on_the_room_map_next_to_the_head_board(page: Any) -> None:
+    page.wait_for_function("() => document.getElementById('tracking').style.display === '' && "
+                           "document.getElementById('track-info').textContent.includes('cm RMS')", timeout=20000)
+    info = page.inner_text("#track-info")
+    assert "model (orange)" in info and "head board (cyan)" in info and "warming up" not in info
+    page.locator("#tracking").screenshot(path=str(ARTIFACTS / "preview_tracking.png"))
 
 
 def test_fire_shows_the_pulse_in_both_traces(page: Any, preview: Preview) -> None:
