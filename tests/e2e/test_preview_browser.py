@@ -294,3 +294,23 @@ def test_settings_are_applied_read_back_and_saved_and_checks_have_verdicts(previ
     checks = {c["name"]: c for c in json.loads(reply)["checks"]}
     assert {"wall settings", "ceiling settings", "wall rate", "ceiling rate", "disk", "head board"} <= set(checks)
     assert all(isinstance(c["ok"], bool) and c["message"] for c in checks.values())
+
+
+def test_wall_crop_by_four_corners_is_saved_in_full_resolution(page: Any, preview: Preview) -> None:
+    path = preview.session / "session.yaml"
+    page.evaluate("() => { document.getElementById('msg').textContent = ''; }")
+    page.check("input[name=kind][value=crop_quad]")
+    page.locator("#wall-overlay").scroll_into_view_if_needed()
+    box = page.locator("#wall-overlay").bounding_box()
+    assert box is not None
+    scale = page.evaluate("() => document.getElementById('wall-frame').clientWidth") / 128  # the wall: 128 px wide
+    corners = [(60.0, 30.0), (300.0, 40.0), (290.0, 260.0), (70.0, 250.0)]  # TL, TR, BR, BL in the picture's px
+    for x, y in corners:
+        page.mouse.click(box["x"] + x, box["y"] + y)
+    page.wait_for_function("() => document.getElementById('msg').textContent.length > 0", timeout=10000)
+    assert page.inner_text("#msg").startswith("saved cameras.wall.crop"), page.inner_text("#msg")
+    quad = yaml.safe_load(path.read_text())["cameras"]["wall"]["crop"]["quad_px"]
+    for (gx, gy), (x, y) in zip(quad, corners, strict=True):
+        assert abs(gx - x / scale) <= 1.0 / scale + 0.1 and abs(gy - y / scale) <= 1.0 / scale + 0.1
+    assert COMMENT in path.read_text()
+    page.locator("#cam-wall").screenshot(path=str(ARTIFACTS / "preview_wall_crop.png"))
