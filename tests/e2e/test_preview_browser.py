@@ -96,8 +96,9 @@ def preview(sim_session: Path, tmp_path_factory: pytest.TempPathFactory) -> Iter
         before = _files(root)
         env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
         proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "preview", str(session), "--port", "0",
-                                 "--sim-led", str(led), "--model", str(ckpt.parent)], cwd=root, env=env, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True, preexec_fn=_ctrl_c_as_in_a_terminal)
+                                 "--sim-led", str(led), "--model", str(ckpt.parent)], cwd=root, env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=_ctrl_c_as_in_a_terminal)
         out: list[str] = []
         err: list[str] = []
         readers = [threading.Thread(target=_collect, args=(s, lines), daemon=True)
