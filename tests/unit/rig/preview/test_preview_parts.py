@@ -78,3 +78,24 @@ def test_only_a_loopback_host_goes_without_a_warning() -> None:
     assert check_host("127.0.0.1") is None and check_host("::1") is None and check_host("localhost") is None
     warning = check_host("0.0.0.0")
     assert warning is not None and "token" in warning
+
+
+def test_before_calibration_the_charuco_corners_fill_a_coverage_grid() -> None:
+    """No intrinsics, no room.yaml: the ceiling view still finds the ChArUco board and counts where it has been."""
+    import cv2
+
+    from calibration.boards import CharucoSpec
+    from rig.preview.analysis import CeilingAnalyser
+
+    spec = CharucoSpec(5, 4, 0.04, 0.03, "DICT_4X4_50")
+    board_img = spec.cv_board().generateImage((250, 200), marginSize=10)
+    analyser = CeilingAnalyser(None, spec, None, None, (640, 480))
+    seen: list[int] = []
+    for x0, y0 in ((0, 0), (380, 270)):  # the board in the top-left, then the bottom-right corner of the image
+        image = np.full((480, 640), 255, np.uint8)
+        image[y0:y0 + 200, x0:x0 + 250] = board_img
+        out = analyser.analyse(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR))
+        assert len(out.charuco_corners) == 12 and out.markers == [] and out.board_room_m is None
+        assert out.coverage is not None
+        seen.append(len(out.coverage["seen"]))
+    assert out.coverage["cols"] * out.coverage["rows"] > seen[1] > seen[0] > 0
