@@ -8,6 +8,11 @@ time over the window. Variants, alternated run by run: ``cameras`` (the camera t
 cameras costs anyway) and ``preview`` (cameras + the server + the page pulling both views).
 
     python benchmarks/preview_bench.py [--seconds 20] [--runs 3] [--scale 1.0] [--fps 5]
+
+With ``--session DIR`` it measures ``rig preview DIR`` itself, a separate process as the user runs it (its file
+sources decoded too), from /proc: its CPU over the window with the headless page open.
+
+    python benchmarks/preview_bench.py --session DIR [--seconds 20] [--runs 3]
 """
 
 from __future__ import annotations
@@ -112,13 +117,59 @@ def run_once(session: Path, images: dict[str, Any], variant: str, seconds: float
     return {"variant": variant, "cores": (c1 - c0) / (t1 - t0), "camera_fps": fps_read, **result}
 
 
+def proc_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` (Linux /proc), its threads included."""
+    import os
+
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def run_cli(session: Path, seconds: float, fps: float) -> dict[str, Any]:
+    """``rig preview SESSION`` as a subprocess with the headless page; -> its CPU in cores over the window."""
+    import os
+    import signal
+
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "preview", str(session), "--port", "0", "--fps",
+                             str(fps)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
+    try:
+        assert proc.stdout is not None
+        url = ""
+        while not url:
+            line = proc.stdout.readline()
+            if not line:
+                raise RuntimeError("rig preview ended before serving")
+            url = line.strip() if line.startswith("http://") else ""
+        page = subprocess.Popen([sys.executable, str(Path(__file__).parent / "headless_page.py"), url, str(seconds)],
+                                stdout=subprocess.PIPE, text=True)
+        assert page.stdout is not None
+        assert page.stdout.readline().strip() == "ready"
+        c0, t0 = proc_cpu_s(proc.pid), time.monotonic()
+        result = json.loads(page.stdout.readline())
+        c1, t1 = proc_cpu_s(proc.pid), time.monotonic()
+        page.wait(30)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(30)
+    return {"variant": "rig preview", "cores": (c1 - c0) / (t1 - t0), **result}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--scale", type=float, default=1.0)
     ap.add_argument("--fps", type=float, default=5.0, help="pictures per second on the page (default 5)")
+    ap.add_argument("--session", type=Path, help="measure `rig preview SESSION` itself (a separate process)")
     args = ap.parse_args()
+    if args.session is not None:
+        runs = [run_cli(args.session, args.seconds, args.fps) for _ in range(args.runs)]
+        for i, row in enumerate(runs):
+            print(f"run {i}: {row}", flush=True)
+        print(f"\nmedian of {args.runs}: rig preview {args.session} used "
+              f"{statistics.median(r['cores'] for r in runs):.2f} cores with a page pulling both views")
+        return 0
     base = Path(tempfile.mkdtemp(prefix="preview_bench_"))
     session = make_session(base, args.scale)
     sizes = {"wall": scaled(WALL, args.scale)["resolution"], "ceiling": scaled(CEILING, args.scale)["resolution"]}
