@@ -30,7 +30,8 @@ from typing import Any
 
 from aiohttp import web
 
-from nlos_core.errors import UserError
+from nlos_core.config import load_dataclass, to_plain
+from nlos_core.errors import ConfigError, UserError
 from rig.capture.camera import CameraError, SettingsReport, check_settings
 from rig.preview.analysis import (
     CeilingAnalyser,
@@ -377,9 +378,10 @@ class PreviewServer:
             return web.json_response({"ok": False, "error": f"bad settings: {exc}"}, status=400)
         feed = self.feeds[cam]
         spec: CameraSpec = getattr(self.sess.cameras, cam)
-        try:
-            settings = dataclasses.replace(spec.settings, **asked)
-        except (TypeError, ValueError) as exc:
+        try:  # checked as session.yaml's loader checks them, before anything reaches the camera
+            settings = load_dataclass(CameraSettings, {**to_plain(spec.settings), **asked},
+                                      "rig preview settings", f"cameras.{cam}.settings")
+        except ConfigError as exc:
             return web.json_response({"ok": False, "error": str(exc)}, status=400)
         new_spec = dataclasses.replace(spec, settings=settings)
         loop = asyncio.get_running_loop()

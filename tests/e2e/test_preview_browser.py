@@ -290,7 +290,10 @@ def test_settings_are_applied_read_back_and_saved_and_checks_have_verdicts(previ
     assert COMMENT in path.read_text()
     status, reply = _request(preview, "/api/settings", method="POST",
                              body={"camera": "wall", "settings": {"exposure_ms": -1}, "save": True})
-    assert status in (400, 409) and "exposure_ms" in reply
+    assert status == 400 and "cameras.wall.settings.exposure_ms" in reply
+    status, reply = _request(preview, "/api/state")
+    readback = {r["name"]: r for r in json.loads(reply)["cameras"]["wall"]["readback"]}
+    assert readback["exposure_ms"]["asked"] == 12.5  # the refused value never reached the camera
     status, reply = _request(preview, "/api/checks", method="POST", body={})
     checks = {c["name"]: c for c in json.loads(reply)["checks"]}
     assert {"wall settings", "ceiling settings", "wall rate", "ceiling rate", "disk", "head board"} <= set(checks)
