@@ -3,7 +3,7 @@
 A :class:`CameraFeed` opens a camera through :func:`rig.capture.factory.open_camera` (the drivers ``rig record``
 uses: devices, streams, video files, ``.rawv``), applies the manifest's settings, and reads every frame; a file
 source starts again at its end, so a short simulated take plays as a live camera would. Each frame goes to
-a :class:`FrameSink`: the newest frame (for the views), the pulse region's mean brightness (the pulse trace:
+a :class:`ViewSink`: the newest frame (for the views), the pulse region's mean brightness (the pulse trace:
 every frame, so a 0.2 s pulse shows however slowly the page polls), the measured frame rate and the drops
 (gaps in the sensor frame numbers).
 
@@ -62,7 +62,7 @@ class Snapshot:
     t_ns: int
 
 
-class FrameSink:
+class ViewSink:
     """Keeps the newest frame, the pulse trace, the frame rate and the drops of one camera (thread safe)."""
 
     def __init__(self, name: str, roi_px: tuple[int, int, int, int] | None) -> None:
@@ -118,7 +118,7 @@ class FrameSink:
             return [s for s in self.trace if s[0] > t_ns]
 
 
-class FrameTap(FrameSink):
+class FrameTap(ViewSink):
     """A sink the recorder's grab thread offers frames to; never blocks it (see the module's text)."""
 
     def __init__(self, name: str, roi_px: tuple[int, int, int, int] | None) -> None:
@@ -137,7 +137,7 @@ class FrameTap(FrameSink):
 
 
 class CameraFeed:
-    """Reads camera ``name`` on a thread into a :class:`FrameSink`; see the module's text.
+    """Reads camera ``name`` on a thread into a :class:`ViewSink`; see the module's text.
 
     ``wrap`` may put a layer round the opened camera (the simulated pulse light's LED, for demos and tests);
     ``opener()`` -> an unopened Camera replaces :func:`rig.capture.factory.open_camera` (benchmarks).
@@ -148,7 +148,7 @@ class CameraFeed:
         self.name = name
         self.spec = spec
         self.folder = Path(folder)
-        self.sink = FrameSink(name, spec.pulse_roi_px)
+        self.sink = ViewSink(name, spec.pulse_roi_px)
         self.is_file = source_kind(spec.source) == "file"
         self._wrap = wrap
         self._opener = opener

@@ -41,7 +41,7 @@ from rig.preview.analysis import (
     histogram,
     room_overlay,
 )
-from rig.preview.feed import FrameSink
+from rig.preview.feed import ViewSink
 from rig.session.manifest import CameraSettings, CameraSpec, Session, load_session
 from rig.session.yamledit import set_session_keys
 
@@ -71,7 +71,7 @@ class CameraView:
 class Views:
     """Makes every camera's pictures and analysis at ``fps`` on its own thread (see the module's text)."""
 
-    def __init__(self, sinks: dict[str, FrameSink], sess: Session, fps: float, *, nice: int = 0) -> None:
+    def __init__(self, sinks: dict[str, ViewSink], sess: Session, fps: float, *, nice: int = 0) -> None:
         self.sinks = sinks
         self.nice = nice
         self.fps = fps
@@ -113,7 +113,7 @@ class Views:
                 delay = 0.0
             self._stop.wait(delay)
 
-    def _update(self, name: str, sink: FrameSink) -> None:
+    def _update(self, name: str, sink: ViewSink) -> None:
         snap = sink.snapshot()
         view = self.views[name]
         if snap.image is None or snap.seq == view.seq:
@@ -205,7 +205,7 @@ def _plain(v: object) -> object:
 class PreviewServer:
     """The aiohttp application of one preview run; see the module's text.
 
-    ``feeds`` maps a camera name to an object with a ``sink`` (:class:`FrameSink`) and optionally ``apply(spec)``
+    ``feeds`` maps a camera name to an object with a ``sink`` (:class:`ViewSink`) and optionally ``apply(spec)``
     and ``report`` (a :class:`rig.preview.feed.CameraFeed`); ``pulse`` fires one mark (None: no light here).
     """
 
