@@ -15,16 +15,29 @@ from typing import Any
 
 from nlos_core.errors import UserError, os_error_text
 from nlos_core.version import package_version
-from rig.cli import calibrate, cameras, evaluate, live, markers, process, pulse, record, sync, track, train, verify
-from rig.cli import export as export_cli
-from rig.cli import preview as preview_cli
+from rig.cli import (
+    calibrate,
+    cameras,
+    evaluate,
+    export,
+    live,
+    markers,
+    preview,
+    process,
+    pulse,
+    record,
+    sync,
+    track,
+    train,
+    verify,
+)
 
 log = logging.getLogger("rig")
 
 
 # Each module adds its subcommand(s) with ``register(subparsers)``; their work is imported lazily.
-_COMMAND_MODULES = (calibrate, markers, track, sync, process, verify, train, pulse, cameras, record, evaluate, live)
-_COMMAND_MODULES = (*_COMMAND_MODULES, preview_cli)  # type: ignore[assignment]  # rig preview (issue 17)
+_COMMAND_MODULES = (calibrate, markers, track, sync, process, verify, export, train, pulse, cameras, record, evaluate,
+                    live, preview)
 
 
 def _verbose_option() -> argparse.ArgumentParser:
@@ -138,7 +151,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     for module in _COMMAND_MODULES:
         module.register(sub)
-    export_cli.register(sub)  # rig export DATASET --for authors-code OUT
     return parser
 
 

@@ -54,7 +54,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "train", help="train PAC-Net on a dataset (the paper's recipe; checkpoints every epoch, --resume)",
+        "train", help="train PAC-Net on a dataset (the paper's recipe; last 3 checkpoints + best, last; --resume)",
         description="Trains on the train split of DATASET (manifest.json splits, per take), validates on its "
                     "val split every epoch (RMS_x, mean per clip) and writes RUN/config.yaml, RUN/metrics.csv, "
                     "RUN/last.pt, RUN/best.pt and RUN/checkpoints/epoch_NNNN.pt (the newest 3). Ctrl-C or SIGTERM: "
