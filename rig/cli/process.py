@@ -23,6 +23,13 @@ def _frames(hint: str = "") -> Callable[[str], int]:
     return parse
 
 
+def _workers(text: str) -> int:
+    """An argparse type: a number of worker processes >= 1."""
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number of worker processes >= 1, got {text!r}")
+    return int(text)
+
+
 def cmd_process(args: argparse.Namespace) -> int:
     from nlos_core.config import load_dataclass
     from rig.package.take import PackageConfig
@@ -37,6 +44,10 @@ def cmd_process(args: argparse.Namespace) -> int:
         options["clean"] = {"max_fill": args.max_fill}
     if args.high_precision:
         options["high_precision"] = True
+    if (args.scheduler or args.local_workers) and args.jobs != 1:
+        from nlos_core.errors import UserError
+
+        raise UserError("--jobs is for one machine without Dask: give --local-workers N or --scheduler, not both")
     config = load_dataclass(PackageConfig, options, "rig process options")
     from rig.groundtruth.track import TrackConfig
 
@@ -45,7 +56,8 @@ def cmd_process(args: argparse.Namespace) -> int:
     summary = process([Path(s) for s in args.sessions], Path(args.out), config=config, force=args.force,
                       jobs=args.jobs, progress=not args.quiet, report=not args.no_report, track_config=track,
                       skip=args.skip or (), work=Path(args.work) if args.work else None, verify=args.verify,
-                      wait_s=args.wait, command=shlex.join(["rig", "process", *args.sessions, "--out", args.out]))
+                      wait_s=args.wait, command=shlex.join(["rig", "process", *args.sessions, "--out", args.out]),
+                      scheduler=args.scheduler, local_workers=args.local_workers or 0)
     print(summary.format())
     print(f"dataset in {args.out} (manifest.json; quick-look pages in {Path(args.out) / 'reports'})")
     if summary.failed:
@@ -74,6 +86,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="also write video_128_f16.npy, the area average before rounding to 8 bits")
     p.add_argument("--force", action="store_true", help="start afresh a dataset made with other settings")
     p.add_argument("--jobs", type=int, default=1, help="worker processes for tracking and sync of several sessions")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="run every take as a task on the Dask cluster whose scheduler is at ADDRESS (e.g. "
+                            "tcp://head:8786; needs the cluster extra, sessions and OUT on a file system every "
+                            "worker mounts at the same path); this process writes the dataset")
+    where.add_argument("--local-workers", type=_workers, metavar="N",
+                       help="the same on a Dask LocalCluster of N worker processes on this machine")
     p.add_argument("--skip", action="append", metavar="SESSION/TAKE",
                    help="leave this take out (repeatable; or `exclude: reason` on the take in session.yaml)")
     p.add_argument("--work", help="per-take results in WORK/<session>/<take>/ instead of SESSION/processed/ "

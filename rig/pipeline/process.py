@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import shlex
 import shutil
 import sys
@@ -99,7 +100,7 @@ def dataset_config(config: PackageConfig, track_config: TrackConfig) -> dict[str
     return {**to_plain(config), "tracking": to_plain(track_config)}
 
 
-def _package_digest(ref: TakeRef, config: PackageConfig) -> str:
+def package_digest(ref: TakeRef, config: PackageConfig) -> str:
     """Everything a take's clips depend on, by content: what the take's stages were made from (their inputs'
     digests, settings and code, not where the files lie), the packaging settings and the packaging code."""
     upstream = {}
@@ -120,7 +121,7 @@ def _package_digest(ref: TakeRef, config: PackageConfig) -> str:
 def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None = None, force: bool = False,
             jobs: int = 1, progress: bool = False, report: bool = True, track_config: TrackConfig | None = None,
             skip: Sequence[str] = (), work: Path | None = None, verify: bool = False, wait_s: float = 0.0,
-            command: str = "") -> ProcessSummary:
+            command: str = "", scheduler: str | None = None, local_workers: int = 0) -> ProcessSummary:
     """Process every take of every session into ``dataset``; a failing take is reported, the others go on.
 
     ``skip`` names takes to leave out (``SESSION/TAKE``, the session as typed or by name); ``work`` is where
@@ -128,16 +129,27 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
     takes a rerun keeps (otherwise their files' sizes are checked). The dataset is locked for the whole run
     (nlos_core.lock: a second writer is refused, naming this one, unless it waits ``wait_s``), and the manifest's
     ``run`` records what was asked and how the run ended (running, complete, partial, interrupted).
+
+    With ``scheduler`` (a Dask scheduler's address) or ``local_workers`` (a LocalCluster of that many processes)
+    each take is a task on the cluster (rig.pipeline.cluster); this process stays the dataset's one writer.
     """
     dataset = Path(dataset)
-    run = RunRecord([str(s) for s in sessions], {"force": force, "verify": verify, "skip": list(skip),
-                                                 "work": None if work is None else str(work), "jobs": jobs})
+    options: dict[str, Any] = {"force": force, "verify": verify, "skip": list(skip),
+                               "work": None if work is None else str(work), "jobs": jobs}
+    on_cluster = bool(scheduler or local_workers)
+    if on_cluster:
+        from rig.pipeline.cluster import connect, require_distributed
+
+        require_distributed("--scheduler" if scheduler else "--local-workers")  # before the lock is taken
+        options["cluster"] = scheduler or f"local:{local_workers}"
+    run = RunRecord([str(s) for s in sessions], options)
     with lock.exclusive(dataset, command=command or shlex.join(sys.argv), wait_s=wait_s,
                         hint="wait for it to end (or --wait SECONDS)"), sigterm_as_interrupt():
         try:
-            summary = _process_locked(sessions, dataset, run, config=config, force=force, jobs=jobs,
-                                      progress=progress, report=report, track_config=track_config, skip=skip,
-                                      work=work, verify=verify)
+            with connect(scheduler, local_workers) if on_cluster else contextlib.nullcontext() as client:
+                summary = _process_locked(sessions, dataset, run, config=config, force=force, jobs=jobs,
+                                          progress=progress, report=report, track_config=track_config, skip=skip,
+                                          work=work, verify=verify, client=client)
         except BaseException as exc:  # recorded, then re-raised: Ctrl-C, SIGTERM, a full disk, a bug
             run.end(dataset, "interrupted", reason=str(exc) or type(exc).__name__)
             raise
@@ -147,7 +159,7 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
 
 def _process_locked(sessions: list[Path], dataset: Path, run: RunRecord, *, config: PackageConfig | None,
                     force: bool, jobs: int, progress: bool, report: bool, track_config: TrackConfig | None,
-                    skip: Sequence[str], work: Path | None, verify: bool) -> ProcessSummary:
+                    skip: Sequence[str], work: Path | None, verify: bool, client: Any = None) -> ProcessSummary:
     config = config or PackageConfig()
     track_config = track_config or TrackConfig()
     plain = dataset_config(config, track_config)
@@ -182,29 +194,47 @@ def _process_locked(sessions: list[Path], dataset: Path, run: RunRecord, *, conf
         todo.append(keep)
     run.start(dataset, manifest, [f"{r.session.label}/{r.take.name}" for refs in refs_by_session for r in refs],
               [{"take": f"{k[0]}/{k[1]}", "reason": o.reason} for k, o in outcomes.items()])
-    prepared = prepare_all(todo, track_config, config.size_px, progress, jobs)
-    for o, r in prepared:
-        outcomes[(r.session.label, r.take.name)] = o
-    good = [r for o, r in prepared if o.status == "ok"]
-    wanted = [(r.session.label, r.take.name, _package_digest(r, config)) for r in good]
-    kept = kept_prefix(dataset, manifest, wanted, rehash=verify)
-    drop_takes_after(dataset, manifest, kept)
-    write_manifest(dataset, manifest)  # kept clips of an older manifest have their sizes now
-    written = 0
     staging = dataset / ".staging"
     shutil.rmtree(staging, ignore_errors=True)
+    written = 0
+    staged: dict[tuple[str, str], Any] = {}  # on a cluster: what the workers packaged into staging
     try:
-        for r, (_, _, digest) in list(zip(good, wanted, strict=True))[kept:]:
+        if client is None:
+            prepared = prepare_all(todo, track_config, config.size_px, progress, jobs)
+        else:
+            from rig.pipeline.cluster import run_takes
+
+            held = {(t.get("session"), t.get("take")): t.get("provenance") for t in manifest["takes"]}
+            prepared, found, staged = run_takes(client, todo, held, staging, config, track_config, report, progress)
+        for o, r in prepared:
+            outcomes[(r.session.label, r.take.name)] = o
+        good = [r for o, r in prepared if o.status == "ok"]
+        wanted = [(r.session.label, r.take.name, package_digest(r, config)) for r in good]
+        if client is not None:
+            good, wanted = _same_code(good, wanted, found, outcomes)
+        kept = kept_prefix(dataset, manifest, wanted, rehash=verify)
+        drop_takes_after(dataset, manifest, kept)
+        write_manifest(dataset, manifest)  # kept clips of an older manifest have their sizes now
+        redo = list(zip(good, wanted, strict=True))[kept:]
+        if client is not None:  # found in the dataset by a worker, but packaged again after all (after a change)
+            from rig.pipeline.cluster import stage_takes
+
+            staged.update(stage_takes(client, [r for r, (s, t, _) in redo if (s, t) not in staged], staging,
+                                      config, report))
+        for r, (_, _, digest) in redo:
             o = outcomes[(r.session.label, r.take.name)]
             try:
-                result, no_report = _package_one(r, digest, manifest, dataset, staging, config, report)
+                done = staged.pop((r.session.label, r.take.name), None) or stage_package(r, staging, config, report)
+                if isinstance(done, (UserError, OSError)):  # raised on a worker
+                    raise done
+                no_report = commit_package(r, done, digest, manifest, dataset)
             except (UserError, OSError) as exc:  # a full disk fails this take; the manifest does not claim it
                 o.status, o.reason = "failed", f"package: {error_text(exc)}"
                 continue
-            o.clips = len(result.entries)
-            written += len(result.entries)
-            if not result.entries:
-                o.notes.append(_no_clip_advice(result, config, track_config))
+            o.clips = len(done.entries)
+            written += len(done.entries)
+            if not done.entries:
+                o.notes.append(_no_clip_advice(done, config, track_config))
             if no_report:
                 o.notes.append(no_report)
     finally:
@@ -219,6 +249,18 @@ def _process_locked(sessions: list[Path], dataset: Path, run: RunRecord, *, conf
     return ProcessSummary(len(sessions), broken + ordered, written, kept)
 
 
+def _same_code(good: list[TakeRef], wanted: list[tuple[str, str, str]], found: dict[tuple[str, str], str],
+               outcomes: dict[tuple[str, str], TakeOutcome]) -> tuple[list[TakeRef], list[tuple[str, str, str]]]:
+    """The takes whose package digest a cluster worker found as this client does; the others fail (the worker
+    runs other packaging code, or saw other files: its clips would not be those the manifest describes)."""
+    same = [i for i, (s, t, digest) in enumerate(wanted) if found.get((s, t)) == digest]
+    for i in sorted(set(range(len(good))) - set(same)):
+        o = outcomes[wanted[i][:2]]
+        o.status, o.reason = "failed", ("package: the worker's package digest differs from this client's: install "
+                                        "the same nlos-rig on every worker and the client, on one shared file system")
+    return [good[i] for i in same], [wanted[i] for i in same]
+
+
 def _skipped(ref: TakeRef, skip: Sequence[str]) -> str:
     for item in skip:
         session, _, take = item.rpartition("/")
@@ -228,32 +270,64 @@ def _skipped(ref: TakeRef, skip: Sequence[str]) -> str:
     return ""
 
 
-def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: Path, staging: Path,
-                 config: PackageConfig, report: bool) -> tuple[TakeResult, str]:
-    """Package one take into the dataset -> its result, and why it has no quick-look page ("" when it has one).
+@dataclass
+class StagedTake:
+    """One take packaged into its staging folder (``folder/<k>/`` per clip, ``folder/report.png``), not yet moved
+    into the dataset: what a cluster worker hands back to the one writer (small: the clips stay on disk)."""
 
-    On an error the in-memory manifest and the clip folders are as before the take (a full disk while the clips
-    are moved in must not leave the manifest claiming a take whose clips are not all there).
+    folder: Path
+    entries: list[dict[str, Any]]  # write_take_clips' manifest entries, checksums and sizes included
+    summary: dict[str, Any]  # TakeResult.summary
+    split: str
+    tracking: dict[str, Any]
+    calibration: dict[str, Any]
+    no_report: str  # why the take has no quick-look page ("" when it has one, or none was asked for)
+
+
+def stage_package(ref: TakeRef, staging: Path, config: PackageConfig, report: bool) -> StagedTake:
+    """Package one take into ``staging/<session>-<take>/`` (clips and quick-look page) -> what to move in.
+
+    Writes nothing but that folder (emptied first: an attempt on a worker that died may have left part of it), so
+    it can run anywhere the dataset's file system is mounted; :func:`commit_package` moves it in.
     """
     sess, p = ref.session, ref.paths
     name = sess.label
     stage = staging / f"{name}-{ref.take.name}"
+    shutil.rmtree(stage, ignore_errors=True)
     frames = load_wall_frames(p.wall_frames, config.size_px)
     track = load_track_csv(p.track_csv)
     result = package_take(frames, track, load_sync(p.sync_json), json.loads(p.sync_json.read_text(encoding="utf-8")),
                           TakeInfo.of(sess, ref.take.name), config)
     written = write_take_clips(result, stage)
-    stats = _tracking_stats(track)
-    calib = _calibration_errors(sess)
-    split = split_of(name, ref.take.name, config)
+    no_report = ""
+    if report:
+        from rig.package.report import take_report  # matplotlib only when asked for
+
+        try:
+            stage.mkdir(parents=True, exist_ok=True)
+            take_report(sess, ref.take.name, result, stage / "report.png", frames)
+        except (UserError, OSError) as exc:  # the clips are there: the take is packaged, only its page is missing
+            no_report = f"no quick-look page ({error_text(exc)})"
+    return StagedTake(stage, written, result.summary, split_of(name, ref.take.name, config), _tracking_stats(track),
+                      _calibration_errors(sess), no_report)
+
+
+def commit_package(ref: TakeRef, staged: StagedTake, digest: str, manifest: dict[str, Any], dataset: Path) -> str:
+    """Move a staged take into the dataset (manifest entries, clip folders, page) -> why it has no page ("").
+
+    On an error the in-memory manifest and the clip folders are as before the take (a full disk while the clips
+    are moved in must not leave the manifest claiming a take whose clips are not all there).
+    """
+    name = ref.session.label
     moves = []
     held = len(manifest["clips"]), len(manifest["takes"])
-    for k, entry in enumerate(written):
+    for k, entry in enumerate(staged.entries):
         clip_id = f"{next_clip_id(manifest):04d}"
-        moves.append((stage / str(k), dataset / SUBSET / clip_id))
-        manifest["clips"].append({"id": clip_id, "split": split, **entry, "tracking": stats, "calibration": calib})
-    manifest["takes"].append({"session": name, "take": ref.take.name, "split": split, "provenance": digest,
-                              **result.summary})
+        moves.append((staged.folder / str(k), dataset / SUBSET / clip_id))
+        manifest["clips"].append({"id": clip_id, "split": staged.split, **entry, "tracking": staged.tracking,
+                                  "calibration": staged.calibration})
+    manifest["takes"].append({"session": name, "take": ref.take.name, "split": staged.split, "provenance": digest,
+                              **staged.summary})
     refresh_manifest(manifest)
     # The manifest first, then the clip folders, each moved whole: a folder in real-shot/ is always a complete
     # clip (the public loader lists the folders), and a run killed in between leaves the manifest naming clips
@@ -277,18 +351,18 @@ def _package_one(ref: TakeRef, digest: str, manifest: dict[str, Any], dataset: P
         with contextlib.suppress(UserError):  # the manifest on disk may name this take's clips: not any more
             write_manifest(dataset, manifest)
         raise
-    no_report = ""
-    if report:
-        from rig.package.report import take_report  # matplotlib only when asked for
+    page = staged.folder / "report.png"
+    if staged.no_report or not page.is_file():
+        return staged.no_report
+    try:
+        (dataset / "reports").mkdir(exist_ok=True)
+        os.replace(page, dataset / "reports" / f"{name}_{ref.take.name}.png")
+    except OSError as exc:  # the clips are in: the take is packaged, only its page is missing
+        return f"no quick-look page ({error_text(exc)})"
+    return ""
 
-        try:
-            take_report(sess, ref.take.name, result, dataset / "reports" / f"{name}_{ref.take.name}.png", frames)
-        except (UserError, OSError) as exc:  # the clips are in: the take is packaged, only its page is missing
-            no_report = f"no quick-look page ({error_text(exc)})"
-    return result, no_report
 
-
-def _no_clip_advice(result: TakeResult, config: PackageConfig, track_config: TrackConfig) -> str:
+def _no_clip_advice(result: TakeResult | StagedTake, config: PackageConfig, track_config: TrackConfig) -> str:
     """Why a take gave no clip, and what would change that."""
     s = result.summary
     window, usable = s["window_frames"], s["usable_in_window"]
