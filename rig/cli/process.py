@@ -36,6 +36,10 @@ def cmd_process(args: argparse.Namespace) -> int:
     from rig.pipeline import process
     from rig.session.layout import check_output_folders
 
+    if args.scheduler or args.local_workers:  # a missing cluster extra: refused before anything is written
+        from rig.pipeline.cluster import require_distributed
+
+        require_distributed("--scheduler" if args.scheduler else "--local-workers")
     # A file, or a read-only folder, where the results go: refused before hours of tracking.
     check_output_folders({"--out": Path(args.out), **({"--work": Path(args.work)} if args.work else {})})
     options: dict[str, object] = {k: v for k, v in (("clip_frames", args.clip_frames), ("stride", args.stride))
