@@ -1,0 +1,168 @@
+"""`rig process` on a Dask LocalCluster against `--jobs`, and what one take costs a worker, stage by stage.
+
+    python benchmarks/cluster_bench.py [--out /tmp/bench_cluster] [--sessions 4] [--walk-s 4] [--repeats 1]
+
+Simulates ``--sessions`` one-take sessions (default preset: 960x720 ceiling at 30 fps, 320x240 wall at 25 fps;
+a walk of ``--walk-s`` seconds), then, in one run and in turns (``--repeats`` rounds, medians), processes all of
+them from nothing (no cached stage results, a new dataset) with ``--jobs 1``, ``--jobs 2``, ``--local-workers 1``
+and ``--local-workers 2``, and reports takes per minute (the cluster's start and stop included: what a user waits).
+
+Then, in a fresh process per take (its peak memory is one worker's), times each stage of one take alone: the
+ceiling pass (decode + tracking), the wall pass (decode + area average), sync, packaging (clean, cut and write the
+clips, checksums), and the bytes each stage reads and writes; and extrapolates to 1,000 two-minute takes of a
+1080p25 RAW wall and a 1080p30 ceiling on 1, 4 and 16 workers (cost taken as proportional to pixels x frames for
+the two passes and to wall frames for sync and packaging: a first estimate, to be replaced by a real take's
+measurement).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from nlos_core.config import to_plain
+from rig.package.take import PackageConfig
+from rig.pipeline import process
+from rig.sim.config import build_config
+from rig.sim.session import simulate_session
+
+CONFIGS = (("--jobs 1", {"jobs": 1}), ("--jobs 2", {"jobs": 2}), ("--local-workers 1", {"local_workers": 1}),
+           ("--local-workers 2", {"local_workers": 2}))
+REAL_TAKE_S = 120.0
+RAW_1080P25_MB_S = 1920 * 1080 * 3 * 25 / 1e6  # 155.5 MB/s of 8-bit RGB
+
+
+def _fresh_copy(session: Path, dst: Path) -> Path:
+    """A copy of ``session`` without its results; its files are hard links (the writers replace, never edit)."""
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(session, dst, ignore=shutil.ignore_patterns("processed"), copy_function=os.link)
+    return dst
+
+
+def throughput(sessions: list[Path], out: Path, repeats: int) -> dict[str, list[float]]:
+    """Takes per minute of each configuration, ``repeats`` rounds taken in turns."""
+    config = PackageConfig(clip_frames=50)
+    rates: dict[str, list[float]] = {name: [] for name, _ in CONFIGS}
+    for _ in range(repeats):
+        for name, kwargs in CONFIGS:
+            copies = [_fresh_copy(s, out / "run" / s.name) for s in sessions]
+            dataset = out / "run" / "dataset"
+            shutil.rmtree(dataset, ignore_errors=True)
+            start = time.perf_counter()
+            summary = process(copies, dataset, config=config, report=False, **kwargs)  # type: ignore[arg-type]
+            took_s = time.perf_counter() - start
+            assert not summary.failed, summary.format()
+            rates[name].append(60.0 * len(sessions) / took_s)
+            print(f"{name:18s} {took_s:6.1f} s  {rates[name][-1]:5.2f} takes/min", flush=True)
+    return rates
+
+
+def _stages_of_one_take(session: Path) -> dict[str, Any]:
+    """In this (fresh) process: each stage of the session's first take alone -> seconds, bytes, peak RSS."""
+    from rig.groundtruth.track import TrackConfig
+    from rig.pipeline.process import stage_package
+    from rig.pipeline.takes import prepare_take, session_takes
+
+    ref = session_takes(session)[0]
+    config = PackageConfig(clip_frames=50)
+    out: dict[str, Any] = {}
+    for stage in ("ceiling", "wall", "sync"):
+        start = time.perf_counter()
+        o = prepare_take(ref, track_config=TrackConfig(), size_px=config.size_px, stages=(stage,), plot=False)
+        out[f"{stage}_s"] = time.perf_counter() - start
+        assert o.status == "ok", o.reason
+    staging = session.parent / f"{session.name}-staging"
+    start = time.perf_counter()
+    staged = stage_package(ref, staging, config, report=False)
+    out["package_s"] = time.perf_counter() - start
+    take = ref.session.takes[0]
+    out["read_ceiling_bytes"] = ref.session.path(take.ceiling).stat().st_size
+    out["read_wall_bytes"] = ref.session.path(take.wall).stat().st_size
+    out["results_bytes"] = sum(p.stat().st_size for p in ref.paths.folder.rglob("*") if p.is_file())
+    out["clips_bytes"] = sum(sum(e["bytes"].values()) for e in staged.entries)
+    out["wall_frames"] = int(staged.summary["wall_frames"])
+    shutil.rmtree(staging, ignore_errors=True)
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return out
+
+
+def stage_costs(session: Path, out: Path, repeats: int) -> list[dict[str, Any]]:
+    runs = []
+    for _ in range(repeats):
+        copy = _fresh_copy(session, out / "stages" / session.name)
+        done = subprocess.run([sys.executable, __file__, "--stages-of", str(copy)], capture_output=True, text=True,
+                              check=True)
+        runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    return runs
+
+
+def sizing(costs: dict[str, float], sim: dict[str, Any]) -> list[str]:
+    """Markdown rows: one real take's cost by stage and 1,000 takes on 1, 4 and 16 workers."""
+    wall_fps, ceil_fps = sim["wall"]["fps"], sim["ceiling"]["fps"]
+    wall_px = sim["wall"]["width_px"] * sim["wall"]["height_px"]
+    ceil_px = sim["ceiling"]["width_px"] * sim["ceiling"]["height_px"]
+    frames = costs["wall_frames"]
+    sim_s = frames / wall_fps
+    t = REAL_TAKE_S / sim_s  # frames scale
+    scale = {"ceiling_s": t * 1920 * 1080 / ceil_px * 30 / ceil_fps, "wall_s": t * 1920 * 1080 / wall_px,
+             "sync_s": t, "package_s": t}
+    real = {k: costs[k] * f for k, f in scale.items()}
+    total = sum(real.values())
+    rows = [f"| stage | simulated take ({frames} wall frames) | 2-min 1080p take (extrapolated) |", "|---|---|---|"]
+    rows += [f"| {k[:-2]} | {costs[k]:.2f} s | {real[k]:.0f} s |" for k in scale]
+    rows += [f"| **one take** | {sum(costs[k] for k in scale):.2f} s | **{total:.0f} s ({total / 60:.1f} min)** |"]
+    rows += ["", "| workers | 1,000 takes | wall video read (RAW 1080p25 at decode speed) |", "|---|---|---|"]
+    for n in (1, 4, 16):
+        hours = 1000 * total / n / 3600
+        # A worker reads its take's wall video at the rate it decodes it: 155 MB/s of RAW at real time.
+        rate = RAW_1080P25_MB_S * REAL_TAKE_S / real["wall_s"]
+        rows.append(f"| {n} | {hours:.1f} h | {rate * n:.0f} MB/s ({n} x {rate:.0f} MB/s; 155 MB/s each at "
+                    "real-time decoding) |")
+    return rows
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="/tmp/bench_cluster")
+    ap.add_argument("--sessions", type=int, default=4)
+    ap.add_argument("--walk-s", type=float, default=4.0)
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--stages-of", help=argparse.SUPPRESS)  # the per-stage timing, in its own process
+    args = ap.parse_args()
+    if args.stages_of:
+        print(json.dumps(_stages_of_one_take(Path(args.stages_of))))
+        return 0
+    out = Path(args.out)
+    sessions = []
+    for k in range(args.sessions):
+        session = out / "sessions" / f"s{k}"
+        if not (session / "session.yaml").is_file():
+            cfg = build_config("default", overrides={"seed": k, "charuco_frames": 0, "name": f"s{k}",
+                                                     "timing": {"walk_s": args.walk_s}})
+            simulate_session(session, cfg, overwrite=True, progress=False)
+        sessions.append(session)
+    print(f"load average before: {os.getloadavg()}", flush=True)
+    rates = throughput(sessions, out, args.repeats)
+    runs = stage_costs(sessions[0], out, max(args.repeats, 1))
+    costs = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+    print(f"load average after: {os.getloadavg()}")
+    print("\n| configuration | takes/min (median) | runs |\n|---|---|---|")
+    for name, values in rates.items():
+        print(f"| `{name}` | {statistics.median(values):.2f} | {', '.join(f'{v:.2f}' for v in values)} |")
+    print(f"\nper stage (median of {len(runs)}): " + json.dumps({k: round(v, 3) for k, v in costs.items()}))
+    sim = to_plain(build_config("default"))
+    print("\n".join(sizing(costs, sim)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
