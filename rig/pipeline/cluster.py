@@ -1,7 +1,8 @@
 """``rig process --scheduler ADDRESS`` / ``--local-workers N``: every take as one task on a Dask cluster.
 
 A task is the take's own loop, :func:`~rig.pipeline.takes.prepare_take` (the function ``--jobs`` runs, take by
-take), then its packaging into ``DATASET/.staging/<session>-<take>/`` (:func:`~rig.pipeline.process.stage_package`)
+take), then its packaging into ``DATASET/.staging/<round>/<session>-<take>/``
+(:func:`~rig.pipeline.process.stage_package`)
 on the shared file system. The client stays the dataset's one writer: it holds the dataset lock, and moves the
 staged clips in and writes the manifest in the command line's order of sessions and takes
 (:func:`~rig.pipeline.process.commit_package`), so the dataset is the one a serial run makes.
@@ -131,6 +132,14 @@ def _absolute(ref: TakeRef) -> TakeRef:
     return TakeRef(sess, ref.take, dataclasses.replace(ref.layout, root=ref.layout.root.absolute()))
 
 
+def _run_staging(staging: Path, token: str) -> Path:
+    """This round's own staging folder, absolute (a worker's working folder is not the client's): a task that
+    outlives its run (running when the client stopped) finds it gone and writes nothing."""
+    folder = staging.absolute() / token
+    folder.mkdir(parents=True)
+    return folder
+
+
 def _key(ref: TakeRef) -> TakeKey:
     return ref.session.label, ref.take.name
 
@@ -155,9 +164,10 @@ def run_takes(client: Client, todo: Sequence[Sequence[TakeRef]], held: dict[Take
 
     refs = [r for session in todo for r in session]
     token = uuid.uuid4().hex[:8]
+    staging = _run_staging(staging, token)
     futures = {}
     for r in refs:
-        future = client.submit(take_task, _absolute(r), track_config, config, staging.absolute(), report,
+        future = client.submit(take_task, _absolute(r), track_config, config, staging, report,
                                held.get(_key(r)), key=f"rig-take-{r.session.label}/{r.take.name}-{token}",
                                retries=RETRIES, pure=False)
         futures[future] = r
@@ -195,7 +205,8 @@ def stage_takes(client: Client, refs: Sequence[TakeRef], staging: Path, config: 
     if not refs:
         return {}
     token = uuid.uuid4().hex[:8]
-    futures = [client.submit(_stage, _absolute(r), staging.absolute(), config, report, retries=RETRIES, pure=False,
+    staging = _run_staging(staging, token)
+    futures = [client.submit(_stage, _absolute(r), staging, config, report, retries=RETRIES, pure=False,
                              key=f"rig-package-{r.session.label}/{r.take.name}-{token}") for r in refs]
     out: dict[TakeKey, Any] = {}
     for r, future in zip(refs, futures, strict=True):

@@ -146,7 +146,13 @@ def process(sessions: list[Path], dataset: Path, *, config: PackageConfig | None
     with lock.exclusive(dataset, command=command or shlex.join(sys.argv), wait_s=wait_s,
                         hint="wait for it to end (or --wait SECONDS)"), sigterm_as_interrupt():
         try:
-            with connect(scheduler, local_workers) if on_cluster else contextlib.nullcontext() as client:
+            with contextlib.ExitStack() as stack:
+                client = None
+                if on_cluster:
+                    # After the cluster is closed (callbacks run last first): a task it was still running when
+                    # the run stopped (Ctrl-C) may have written into staging after the run removed it.
+                    stack.callback(shutil.rmtree, dataset / ".staging", ignore_errors=True)
+                    client = stack.enter_context(connect(scheduler, local_workers))
                 summary = _process_locked(sessions, dataset, run, config=config, force=force, jobs=jobs,
                                           progress=progress, report=report, track_config=track_config, skip=skip,
                                           work=work, verify=verify, client=client)
@@ -196,6 +202,7 @@ def _process_locked(sessions: list[Path], dataset: Path, run: RunRecord, *, conf
               [{"take": f"{k[0]}/{k[1]}", "reason": o.reason} for k, o in outcomes.items()])
     staging = dataset / ".staging"
     shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir()
     written = 0
     staged: dict[tuple[str, str], Any] = {}  # on a cluster: what the workers packaged into staging
     try:
@@ -294,6 +301,9 @@ def stage_package(ref: TakeRef, staging: Path, config: PackageConfig, report: bo
     name = sess.label
     stage = staging / f"{name}-{ref.take.name}"
     shutil.rmtree(stage, ignore_errors=True)
+    # Not its parents: a task still running on a worker after its run ended (Ctrl-C) must not recreate the
+    # staging the client removed.
+    stage.mkdir()
     frames = load_wall_frames(p.wall_frames, config.size_px)
     track = load_track_csv(p.track_csv)
     result = package_take(frames, track, load_sync(p.sync_json), json.loads(p.sync_json.read_text(encoding="utf-8")),
@@ -304,7 +314,6 @@ def stage_package(ref: TakeRef, staging: Path, config: PackageConfig, report: bo
         from rig.package.report import take_report  # matplotlib only when asked for
 
         try:
-            stage.mkdir(parents=True, exist_ok=True)
             take_report(sess, ref.take.name, result, stage / "report.png", frames)
         except (UserError, OSError) as exc:  # the clips are there: the take is packaged, only its page is missing
             no_report = f"no quick-look page ({error_text(exc)})"
