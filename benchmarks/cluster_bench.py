@@ -76,14 +76,18 @@ def _stages_of_one_take(session: Path) -> dict[str, Any]:
     config = PackageConfig(clip_frames=50)
     out: dict[str, Any] = {}
     for stage in ("ceiling", "wall", "sync"):
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         o = prepare_take(ref, track_config=TrackConfig(), size_px=config.size_px, stages=(stage,), plot=False)
         out[f"{stage}_s"] = time.perf_counter() - start
+        out[f"{stage}_cpu_s"] = time.process_time() - cpu  # all threads: what the stage costs a loaded core
         assert o.status == "ok", o.reason
     staging = session.parent / f"{session.name}-staging"
-    start = time.perf_counter()
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir()
+    start, cpu = time.perf_counter(), time.process_time()
     staged = stage_package(ref, staging, config, report=False)
     out["package_s"] = time.perf_counter() - start
+    out["package_cpu_s"] = time.process_time() - cpu
     take = ref.session.takes[0]
     out["read_ceiling_bytes"] = ref.session.path(take.ceiling).stat().st_size
     out["read_wall_bytes"] = ref.session.path(take.wall).stat().st_size
@@ -115,18 +119,21 @@ def sizing(costs: dict[str, float], sim: dict[str, Any]) -> list[str]:
     t = REAL_TAKE_S / sim_s  # frames scale
     scale = {"ceiling_s": t * 1920 * 1080 / ceil_px * 30 / ceil_fps, "wall_s": t * 1920 * 1080 / wall_px,
              "sync_s": t, "package_s": t}
-    real = {k: costs[k] * f for k, f in scale.items()}
+    real = {k: costs[k[:-2] + "_cpu_s"] * f for k, f in scale.items()}  # CPU seconds: one core's share
     total = sum(real.values())
-    rows = [f"| stage | simulated take ({frames} wall frames) | 2-min 1080p take (extrapolated) |", "|---|---|---|"]
-    rows += [f"| {k[:-2]} | {costs[k]:.2f} s | {real[k]:.0f} s |" for k in scale]
-    rows += [f"| **one take** | {sum(costs[k] for k in scale):.2f} s | **{total:.0f} s ({total / 60:.1f} min)** |"]
-    rows += ["", "| workers | 1,000 takes | wall video read (RAW 1080p25 at decode speed) |", "|---|---|---|"]
+    rows = [f"| stage | simulated take ({frames} wall frames): wall-clock / CPU | 2-min 1080p take, CPU "
+            "(extrapolated) |", "|---|---|---|"]
+    rows += [f"| {k[:-2]} | {costs[k]:.2f} s / {costs[k[:-2] + '_cpu_s']:.2f} s | {real[k]:.0f} s |" for k in scale]
+    sim_total = sum(costs[k] for k in scale), sum(costs[k[:-2] + "_cpu_s"] for k in scale)
+    rows += [f"| **one take** | {sim_total[0]:.2f} s / {sim_total[1]:.2f} s | **{total:.0f} s "
+             f"({total / 60:.1f} min)** |"]
+    rows += ["", "| workers (1 core each) | 1,000 takes | wall video read at that pace | at real-time decoding "
+             "(155 MB/s each) |", "|---|---|---|---|"]
+    rate = RAW_1080P25_MB_S * REAL_TAKE_S / real["wall_s"]  # a worker reads the wall as fast as its pass runs
     for n in (1, 4, 16):
         hours = 1000 * total / n / 3600
-        # A worker reads its take's wall video at the rate it decodes it: 155 MB/s of RAW at real time.
-        rate = RAW_1080P25_MB_S * REAL_TAKE_S / real["wall_s"]
-        rows.append(f"| {n} | {hours:.1f} h | {rate * n:.0f} MB/s ({n} x {rate:.0f} MB/s; 155 MB/s each at "
-                    "real-time decoding) |")
+        rows.append(f"| {n} | {hours:.0f} h ({hours / 24:.1f} days) | {rate * n:.0f} MB/s | "
+                    f"{RAW_1080P25_MB_S * n / 1000:.2f} GB/s |")
     return rows
 
 
@@ -136,6 +143,7 @@ def main() -> int:
     ap.add_argument("--sessions", type=int, default=4)
     ap.add_argument("--walk-s", type=float, default=4.0)
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--no-throughput", action="store_true", help="only the per-stage costs and the sizing table")
     ap.add_argument("--stages-of", help=argparse.SUPPRESS)  # the per-stage timing, in its own process
     args = ap.parse_args()
     if args.stages_of:
@@ -151,7 +159,7 @@ def main() -> int:
             simulate_session(session, cfg, overwrite=True, progress=False)
         sessions.append(session)
     print(f"load average before: {os.getloadavg()}", flush=True)
-    rates = throughput(sessions, out, args.repeats)
+    rates = {} if args.no_throughput else throughput(sessions, out, args.repeats)
     runs = stage_costs(sessions[0], out, max(args.repeats, 1))
     costs = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
     print(f"load average after: {os.getloadavg()}")
