@@ -26,16 +26,15 @@ import yaml
 from rig.cli import main
 from rig.package.dataset import verify
 
-distributed = pytest.importorskip("distributed", reason="the cluster extra (pip install -e '.[cluster]')")
-
 REPO = Path(__file__).resolve().parents[2]
 ARGS = ["--no-report", "--clip-frames", "25"]  # the tiny takes' walk is 67 wall frames: two clips each
 
 
 @pytest.fixture(scope="module")
-def cluster() -> Iterator[distributed.Client]:
+def cluster() -> Iterator[Any]:
     """A client of a LocalCluster of 2 single-thread worker processes; one task per worker at a time, so the
     task a worker is given is the one it runs, and 1 allowed failure (a take's worker killed twice fails it)."""
+    distributed = pytest.importorskip("distributed", reason="the cluster extra (pip install -e '.[cluster]')")
     import dask
 
     with dask.config.set({"distributed.scheduler.allowed-failures": 1,
@@ -61,7 +60,7 @@ def _rig(*args: str) -> subprocess.Popen[str]:
                             text=True, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
 
 
-def _kill_worker_running(client: distributed.Client, key_part: str, spare: set[int], timeout_s: float = 60.0) -> int:
+def _kill_worker_running(client: Any, key_part: str, spare: set[int], timeout_s: float = 60.0) -> int:
     """SIGKILL the worker process running the task whose key holds ``key_part`` (not one of the pids in
     ``spare``: those were killed already), 0.5 s into the task -> its pid."""
     end = time.monotonic() + timeout_s
@@ -88,7 +87,7 @@ def _dataset(folder: Path) -> tuple[dict[str, Any], dict[str, bytes]]:
 
 
 def test_a_killed_worker_fails_only_its_take_and_a_rerun_completes_the_serial_dataset(
-        cluster: distributed.Client, sim_session: Path, tmp_path: Path) -> None:
+        cluster: Any, sim_session: Path, tmp_path: Path) -> None:
     a = _session(sim_session, tmp_path / "a", "a")
     b = _session(sim_session, tmp_path / "b", "b")
     bad = _session(sim_session, tmp_path / "bad", "bad", wall_fps=12.5)
@@ -141,6 +140,7 @@ def test_an_address_with_no_scheduler_is_one_line(sim_session: Path, tmp_path: P
                                                   capsys: pytest.CaptureFixture[str]) -> None:
     import socket
 
+    pytest.importorskip("distributed", reason="the cluster extra (pip install -e '.[cluster]')")
     with socket.socket() as s:  # a port nothing listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
