@@ -23,12 +23,23 @@ def _frames(hint: str = "") -> Callable[[str], int]:
     return parse
 
 
+def _workers(text: str) -> int:
+    """An argparse type: a number of worker processes >= 1."""
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number of worker processes >= 1, got {text!r}")
+    return int(text)
+
+
 def cmd_process(args: argparse.Namespace) -> int:
     from nlos_core.config import load_dataclass
     from rig.package.take import PackageConfig
     from rig.pipeline import process
     from rig.session.layout import check_output_folders
 
+    if args.scheduler or args.local_workers:  # a missing cluster extra: refused before anything is written
+        from rig.pipeline.cluster import require_distributed
+
+        require_distributed("--scheduler" if args.scheduler else "--local-workers")
     # A file, or a read-only folder, where the results go: refused before hours of tracking.
     check_output_folders({"--out": Path(args.out), **({"--work": Path(args.work)} if args.work else {})})
     options: dict[str, object] = {k: v for k, v in (("clip_frames", args.clip_frames), ("stride", args.stride))
@@ -44,6 +55,10 @@ def cmd_process(args: argparse.Namespace) -> int:
         options["high_precision"] = True
     if args.sampling is not None:
         options["sampling"] = args.sampling
+    if (args.scheduler or args.local_workers) and args.jobs != 1:
+        from nlos_core.errors import UserError
+
+        raise UserError("--jobs is for one machine without Dask: give --local-workers N or --scheduler, not both")
     config = load_dataclass(PackageConfig, options, "rig process options")
     from rig.groundtruth.track import TrackConfig
 
@@ -53,7 +68,7 @@ def cmd_process(args: argparse.Namespace) -> int:
                       jobs=args.jobs, progress=not args.quiet, report=not args.no_report, track_config=track,
                       skip=args.skip or (), work=Path(args.work) if args.work else None, verify=args.verify,
                       wait_s=args.wait, command=shlex.join(["rig", "process", *args.sessions, "--out", args.out]),
-                      alias=args.alias)
+                      alias=args.alias, scheduler=args.scheduler, local_workers=args.local_workers or 0)
     print(summary.format())
     print(f"dataset in {args.out} (manifest.json, card README.md; quick-look pages in {Path(args.out) / 'reports'})")
     if summary.failed:
@@ -89,6 +104,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "straight lines (linear); gap-filled frames are linear either way")
     p.add_argument("--force", action="store_true", help="start afresh a dataset made with other settings")
     p.add_argument("--jobs", type=int, default=1, help="worker processes for tracking and sync of several sessions")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="run every take as a task on the Dask cluster whose scheduler is at ADDRESS (e.g. "
+                            "tcp://head:8786; needs the cluster extra, sessions and OUT on a file system every "
+                            "worker mounts at the same path); this process writes the dataset")
+    where.add_argument("--local-workers", type=_workers, metavar="N",
+                       help="the same on a Dask LocalCluster of N worker processes on this machine")
     p.add_argument("--skip", action="append", metavar="SESSION/TAKE",
                    help="leave this take out (repeatable; or `exclude: reason` on the take in session.yaml)")
     p.add_argument("--work", help="per-take results in WORK/<session>/<take>/ instead of SESSION/processed/ "
