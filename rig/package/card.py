@@ -119,9 +119,11 @@ def render_card(dataset: Path, manifest: dict[str, Any]) -> str:
     n = len(clips)
     a_train, a_val = authors_split(n)
     L: list[str] = [
-        f"# Dataset card: {dataset.resolve().name}", "",
-        f"Written by `rig process` (nlos-rig {version}) at {manifest.get('updated_at', 'unknown')}, from "
-        "`manifest.json`; rewritten on every run (edits here are overwritten). "
+        # No folder name and no time: the same clips give the same card (when runs happened is in manifest.json's
+        # `run` and `updated_at`), so a dataset made on a cluster equals a serial one byte for byte.
+        "# Dataset card", "",
+        f"Written by `rig process` (nlos-rig {version}) from `manifest.json`; rewritten on every run (edits here "
+        "are overwritten). "
         f"Last run: {run.get('status', 'not recorded')}.", "",
         "## Contents", "",
         f"- {n} clip(s) of {', '.join(map(str, frames)) or '-'} frames in `real-shot/NNNN/` (and `real_shot/`, "
@@ -160,20 +162,21 @@ def render_card(dataset: Path, manifest: dict[str, Any]) -> str:
           f"min_markers {(config.get('tracking') or {}).get('min_markers')}.",
           "- `rig verify DATASET` checks every file against the manifest's SHA-256.", "",
           "## Loading it", "",
-          "With our trainer (the manifest's splits, frames as floats in [0, 1]):", "",
+          "`DATASET` below is this card's folder. With our trainer (the manifest's splits, frames as floats in "
+          "[0, 1]):", "",
           "```shell",
-          f"rig train {dataset} --out RUN",
+          "rig train DATASET --out RUN",
           "```", "",
           "```python",
           "from model.data import ClipWindows",
-          f"train = ClipWindows(\"{dataset}\", \"train\", window=128)  # items: (frames (T', 3, H, W), route (T', 2))",
+          "train = ClipWindows(\"DATASET\", \"train\", window=128)  # items: (frames (T', 3, H, W), route (T', 2))",
           "```", "",
           f"With the authors' code (AgainstEntropy/NLOS-Track): their loader opens `ROOT/{AUTHORS_SUBSET}/`, "
           f"assumes {AUTHORS_FRAMES} frames per clip and passes the video on in its stored dtype; their PAC-Net and "
           "P-Net subtract frames before converting to float, so our uint8 differences wrap. Export a copy with "
           "signed videos (the dataset is not changed; route.mat files are linked):", "",
           "```shell",
-          f"rig export {dataset} --for authors-code OUT   # --splits train,val keeps our test clips out",
+          "rig export DATASET --for authors-code OUT   # --splits train,val keeps our test clips out",
           "```", "",
           f"then in their `configs/*.yaml`, `dataset_configs`: `dataset_root: OUT`, `data_type: {AUTHORS_SUBSET}`, "
           f"`train_ratio: {AUTHORS_TRAIN_RATIO}`, `route_len: {AUTHORS_WINDOW}` (their `TrackingDataset` takes no "

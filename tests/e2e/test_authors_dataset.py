@@ -218,8 +218,9 @@ def test_a_rerun_rewrites_the_card_and_warns_the_dataset_is_too_small(processed_
     for fact in ("1 clip(s) of 250 frames", "1 take(s) of 1 session(s): example", "Subjects: sim-subject",
                  "Outfits: blue-coat", "| example | take01 | train | 1 | sim-subject | blue-coat | 25 | 25 | square "
                  "120 px at (20, 0) | 3 x 2.5 |", "train 1, val 0, test 0", "0 training batch(es)",
-                 "**not measured**", "nlos-rig ", "Last run: complete", f"rig train {dataset}", "ClipWindows",
-                 f"rig export {dataset} --for authors-code OUT", "data_type: real_shot"):
+                 "Position error of the labels (error budget, 1 of 1 clips): RMS", "nlos-rig ",
+                 "Last run: complete", "rig train DATASET", "ClipWindows", "rig export DATASET --for authors-code OUT",
+                 "data_type: real_shot"):
         assert fact in card, fact
     assert verify(dataset) == []
 
