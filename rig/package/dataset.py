@@ -435,4 +435,5 @@ def normalize_config(plain: Any) -> Any:
         return plain
     out = {k: v for k, v in plain.items() if k not in _FLAT_CLEAN_KEYS}
     out["clean"] = {k: plain[k] for k in _FLAT_CLEAN_KEYS if k in plain}
+    out["clean"].setdefault("fill", "linear")  # added later: the straight line was the only fill of that time
     return out

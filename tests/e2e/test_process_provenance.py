@@ -182,7 +182,9 @@ def test_a_dataset_written_with_the_flat_cleaning_keys_is_the_same_settings(
     session, dataset = _copy(processed, tmp_path)
     manifest = json.loads((dataset / "manifest.json").read_text())
     clean = manifest["config"].pop("clean")
-    manifest["config"].update(clean)  # the form written before `clean` was nested
+    # The form written before `clean` was nested (and before it had `fill`, linear then).
+    assert clean["fill"] == "linear"
+    manifest["config"].update({k: v for k, v in clean.items() if k != "fill"})
     (dataset / "manifest.json").write_text(json.dumps(manifest))
     before = {p: p.stat().st_mtime_ns for p in (dataset / SUBSET).rglob("*") if p.is_file()}
     assert main(["process", str(session), "--out", str(dataset), "--force", *CLIP]) == 0  # not refused, not wiped
