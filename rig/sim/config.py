@@ -54,6 +54,21 @@ class BoardConfig:
 
 
 @dataclass(frozen=True)
+class FloorPlacementConfig:
+    """More floor-board images for the joint room calibration: the board moved over the floor, its pose measured.
+
+    ``count`` placements spread over the walking area (a jittered grid, each board wholly in view), each written
+    as ``calibration/floor_placements/placementNN.png`` with ``placementNN_pose.yaml``, whose pose is the true
+    one plus tape-measure noise (``sigma_m`` on x and y, ``sigma_deg`` on the yaw; the floor is flat and level);
+    the true poses go to ``truth/floor_placements.yaml``. 0: none (the single floor_board.png only).
+    """
+
+    count: int = field(default=6, metadata=check(lambda v: 0 <= v <= 50, "0..50"))
+    sigma_m: float = field(default=0.002, metadata=non_negative())
+    sigma_deg: float = field(default=0.3, metadata=non_negative())
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """Everything ``rig simulate`` needs; saved beside its output as truth/sim_config.yaml."""
 
@@ -73,6 +88,7 @@ class SimConfig:
     timing: TimingConfig = field(default_factory=TimingConfig)
     pulse_light: PulseLightConfig = field(default_factory=PulseLightConfig)
     charuco_frames: int = field(default=40, metadata=non_negative())
+    floor_placements: FloorPlacementConfig = field(default_factory=FloorPlacementConfig)
 
 
 #: Named starting points; each is a partial SimConfig mapping applied over the defaults.
@@ -86,6 +102,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "wall": {"width_px": 128, "height_px": 96},
         "timing": {"walk_s": 3.0, "lead_in_s": 0.6, "tail_s": 0.5, "start_spread_s": 0.6},
         "charuco_frames": 0,
+        "floor_placements": {"count": 0},
     },
     # The bundled example session: one take long enough for a 250-frame clip, small on disk.
     "example": {

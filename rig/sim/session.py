@@ -4,9 +4,11 @@ Layout written (the same as a real session's)::
 
     OUT/session.yaml
     OUT/calibration/{head_board,floor_board,charuco_board}.yaml, ceiling_camera_info.yaml, room.yaml,
-                    floor_board.png, floor_board_pose.yaml, charuco.<ext>
+                    floor_board.png, floor_board_pose.yaml, charuco.<ext>,
+                    floor_placements/placementNN.png, placementNN_pose.yaml (tape-measured poses)
     OUT/raw/<take>/wall.<ext>, ceiling.<ext>, *_timestamps.csv
-    OUT/truth/sim_config.yaml, room.yaml, ceiling_camera_info.yaml, charuco_poses.json, <take>/...
+    OUT/truth/sim_config.yaml, room.yaml, ceiling_camera_info.yaml, charuco_poses.json, floor_placements.yaml,
+              <take>/...
 
 Everything is written into ``OUT.partial/`` and renamed at the end, so an interrupted run never
 leaves a folder that looks complete.
@@ -180,7 +182,90 @@ def _write_calibration(root: Path, scene: _Scene, rng: np.random.Generator, prog
         atomic_write(truth / "charuco_poses.json", json.dumps(
             {"T_cam_from_board": [p.matrix().tolist() for p in poses]}, indent=1) + "\n")
         entries["charuco_video"] = f"calibration/{name}"
+    _write_floor_placements(root, scene, floor_board)
     return entries
+
+
+def floor_placement_rng(cfg: SimConfig) -> np.random.Generator:
+    """The floor placements' own generator: drawing them changes nothing else a seed writes."""
+    return np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(1000,)))
+
+
+def plan_floor_placements(cfg: SimConfig, cam: CameraIntrinsics, T_room_from_cam: RigidTransform,
+                          board: MarkerBoard, rng: np.random.Generator, margin_px: float = 12.0
+                          ) -> list[RigidTransform]:
+    """-> ``cfg.floor_placements.count`` true board poses T_room_from_board spread over the walking area.
+
+    A grid of about square cells over the room less WALKING_MARGIN_M, one placement per cell (jittered by a
+    fifth of a cell, yaw within +-23 deg), each pulled towards the camera's footprint until the whole board (and
+    its paper margin) is at least ``margin_px`` inside the image.
+    """
+    from calibration.room_pose import project_room_points
+
+    n = cfg.floor_placements.count
+    W, D = cfg.room_size_m
+    x0, y0, x1, y1 = WALKING_MARGIN_M, WALKING_MARGIN_M, W - WALKING_MARGIN_M, D - WALKING_MARGIN_M
+    cols = max(1, int(np.ceil(np.sqrt(n * (x1 - x0) / (y1 - y0)))))
+    rows = max(1, int(np.ceil(n / cols)))
+    cells = [(c, r) for r in range(rows) for c in range(cols)][:n]
+    u0, u1, v0, v1 = board.extent_m(0.03)
+    outline = np.array([[u0, v0, 0.0], [u1, v0, 0.0], [u1, v1, 0.0], [u0, v1, 0.0]])
+    centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+    poses = []
+    for c, r in cells:
+        cw, ch = (x1 - x0) / cols, (y1 - y0) / rows
+        target = np.array([x0 + (c + 0.5 + rng.uniform(-0.2, 0.2)) * cw, y0 + (r + 0.5 + rng.uniform(-0.2, 0.2)) * ch])
+        yaw = float(rng.uniform(-0.4, 0.4))
+        for pull in np.linspace(0.0, 1.0, 21):
+            xy = target + pull * (centre - target)
+            T = RigidTransform(rotation_from_rpy(0.0, 0.0, yaw), np.array([xy[0], xy[1], 0.0]))
+            px = project_room_points(cam, T_room_from_cam, T.apply(outline))
+            if (np.all(np.isfinite(px)) and np.all(px >= margin_px) and np.all(px[:, 0] <= cam.width_px - 1 - margin_px)
+                    and np.all(px[:, 1] <= cam.height_px - 1 - margin_px)):
+                poses.append(T)
+                break
+        else:
+            raise UserError(f"cannot place the floor board wholly in the ceiling camera's view near room "
+                            f"{target.round(2).tolist()} m: fewer floor_placements or a wider camera")
+    return poses
+
+
+def tape_measured(T_room_from_board: RigidTransform, rng: np.random.Generator, sigma_m: float,
+                  sigma_deg: float) -> RigidTransform:
+    """A board pose as a tape measures it: x, y off by N(0, sigma_m), the yaw by N(0, sigma_deg); still flat."""
+    yaw = float(np.arctan2(T_room_from_board.rotation[1, 0], T_room_from_board.rotation[0, 0]))
+    t = T_room_from_board.translation_m
+    return RigidTransform(rotation_from_rpy(0.0, 0.0, yaw + np.radians(rng.normal(0.0, sigma_deg))),
+                          np.array([t[0] + rng.normal(0.0, sigma_m), t[1] + rng.normal(0.0, sigma_m), t[2]]))
+
+
+def _write_floor_placements(root: Path, scene: _Scene, board: MarkerBoard) -> None:
+    """calibration/floor_placements/placementNN.png + _pose.yaml (tape-measured) and truth/floor_placements.yaml."""
+    fp = scene.cfg.floor_placements
+    if fp.count == 0:
+        return
+    rng = floor_placement_rng(scene.cfg)
+    poses = plan_floor_placements(scene.cfg, scene.ceiling_cam, scene.T_room_from_ceiling, board, rng)
+    folder = root / "calibration" / "floor_placements"
+    truth: list[dict[str, Any]] = []
+    for k, T in enumerate(poses, 1):
+        stem = f"placement{k:02d}"
+        measured = tape_measured(T, rng, fp.sigma_m, fp.sigma_deg)
+        save_transform(folder / f"{stem}_pose.yaml", "board_to_room", measured,
+                       {"notes": f"tape-measured (simulated: sigma {fp.sigma_m * 1000:g} mm on x and y, "
+                                 f"{fp.sigma_deg:g} deg on the yaw); p_room = rotation @ p_board + translation_m"})
+        image = render_floor_board_image(scene.ceiling.caster, scene.ceiling.background, board,
+                                         scene.ceiling.T_cam_from_room.compose(T), rng,
+                                         noise_sigma=scene.cfg.ceiling.noise_sigma)
+        _write_png(folder / f"{stem}.png", image)
+        truth.append({"image": f"calibration/floor_placements/{stem}.png",
+                      "pose": f"calibration/floor_placements/{stem}_pose.yaml",
+                      "board_to_room": {"rotation": T.rotation.tolist(), "translation_m": T.translation_m.tolist()},
+                      "measured_board_to_room": {"rotation": measured.rotation.tolist(),
+                                                 "translation_m": measured.translation_m.tolist()}})
+    write_yaml(root / "truth" / "floor_placements.yaml",
+               {"sigma_m": fp.sigma_m, "sigma_deg": fp.sigma_deg, "placements": truth},
+               header="True floor-board placements (board_to_room) and what the pose files say (measured_...).")
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:
