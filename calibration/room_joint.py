@@ -49,9 +49,10 @@ log = logging.getLogger(__name__)
 #: Names of the intrinsics the bundle can refine, in parameter order.
 INTRINSICS_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
 #: Prior standard deviations of the intrinsics when the camera_info holds no covariance: relative for fx, fy
-#: (a fraction of the value), absolute otherwise (px, unitless).
-DEFAULT_INTRINSICS_SIGMA = {"fx": 0.005, "fy": 0.005, "cx": 3.0, "cy": 3.0, "k1": 0.02, "k2": 0.05,
-                            "p1": 0.001, "p2": 0.001, "k3": 0.05}
+#: (a fraction of the value), absolute otherwise (px, unitless). The distortion is then held (floor boards
+#: cover too little of the image to refine it: it would wander where the heads are seen).
+DEFAULT_INTRINSICS_SIGMA = {"fx": 0.005, "fy": 0.005, "cx": 3.0, "cy": 3.0, "k1": 1e-6, "k2": 1e-6,
+                            "p1": 1e-7, "p2": 1e-7, "k3": 1e-6}
 #: Fewest placements (with no measured points) from which a wrong one can be told from the others.
 MIN_PLACEMENTS_TO_REJECT = 3
 

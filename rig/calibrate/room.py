@@ -63,6 +63,7 @@ from calibration.coverage import (
 )
 from calibration.detect import DetectorConfig, MarkerDetections, MarkerDetector, board_object_points, to_gray
 from calibration.room import RigidTransform, RoomCalibration, load_transform, rotation_from_rpy, save_room
+from calibration.room_joint import BoardView, JointRoomError, PointsView, solve_room_joint
 from calibration.room_pose import (
     RoomPoseConfig,
     RoomPoseError,
@@ -198,6 +199,7 @@ def calibrate_room(source: Path, intrinsics_path: Path, *, board_path: Path | No
             raise UserError(f"{points_path}: {exc}") from None
         method = "points"
         observed_px, model_room_m = points.points_px, points.points_room_m
+        joint_view: BoardView | PointsView = PointsView(str(points_path), model_room_m, observed_px)
         extra["points"] = str(points_path)
     else:
         assert board_path is not None
@@ -222,6 +224,8 @@ def calibrate_room(source: Path, intrinsics_path: Path, *, board_path: Path | No
         method = "board"
         observed_px = detections.corners_px.reshape(-1, 2)
         model_room_m = T_room_from_board.apply(board_object_points(board, detections.ids).reshape(-1, 3))
+        joint_view = BoardView(str(source), board_object_points(board, detections.ids).reshape(-1, 3), observed_px,
+                               T_room_from_board)
         extra.update(board=str(board_path), board_pose=pose_desc)
 
     for w in pose.warnings:
@@ -243,6 +247,9 @@ def calibrate_room(source: Path, intrinsics_path: Path, *, board_path: Path | No
         "camera_tilt_deg": round(pose.tilt_deg, 3),
         "warnings": list(pose.warnings),
     }
+    extra.update(_single_source_extras(cam, pose, joint_view, source, Path(points_path) if points_path else None,
+                                       Path(board_path) if board_path else None, board_pose_path, intrinsics_path,
+                                       (W, D), walking_area))
     room = RoomCalibration((W, D), pose.T_room_from_cam, extra)
     coverage: tuple[Coverage, ...] = ()
     setup_warnings: list[str] = []
@@ -267,6 +274,44 @@ def calibrate_room(source: Path, intrinsics_path: Path, *, board_path: Path | No
         atomic_write(check_path, png)
     log.info("room calibration written to %s (%s, residual %.3f px)", out_path, method, pose.residual_rms_px)
     return RoomCalibReport(room, pose, method, out_path, check_path, frames_used, coverage, tuple(setup_warnings))
+
+
+def _single_source_extras(cam: CameraIntrinsics, pose: RoomPoseResult, view: BoardView | PointsView, source: Path,
+                          points_path: Path | None, board_path: Path | None, board_pose_path: Path | None,
+                          intrinsics_path: Path, room_size_m: tuple[float, float],
+                          walking_area: WalkingArea | None) -> dict[str, Any]:
+    """room.yaml's ``sources``, ``residuals``, ``camera_to_room_covariance``, ``expected_head_error_mm`` and
+    ``next_placement`` for one source, from the joint bundle linearized there (the pose written is unchanged).
+
+    A board's pose prior is the default tape-measure one (2 mm, 0.3 deg): one placement, so nothing to test it
+    against.
+    """
+    from nlos_core.digest import file_digest
+    from rig.calibrate.room_joint import head_points, joint_extras
+
+    method = "points" if isinstance(view, PointsView) else "board"
+    name = view.name
+    try:
+        if isinstance(view, PointsView):
+            result = solve_room_joint(cam, [], [view], T_initial=pose.T_room_from_cam)
+            board = None
+        else:
+            result = solve_room_joint(cam, [view], T_initial=pose.T_room_from_cam)
+            board = load_board(board_path) if board_path is not None else None
+    except (JointRoomError, np.linalg.LinAlgError, ValueError) as exc:
+        log.warning("no covariance for the room pose (%s)", exc)
+        return {}
+    head_pts, head_h = head_points(room_size_m, walking_area)
+    sources: dict[str, Any] = {"intrinsics": {"file": str(intrinsics_path), "digest": file_digest(intrinsics_path)}}
+    if method == "points" and points_path is not None:
+        sources["points"] = [{"file": str(points_path), "digest": file_digest(points_path)}]
+    else:
+        row: dict[str, Any] = {"image": str(source), "image_digest": file_digest(source), "board": str(board_path),
+                               "used": True}
+        if board_pose_path is not None:
+            row.update(pose=str(board_pose_path), pose_digest=file_digest(Path(board_pose_path)))
+        sources.update(placements=[row], placements_used=[name], placements_rejected=[])
+    return {"sources": sources, **joint_extras(result, head_pts, head_h, room_size_m, board)}
 
 
 def _setup_check(cam: CameraIntrinsics, T_room_from_cam: RigidTransform, room_size_m: tuple[float, float],

@@ -27,6 +27,15 @@ _EPILOG = textwrap.dedent("""\
           - {name: door corner, x_m: 0.0, y_m: 0.0, u_px: 112.4, v_px: 80.1}
           - [1.50, 1.25, 401.0, 298.7]      # [x_m, y_m, u_px, v_px]
 
+    several sources (a joint solve): --placement IMAGE POSE.yaml [BOARD.yaml], repeated, for a board moved
+    over the floor (or several boards, or a larger one), each pose measured with a tape; --points may join
+    them, and IMAGE_OR_VIDEO with --board-pose/--board-at counts as one more placement. One bundle solves the
+    camera pose with every placement's pose as an unknown held near its pose file (--placement-sigma); a
+    placement whose pose file disagrees with the others (leave-one-out chi-square, 6 dof, p < 0.001) is
+    rejected and named (3 placements or more are needed to tell which). room.yaml then adds sources,
+    residuals, camera_to_room_covariance, expected_head_error_mm and next_placement: where one more placement
+    would lower the predicted head-height error most. Every run (one source too) reports these.
+
     A video source: corners are averaged over up to 30 frames spread over it (camera and board still).
     Writes ROOM.yaml and, unless --no-plot, ROOM_check.png beside it: detected corners (green),
     reprojected ones (red), the room outline and a 0.5 m floor grid drawn through the estimated pose.
@@ -44,7 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "room", help="ceiling camera pose in the room (room.yaml) from a floor board or measured floor points",
         description="Estimate the ceiling camera's pose in the room frame and write room.yaml (camera_to_room).",
         epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("source", metavar="IMAGE_OR_VIDEO", help="ceiling camera image (.png, .jpg, ...) or video")
+    p.add_argument("source", metavar="IMAGE_OR_VIDEO", nargs="?",
+                   help="ceiling camera image (.png, .jpg, ...) or video (optional with --placement)")
     p.add_argument("--intrinsics", required=True, metavar="CAMERA_INFO.yaml",
                    help="the ceiling camera's intrinsics (ROS camera_info YAML), for this resolution")
     p.add_argument("--board", metavar="FLOOR_BOARD.yaml", help="the floor reference board (board YAML)")
@@ -53,6 +63,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     pose.add_argument("--board-at", nargs=3, type=float, metavar=("X", "Y", "YAW_DEG"),
                       help="the board's room pose inline: origin at room (X, Y) m on the floor, yaw in degrees")
     p.add_argument("--points", metavar="POINTS.csv", help="measured floor points instead of a board (see below)")
+    p.add_argument("--placement", action="append", nargs="+", default=[], metavar="IMAGE POSE.yaml [BOARD.yaml]",
+                   help="one floor-board placement: its ceiling image (or video) and tape-measured pose file "
+                        "(board_to_room), optionally its own board file (default --board); repeat for each "
+                        "placement: all are solved jointly (see below)")
+    p.add_argument("--placement-sigma", nargs=2, type=float, metavar=("MM", "DEG"), default=(2.0, 0.3),
+                   help="a placement's tape-measure error: x, y in mm and the yaw in degrees (default 2 0.3)")
+    p.add_argument("--points-sigma", type=float, metavar="MM", default=2.0,
+                   help="a measured floor point's error in the joint solve, mm (default 2)")
+    p.add_argument("--refine-intrinsics", action="store_true",
+                   help="joint solve: also refine fx, fy, cx, cy and the distortion, with priors from the intrinsics "
+                        "(their intrinsics_covariance if the camera_info has one); needs --intrinsics-out")
+    p.add_argument("--intrinsics-out", metavar="CAMERA_INFO.yaml",
+                   help="with --refine-intrinsics: where to write the refined intrinsics (use them for tracking)")
     p.add_argument("--room-size", required=True, nargs=2, type=float, metavar=("W", "D"),
                    help="room extent in x (along the relay wall) and y, metres")
     p.add_argument("--out", required=True, metavar="ROOM.yaml", help="room.yaml to write")
@@ -70,10 +93,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_calibrate_room(args: argparse.Namespace) -> int:
+    from nlos_core.errors import UserError
     from rig.calibrate.room import board_pose_at, calibrate_room
 
     board_pose = board_pose_at(*args.board_at) if args.board_at is not None else None
     walking = _walking_area(args)
+    joint = bool(args.placement) or (args.points is not None and (args.board_pose or args.board_at is not None))
+    if args.refine_intrinsics and not joint:
+        raise UserError("--refine-intrinsics needs several sources (--placement ..., or --points with a board)")
+    if joint:
+        return _cmd_joint(args, board_pose, walking)
+    if args.source is None:
+        raise UserError("no ceiling image given: IMAGE_OR_VIDEO (with --board and a pose, or --points) or "
+                        "--placement IMAGE POSE.yaml")
     report = calibrate_room(
         Path(args.source), Path(args.intrinsics),
         board_path=Path(args.board) if args.board else None,
@@ -105,6 +137,73 @@ def cmd_calibrate_room(args: argparse.Namespace) -> int:
         print(f"  warning: {w}")
     if walking is None:
         print("  (no set-up check: give --session SESSION or --head-board FILE to check the walking area's view)")
+    return 0
+
+
+def _cmd_joint(args: argparse.Namespace, board_pose: object, walking: WalkingArea | None) -> int:
+    """The joint solve over every --placement (and IMAGE_OR_VIDEO with its pose, and --points)."""
+    import math
+
+    from calibration.room import RigidTransform
+    from calibration.room_joint import JointConfig
+    from nlos_core.errors import UserError
+    from rig.calibrate.room_joint import Placement, calibrate_room_joint
+
+    mm, deg = args.placement_sigma
+    for name, v in (("--placement-sigma MM", mm), ("--placement-sigma DEG", deg), ("--points-sigma", args.points_sigma)):
+        if not (math.isfinite(v) and v > 0):
+            raise UserError(f"{name} must be a positive number, got {v:g}")
+    placements = []
+    for items in args.placement:
+        if len(items) not in (2, 3):
+            raise UserError(f"--placement takes IMAGE POSE.yaml [BOARD.yaml], got {len(items)} value(s): {items}")
+        board = Path(items[2]) if len(items) == 3 else Path(args.board) if args.board else None
+        if board is None:
+            raise UserError(f"--placement {items[0]}: no board file: give --board FLOOR_BOARD.yaml or a third value")
+        placements.append(Placement(Path(items[0]), Path(items[1]), board))
+    if args.source is not None and (args.board_pose or board_pose is not None):
+        if not args.board:
+            raise UserError("IMAGE_OR_VIDEO with a board pose needs --board FLOOR_BOARD.yaml")
+        pose: Path | RigidTransform = Path(args.board_pose) if args.board_pose else board_pose  # type: ignore[assignment]
+        placements.insert(0, Placement(Path(args.source), pose, Path(args.board)))
+    cfg = JointConfig(sigma_m=mm / 1000.0, sigma_deg=deg, points_sigma_m=args.points_sigma / 1000.0,
+                      refine_intrinsics=args.refine_intrinsics)
+    report = calibrate_room_joint(
+        placements, Path(args.intrinsics), points_path=Path(args.points) if args.points else None,
+        room_size_m=(args.room_size[0], args.room_size[1]), out_path=Path(args.out), plot=not args.no_plot,
+        config=cfg, intrinsics_out=Path(args.intrinsics_out) if args.intrinsics_out else None, walking_area=walking)
+    res = report.result
+    x, y, z = res.T_room_from_cam.translation_m
+    used = [s for s in res.sources if s.used]
+    print(f"wrote {report.out_path} (joint: {sum(s.kind == 'placement' for s in used)} placement(s)"
+          f"{', measured points' if any(s.kind == 'points' for s in used) else ''}, "
+          f"{sum(s.points for s in used)} points)")
+    print(f"  residual     {res.residual_rms_px:.3f} px RMS, {res.residual_max_px:.3f} px max "
+          f"(pixel noise {res.pixel_sigma_px:.3f} px)")
+    print(f"  camera       x {x:.3f} m, y {y:.3f} m in the room, {z:.3f} m above the floor")
+    sx, sy, sz = res.position_std_mm
+    print(f"  uncertainty  camera centre +-{sx:.1f}, {sy:.1f}, {sz:.1f} mm; expected head-height error "
+          f"{report.expected_rms_mm:.2f} mm RMS, {report.expected_max_mm:.2f} mm max over the walking area")
+    for s in res.sources:
+        dev = ("" if s.deviation_mm is None else
+               f", {s.deviation_mm:.1f} mm / {s.deviation_deg:.2f} deg from its pose file" if s.kind == "placement"
+               else f", points moved {s.deviation_mm:.1f} mm RMS")
+        state = "used" if s.used else "REJECTED"
+        print(f"  {state:8s}     {s.name}: {s.points} points, {s.rms_px:.3f} px RMS{dev}")
+        if not s.used:
+            print(f"               {s.reason}")
+    if report.intrinsics_out is not None:
+        print(f"  intrinsics   refined, written to {report.intrinsics_out} (track with these)")
+    if report.suggestion is not None:
+        g = report.suggestion
+        print(f"  next         one more placement at x {g.x_m:.2f}, y {g.y_m:.2f} m would bring the expected error to "
+              f"{g.rms_mm:.2f} mm RMS, {g.max_mm:.2f} mm max")
+    if report.check_path is not None:
+        print(f"  check image  {report.check_path}")
+    for w in res.warnings:
+        print(f"  warning: {w}")
+    for w in report.setup_warnings:
+        print(f"  warning: {w}")
     return 0
 
 

@@ -108,6 +108,20 @@ def simulate_session(out_dir: Path, cfg: SimConfig, *, overwrite: bool = False, 
     return SimResult(out_dir, *result)
 
 
+def simulate_calibration(out_dir: Path, cfg: SimConfig) -> Path:
+    """Only a session's calibration inputs and truth (calibration/, truth/; no takes, no session.yaml) -> out_dir.
+
+    The same files, from the same generators, as :func:`simulate_session` writes there: for benchmarks of the
+    calibration alone.
+    """
+    out_dir = Path(out_dir)
+    scene_rng, calib_rng, _ = take_rngs(cfg)
+    scene = _build_scene(cfg, scene_rng)
+    _write_calibration(out_dir, scene, calib_rng, False)
+    write_yaml(out_dir / "truth" / "sim_config.yaml", cfg, header="Simulator configuration that wrote this.")
+    return out_dir
+
+
 def _simulate_into(tmp: Path, cfg: SimConfig, name: str, progress: bool
                    ) -> tuple[tuple[str, ...], tuple[int, ...], tuple[int, ...]]:
     """Write the whole session ``name`` into the folder ``tmp`` -> (take names, wall frames, ceiling frames)."""
