@@ -14,6 +14,7 @@ intrinsics) alone add, over the walking area at 1.7 m (RMS and max, mm), with th
 covariance (``calibration.room_joint.predict_room_position_std_mm``).
 
     PYTHONPATH=. python benchmarks/room_calibration.py --seeds 201 202 203 --placements 9
+    PYTHONPATH=. python benchmarks/room_calibration.py --seeds 201 202 203 --placements 9 --heights 0 1.0
 """
 
 from __future__ import annotations
@@ -82,8 +83,9 @@ def row(case: str, intr: str, cam_true: CameraIntrinsics, T_true: RigidTransform
             "head_max_mm": float(e.max()), "pred_rms_mm": pred}
 
 
-def run_seed(seed: int, n_max: int, work: Path, counts: list[int]) -> list[dict[str, object]]:
-    cfg = build_config("example", overrides={"seed": seed, "floor_placements": {"count": n_max}})
+def run_seed(seed: int, n_max: int, work: Path, counts: list[int], heights_m: list[float]) -> list[dict[str, object]]:
+    cfg = build_config("example", overrides={"seed": seed, "floor_placements": {"count": n_max,
+                                                                               "heights_m": heights_m}})
     folder = simulate_calibration(work / f"seed{seed}", cfg)
     cal, truth = folder / "calibration", folder / "truth"
     cam_true = load_camera_info(truth / "ceiling_camera_info.yaml")
@@ -145,6 +147,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[201, 202, 203])
     ap.add_argument("--placements", type=int, default=9, help="placements simulated per seed")
     ap.add_argument("--counts", type=int, nargs="+", default=[3, 6, 9], help="N of the joint solves")
+    ap.add_argument("--heights", type=float, nargs="+", default=[0.0],
+                    help="board heights above the floor, cycled over the placements (default: all on the floor)")
     ap.add_argument("--keep", type=Path, help="keep the simulated folders here")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -152,7 +156,8 @@ def main() -> None:
     all_rows = []
     try:
         for seed in args.seeds:
-            rows = run_seed(seed, args.placements, work, [c for c in args.counts if c <= args.placements])
+            rows = run_seed(seed, args.placements, work, [c for c in args.counts if c <= args.placements],
+                            args.heights)
             for r in rows:
                 r["seed"] = seed
             all_rows += rows

@@ -11,7 +11,7 @@ Sources, any mix (each named, for the report):
 Unknowns of the bundle (``scipy.optimize.least_squares``): the camera pose (a local rotation ``exp(d) R0`` and
 the camera centre ``t``), each placement's deviation from its tape-measured pose (a rotation vector and a
 translation, with Gaussian priors ``sigma_m`` / ``sigma_deg`` at zero), each measured point's deviation
-from its measured position (prior ``points_sigma_m``) and, optionally, the intrinsics (fx, fy, cx, cy, k1, k2,
+(no: a measured point's tape error, ``points_sigma_m``, weights its pixels instead) and, optionally, the intrinsics (fx, fy, cx, cy, k1, k2,
 p1, p2, k3) with a prior at the given values (their covariance where the camera_info gives one, else
 :data:`DEFAULT_INTRINSICS_SIGMA`). Pixel residuals are weighted by the pixel noise estimated from the data
 (so the covariance is the Jacobian's, scaled by the residual variance).
@@ -39,7 +39,7 @@ from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
-from scipy import optimize, stats
+from scipy import optimize, special
 
 from calibration.camera import CameraIntrinsics
 from calibration.room import RigidTransform, rotation_angle_deg
@@ -128,7 +128,7 @@ class JointConfig:
     @property
     def reject_chi2(self) -> float:
         """The leave-one-out chi-square (6 dof) above which a placement is rejected."""
-        return float(stats.chi2.isf(self.reject_p, 6))
+        return float(special.chdtri(6, self.reject_p))
 
 
 @dataclass(frozen=True)
@@ -232,17 +232,20 @@ def solve_room_joint(cam: CameraIntrinsics, boards: Sequence[BoardView], points:
     problem, x = _reestimate_sigma(problem, x)
 
     chi2: dict[int, float] = {}
+    rejected_chi2: dict[int, float] = {}
     reasons: dict[int, str] = {}
     warnings: list[str] = []
     while True:
         used = [i for i, a in enumerate(problem.active) if a]
         if len(used) < 2 or (len(used) < MIN_PLACEMENTS_TO_REJECT and not points):
             break
-        chi2 = {i: problem.leave_one_out_chi2(x, i) for i in used}
+        loo = {i: problem.leave_one_out(x, i) for i in used}
+        chi2 = {i: c for i, (c, _) in loo.items()}
         worst = max(used, key=lambda i: chi2[i])
         if chi2[worst] <= cfg.reject_chi2:
             break
-        dev = problem.placement_deviation(x, worst)
+        dev = loo[worst][1]
+        rejected_chi2[worst] = chi2[worst]
         reasons[worst] = (f"its tape-measured pose disagrees with the other sources: chi2 {chi2[worst]:.1f} > "
                           f"{cfg.reject_chi2:.1f} (6 dof, p < {cfg.reject_p:g}); the images put it "
                           f"{dev[0]:.1f} mm and {dev[1]:.2f} deg from its pose file")
@@ -252,13 +255,13 @@ def solve_room_joint(cam: CameraIntrinsics, boards: Sequence[BoardView], points:
         problem, x = _reestimate_sigma(problem, x)
     used = [i for i, a in enumerate(problem.active) if a]
     if len(used) == 2 and not points and boards:
-        c = problem.leave_one_out_chi2(x, used[0])
+        c = problem.leave_one_out(x, used[0])[0]
         chi2 = {used[0]: c, used[1]: c}
         if c > cfg.reject_chi2:
             warnings.append(f"the two placements {boards[used[0]].name} and {boards[used[1]].name} disagree "
                             f"(chi2 {c:.1f} > {cfg.reject_chi2:.1f}); with two, the wrong one cannot be told: "
                             f"add a third placement")
-    return problem.result(x, chi2, reasons, warnings)
+    return problem.result(x, {**rejected_chi2, **chi2}, reasons, warnings)
 
 
 def predict_room_position_std_mm(covariance: np.ndarray, cam: CameraIntrinsics, T_room_from_cam: RigidTransform,
@@ -426,7 +429,12 @@ class _Problem:
                                if intr_prior_cov is not None else None)
         self.off_boards = 6 + self.n_intr
         self.off_points = self.off_boards + 6 * len(boards)
-        self.n_point_params = 3 * sum(len(p.pixels_px) for p in points)
+        # Measured points are not unknowns (each would absorb its own pixels): their tape error enters as pixel
+        # noise instead, sigma_eff^2 = sigma_px^2 + (f / depth * points_sigma_m)^2, from the first pose's depths.
+        self.n_point_params = 0
+        self.point_px_per_m = np.concatenate(
+            [float(np.mean(np.diag(cam.K)[:2])) / np.maximum(T0.inverse().apply(p.points_room_m)[:, 2], 0.1)
+             for p in points]) if points else np.zeros(0)
         self.n = self.off_points + self.n_point_params
         self.R0_boards = [v.T_room_from_board.rotation for v in boards]
         self.prior_sigma = cfg.prior_sigma()
@@ -467,12 +475,8 @@ class _Problem:
         return RigidTransform(_exp(x[o:o + 3]) @ self.R0_boards[i], prior.translation_m + x[o + 3:o + 6])
 
     def point_shifts(self, x: np.ndarray) -> list[np.ndarray]:
-        out, o = [], self.off_points
-        for p in self.points:
-            n = len(p.pixels_px)
-            out.append(x[o:o + 3 * n].reshape(n, 3))
-            o += 3 * n
-        return out
+        """Measured points are held where measured: zero shifts (N, 3) per set."""
+        return [np.zeros((len(p.pixels_px), 3)) for p in self.points]
 
     # -- residuals
     def image_residuals(self, x: np.ndarray) -> list[np.ndarray]:
@@ -516,7 +520,12 @@ class _Problem:
         return np.asarray(px.reshape(-1, 2) - np.concatenate(obs))
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
-        parts = [self._pixel_residuals(x).ravel() / self.sigma_px]
+        r = self._pixel_residuals(x)
+        n_pts = len(self.point_px_per_m)
+        w = np.full(len(r), self.sigma_px)
+        if n_pts:
+            w[len(r) - n_pts:] = np.hypot(self.sigma_px, self.point_px_per_m * self.cfg.points_sigma_m)
+        parts = [(r / w[:, None]).ravel()]
         for i, a in enumerate(self.active):
             if a and i != self.drop_prior:
                 o = self.off_boards + 6 * i
@@ -569,7 +578,7 @@ class _Problem:
     def covariance(self, x: np.ndarray) -> np.ndarray:
         """(F, F) covariance of the free parameters at ``x`` (pixels weighted by ``sigma_px``)."""
         H, _ = self.information(x)
-        return np.linalg.pinv(H, rcond=1e-12, hermitian=True)
+        return _inv_psd(H)
 
     def covariance_with_candidate(self, x: np.ndarray, H: np.ndarray, view: BoardView) -> np.ndarray:
         """(6, 6) pose covariance (rvec chart) with one more placement ``view`` (tape prior) added."""
@@ -592,7 +601,7 @@ class _Problem:
         Hn[:F, :F] = H
         glob = np.r_[np.arange(n_glob), F + np.arange(6)]
         Hn[np.ix_(glob, glob)] += Jc.T @ Jc
-        cov = np.linalg.pinv(Hn, rcond=1e-12, hermitian=True)[:6, :6]
+        cov = _inv_psd(Hn)[:6, :6]
         R = _exp(x[:3]) @ self.T0.rotation
         return covariance_in_rvec_chart(R, cov)
 
@@ -601,8 +610,11 @@ class _Problem:
         o = self.off_boards + 6 * i
         return 1000.0 * float(np.linalg.norm(x[o + 3:o + 6])), math.degrees(float(np.linalg.norm(x[o:o + 3])))
 
-    def leave_one_out_chi2(self, x: np.ndarray, i: int) -> float:
-        """Placement ``i``'s tape-measured pose against where the other sources and its image put it (6 dof)."""
+    def leave_one_out(self, x: np.ndarray, i: int) -> tuple[float, tuple[float, float]]:
+        """Placement ``i``'s tape-measured pose against where the other sources and its image put it.
+
+        -> (chi-square, 6 dof; (mm, deg) from its pose file to where the others put it).
+        """
         loo = _Problem(self.cam, self.boards, self.points, self.cfg, self.intr_prior_cov, self.sigma_px, self.T0,
                        self.active, drop_prior=i)
         xl = loo.solve(x)
@@ -614,7 +626,7 @@ class _Problem:
         sel = idx[o:o + 6]
         d = xl[o:o + 6]
         S = cov[np.ix_(sel, sel)] + np.diag(self.prior_sigma**2)
-        return float(d @ np.linalg.solve(S, d))
+        return float(d @ np.linalg.solve(S, d)), loo.placement_deviation(xl, i)
 
     def result(self, x: np.ndarray, chi2: dict[int, float], reasons: dict[int, str], warnings: list[str]
                ) -> JointResult:
@@ -649,12 +661,18 @@ class _Problem:
 
 def _reestimate_sigma(problem: _Problem, x: np.ndarray) -> tuple[_Problem, np.ndarray]:
     """Pixel noise from the residuals (degrees of freedom: corners less the pose each view fits), then re-solve."""
-    res = [r for r in problem.image_residuals(x) if len(r)]
-    n = sum(2 * len(r) for r in res)
     n_views = sum(problem.active)
+    all_res = problem.image_residuals(x)
+    # The board corners' residuals tell the detection noise; measured points' also carry the tape's error.
+    res = [r for r in (all_res[:len(problem.boards)] if n_views else all_res) if len(r)]
+    n = sum(2 * len(r) for r in res)
     dof = n - 6 * n_views - problem.n_intr - (6 if not n_views else 0)
     ss = sum(float(np.sum(r**2)) for r in res)
     sigma = max(problem.cfg.min_pixel_sigma_px, math.sqrt(ss / max(dof, 1)))
+    if not n_views:
+        # Points alone: the whole residual is pixel noise plus the points' tape error; solve for the pixel part.
+        tape = float(np.mean((problem.point_px_per_m * problem.cfg.points_sigma_m) ** 2))
+        sigma = max(problem.cfg.min_pixel_sigma_px, math.sqrt(max(ss / max(dof, 1) - tape, 0.0)))
     if abs(sigma - problem.sigma_px) < 0.05 * problem.sigma_px:
         return problem, x
     p = problem.with_sigma(sigma)
@@ -777,6 +795,14 @@ def _reintersect(cam: CameraIntrinsics, rvec: np.ndarray, t: np.ndarray, px: np.
         s = (z_m - t[2]) / rays[:, 2]
     s = np.where(np.all(np.isfinite(px), axis=1) & (np.abs(rays[:, 2]) > 1e-12) & (s > 0), s, np.nan)
     return t + s[:, None] * rays
+
+
+def _inv_psd(H: np.ndarray) -> np.ndarray:
+    """(F, F) information matrix -> its inverse (LU; the pseudo-inverse only where singular: LU is far faster)."""
+    try:
+        return np.asarray(np.linalg.inv(H))
+    except np.linalg.LinAlgError:
+        return np.asarray(np.linalg.pinv(H, rcond=1e-12))
 
 
 def _central_jacobian(fun: Callable[[np.ndarray], np.ndarray], x: np.ndarray, step: float = 1e-7) -> np.ndarray:

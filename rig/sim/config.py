@@ -61,9 +61,13 @@ class FloorPlacementConfig:
     as ``calibration/floor_placements/placementNN.png`` with ``placementNN_pose.yaml``, whose pose is the true
     one plus tape-measure noise (``sigma_m`` on x and y, ``sigma_deg`` on the yaw; the floor is flat and level);
     the true poses go to ``truth/floor_placements.yaml``. 0: none (the single floor_board.png only).
+    ``heights_m``: the board's height above the floor, cycled over the placements (a board on a table or stand of
+    measured height, level: it tells the focal length from the camera's height, which floor boards cannot).
     """
 
     count: int = field(default=6, metadata=check(lambda v: 0 <= v <= 50, "0..50"))
+    heights_m: tuple[float, ...] = field(default=(0.0,), metadata=check(
+        lambda v: len(v) >= 1 and all(0.0 <= h <= 2.0 for h in v), "one or more heights 0..2 m"))
     sigma_m: float = field(default=0.002, metadata=non_negative())
     sigma_deg: float = field(default=0.3, metadata=non_negative())
 

@@ -226,13 +226,15 @@ def plan_floor_placements(cfg: SimConfig, cam: CameraIntrinsics, T_room_from_cam
     outline = np.array([[u0, v0, 0.0], [u1, v0, 0.0], [u1, v1, 0.0], [u0, v1, 0.0]])
     centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
     poses = []
-    for c, r in cells:
+    heights = cfg.floor_placements.heights_m
+    for k, (c, r) in enumerate(cells):
+        z = float(heights[k % len(heights)])
         cw, ch = (x1 - x0) / cols, (y1 - y0) / rows
         target = np.array([x0 + (c + 0.5 + rng.uniform(-0.2, 0.2)) * cw, y0 + (r + 0.5 + rng.uniform(-0.2, 0.2)) * ch])
         yaw = float(rng.uniform(-0.4, 0.4))
         for pull in np.linspace(0.0, 1.0, 21):
             xy = target + pull * (centre - target)
-            T = RigidTransform(rotation_from_rpy(0.0, 0.0, yaw), np.array([xy[0], xy[1], 0.0]))
+            T = RigidTransform(rotation_from_rpy(0.0, 0.0, yaw), np.array([xy[0], xy[1], z]))
             px = project_room_points(cam, T_room_from_cam, T.apply(outline))
             if (np.all(np.isfinite(px)) and np.all(px >= margin_px) and np.all(px[:, 0] <= cam.width_px - 1 - margin_px)
                     and np.all(px[:, 1] <= cam.height_px - 1 - margin_px)):
@@ -246,11 +248,15 @@ def plan_floor_placements(cfg: SimConfig, cam: CameraIntrinsics, T_room_from_cam
 
 def tape_measured(T_room_from_board: RigidTransform, rng: np.random.Generator, sigma_m: float,
                   sigma_deg: float) -> RigidTransform:
-    """A board pose as a tape measures it: x, y off by N(0, sigma_m), the yaw by N(0, sigma_deg); still flat."""
+    """A board pose as a tape measures it: x, y off by N(0, sigma_m), the yaw by N(0, sigma_deg); still level.
+
+    A board above the floor (on a table or stand) also has its measured height off by N(0, sigma_m / 2).
+    """
     yaw = float(np.arctan2(T_room_from_board.rotation[1, 0], T_room_from_board.rotation[0, 0]))
     t = T_room_from_board.translation_m
-    return RigidTransform(rotation_from_rpy(0.0, 0.0, yaw + np.radians(rng.normal(0.0, sigma_deg))),
-                          np.array([t[0] + rng.normal(0.0, sigma_m), t[1] + rng.normal(0.0, sigma_m), t[2]]))
+    dx, dy, dyaw = rng.normal(0.0, sigma_m), rng.normal(0.0, sigma_m), np.radians(rng.normal(0.0, sigma_deg))
+    dz = rng.normal(0.0, sigma_m / 2) if t[2] > 0 else 0.0
+    return RigidTransform(rotation_from_rpy(0.0, 0.0, yaw + dyaw), np.array([t[0] + dx, t[1] + dy, t[2] + dz]))
 
 
 def _write_floor_placements(root: Path, scene: _Scene, board: MarkerBoard) -> None:
