@@ -29,7 +29,8 @@ _EPILOG = textwrap.dedent("""\
 
     several sources (a joint solve): --placement IMAGE POSE.yaml [BOARD.yaml], repeated, for a board moved
     over the floor (or several boards, or a larger one), each pose measured with a tape; --points may join
-    them, and IMAGE_OR_VIDEO with --board-pose/--board-at counts as one more placement. One bundle solves the
+    them, and IMAGE_OR_VIDEO with --board-pose/--board-at counts as one more placement (with --placement
+    only: without it, the single-source rules above hold). One bundle solves the
     camera pose with every placement's pose as an unknown held near its pose file (--placement-sigma); a
     placement whose pose file disagrees with the others (leave-one-out chi-square, 6 dof, p < 0.001) is
     rejected and named (3 placements or more are needed to tell which). room.yaml then adds sources,
@@ -98,9 +99,10 @@ def cmd_calibrate_room(args: argparse.Namespace) -> int:
 
     board_pose = board_pose_at(*args.board_at) if args.board_at is not None else None
     walking = _walking_area(args)
-    joint = bool(args.placement) or (args.points is not None and (args.board_pose or args.board_at is not None))
+    # Several sources only with --placement: a board pose with --points alone stays refused, as before.
+    joint = bool(args.placement)
     if args.refine_intrinsics and not joint:
-        raise UserError("--refine-intrinsics needs several sources (--placement ..., or --points with a board)")
+        raise UserError("--refine-intrinsics needs the joint solve: give the sources as --placement IMAGE POSE.yaml")
     if joint:
         return _cmd_joint(args, board_pose, walking)
     if args.source is None:
