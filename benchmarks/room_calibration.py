@@ -32,11 +32,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from calibration.boards import load_board  # noqa: E402
-from calibration.camera import CameraIntrinsics, load_camera_info  # noqa: E402
-from calibration.detect import MarkerDetector, board_object_points  # noqa: E402
-from calibration.room import RigidTransform, load_room, load_transform  # noqa: E402
-from calibration.room_joint import (  # noqa: E402
+from calibration.boards import load_board
+from calibration.camera import CameraIntrinsics, load_camera_info
+from calibration.detect import MarkerDetector, board_object_points
+from calibration.room import RigidTransform, load_room, load_transform
+from calibration.room_joint import (
     BoardView,
     JointConfig,
     head_height_error_mm,
@@ -44,12 +44,12 @@ from calibration.room_joint import (  # noqa: E402
     predict_room_position_std_mm,
     solve_room_joint,
 )
-from calibration.room_pose import pose_from_board  # noqa: E402
-from nlos_core.config import read_yaml_mapping  # noqa: E402
-from rig.calibrate.intrinsics import calibrate_intrinsics  # noqa: E402
-from rig.session.manifest import default_walking_area_m  # noqa: E402
-from rig.sim.config import build_config  # noqa: E402
-from rig.sim.session import simulate_calibration  # noqa: E402
+from calibration.room_pose import pose_from_board
+from nlos_core.config import read_yaml_mapping
+from rig.calibrate.intrinsics import calibrate_intrinsics
+from rig.session.manifest import default_walking_area_m
+from rig.sim.config import build_config
+from rig.sim.session import simulate_calibration
 
 
 def head_grid(room_size_m: tuple[float, float], height_m: float = 1.7, step_m: float = 0.1) -> np.ndarray:
@@ -65,8 +65,7 @@ def views_of(folder: Path, board_path: Path, cam: CameraIntrinsics, n: int) -> l
     det = MarkerDetector(board)
     out = []
     for k in range(1, n + 1):
-        image = cv2.imread(str(folder / f"placement{k:02d}.png"))
-        d = det.detect(image)
+        d = det.detect(np.asarray(cv2.imread(str(folder / f"placement{k:02d}.png"))))
         T = load_transform(folder / f"placement{k:02d}_pose.yaml", "board_to_room")
         out.append(BoardView(f"placement{k:02d}", board_object_points(board, d.ids).reshape(-1, 3),
                              d.corners_px.reshape(-1, 2), T))
@@ -79,7 +78,8 @@ def row(case: str, intr: str, cam_true: CameraIntrinsics, T_true: RigidTransform
     e = head_height_error_mm(cam_true, T_true, cam, T, heads)
     pred = (float(np.sqrt(np.nanmean(predict_room_position_std_mm(cov, cam, T, heads) ** 2)))
             if cov is not None else float("nan"))
-    return {"case": case, "intrinsics": intr, "cam_mm": mm, "cam_deg": deg, "head_rms_mm": float(np.sqrt(np.mean(e**2))),
+    return {"case": case, "intrinsics": intr, "cam_mm": mm, "cam_deg": deg,
+            "head_rms_mm": float(np.sqrt(np.mean(e**2))),
             "head_max_mm": float(e.max()), "pred_rms_mm": pred}
 
 
@@ -99,15 +99,15 @@ def run_seed(seed: int, n_max: int, work: Path, counts: list[int], heights_m: li
     rows: list[dict[str, object]] = []
     board = load_board(cal / "floor_board.yaml")
     for intr, cam in (("computed", cam_comp), ("true", cam_true)):
-        det = MarkerDetector(board).detect(cv2.imread(str(cal / "floor_board.png")))
+        det = MarkerDetector(board).detect(np.asarray(cv2.imread(str(cal / "floor_board.png"))))
         T_b = load_transform(cal / "floor_board_pose.yaml", "board_to_room")
         single = pose_from_board(cam, board, det, T_b)
         rows.append(row("single (exact pose)", intr, cam_true, T_true, cam, single.T_room_from_cam, heads, None))
         views = views_of(cal / "floor_placements", cal / "floor_board.yaml", cam, n_max)
         singles = [row("single placement", intr, cam_true, T_true, cam, r.T_room_from_cam, heads, r.covariance)
                    for r in (solve_room_joint(cam, [v]) for v in views)]
-        rows.append({k: (float(np.median([s[k] for s in singles])) if isinstance(singles[0][k], float) else singles[0][k])
-                     for k in singles[0]})
+        rows.append({k: (float(np.median([float(s[k]) for s in singles]))  # type: ignore[arg-type]
+                         if isinstance(singles[0][k], float) else singles[0][k]) for k in singles[0]})
         for n in counts:
             r = solve_room_joint(cam, views[:n])
             rows.append(row(f"joint {n}", intr, cam_true, T_true, r.cam, r.T_room_from_cam, heads, r.covariance))
@@ -174,7 +174,8 @@ def main() -> None:
         print(f"| {case} | {intr} | {med[0]:.1f} | {med[1]:.3f} | {med[2]:.2f} | {med[3]:.2f} | {med[4]:.2f} |")
     print(f"\n(medians over seeds {args.seeds}; per seed:)")
     for r in all_rows:
-        print(f"  seed {r['seed']} {r['case']:22s} {r['intrinsics']:9s} cam {r['cam_mm']:6.1f} mm {r['cam_deg']:.3f} deg"
+        print(f"  seed {r['seed']} {r['case']:22s} {r['intrinsics']:9s} cam {r['cam_mm']:6.1f} mm "
+              f"{r['cam_deg']:.3f} deg"
               f"  head {r['head_rms_mm']:6.2f} RMS {r['head_max_mm']:6.2f} max  predicted {r['pred_rms_mm']:.2f}")
 
 

@@ -10,10 +10,11 @@ Sources, any mix (each named, for the report):
 
 Unknowns of the bundle (``scipy.optimize.least_squares``): the camera pose (a local rotation ``exp(d) R0`` and
 the camera centre ``t``), each placement's deviation from its tape-measured pose (a rotation vector and a
-translation, with Gaussian priors ``sigma_m`` / ``sigma_deg`` at zero), each measured point's deviation
-(no: a measured point's tape error, ``points_sigma_m``, weights its pixels instead) and, optionally, the intrinsics (fx, fy, cx, cy, k1, k2,
-p1, p2, k3) with a prior at the given values (their covariance where the camera_info gives one, else
-:data:`DEFAULT_INTRINSICS_SIGMA`). Pixel residuals are weighted by the pixel noise estimated from the data
+translation, with Gaussian priors at zero: ``sigma_m`` on x, y, ``sigma_deg`` on the yaw, the floor's flatness
+on z and the tilt) and, optionally, the intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, k3) with a prior at
+the given values (their covariance where the camera_info gives one, else
+:data:`DEFAULT_INTRINSICS_SIGMA`). A measured point is no unknown: its tape error (``points_sigma_m``)
+weights its pixels instead. Pixel residuals are weighted by the pixel noise estimated from the data
 (so the covariance is the Jacobian's, scaled by the residual variance).
 
 Outliers: a first solve with a robust loss (soft L1 at 3 sigma) keeps one bad placement from dragging the
@@ -114,7 +115,8 @@ class JointConfig:
     robust_scale: float = 3.0
 
     def __post_init__(self) -> None:
-        for name in ("sigma_m", "sigma_deg", "floor_sigma_m", "floor_tilt_sigma_deg", "points_sigma_m", "min_pixel_sigma_px", "robust_scale"):
+        for name in ("sigma_m", "sigma_deg", "floor_sigma_m", "floor_tilt_sigma_deg", "points_sigma_m",
+                     "min_pixel_sigma_px", "robust_scale"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name} must be a positive number, got {getattr(self, name)}")
         if not 0.0 < self.reject_p < 1.0:

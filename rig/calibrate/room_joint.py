@@ -183,7 +183,8 @@ def calibrate_room_joint(placements: list[Placement], intrinsics_path: Path, *, 
     coverage: tuple[Coverage, ...] = ()
     setup_warnings: list[str] = []
     if walking_area is not None:
-        coverage, setup_warnings = _setup_check(result.cam, T, (W, D), walking_area, load_board(walking_area.head_board))
+        head_board = load_board(walking_area.head_board)
+        coverage, setup_warnings = _setup_check(result.cam, T, (W, D), walking_area, head_board)
         for w in setup_warnings:
             log.warning("%s", w)
     png = _check_png(result, views, images, (W, D)) if plot and images else None
@@ -329,7 +330,7 @@ def _check_png(result: JointResult, views: list[BoardView], images: list[np.ndar
 
 
 def _grid(lo: float, hi: float, edges: bool = False) -> np.ndarray:
-    n = max(1, int(math.floor((hi - lo) / GRID_STEP_M + 1e-9)))
+    n = max(1, math.floor((hi - lo) / GRID_STEP_M + 1e-9))
     if edges:
         return np.linspace(lo, hi, n + 1)
     return lo + GRID_STEP_M * (np.arange(n) + 0.5) * (hi - lo) / (n * GRID_STEP_M)

@@ -152,7 +152,8 @@ def _cmd_joint(args: argparse.Namespace, board_pose: object, walking: WalkingAre
     from rig.calibrate.room_joint import Placement, calibrate_room_joint
 
     mm, deg = args.placement_sigma
-    for name, v in (("--placement-sigma MM", mm), ("--placement-sigma DEG", deg), ("--points-sigma", args.points_sigma)):
+    for name, v in (("--placement-sigma MM", mm), ("--placement-sigma DEG", deg),
+                    ("--points-sigma", args.points_sigma)):
         if not (math.isfinite(v) and v > 0):
             raise UserError(f"{name} must be a positive number, got {v:g}")
     placements = []

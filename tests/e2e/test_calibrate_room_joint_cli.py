@@ -79,7 +79,7 @@ def test_wrong_placement_is_rejected_and_named(sim_cal: Path, tmp_path: Path,
     cal, out = sim_cal / "calibration", tmp_path / "out" / "room.yaml"
     T = load_transform(cal / "floor_placements" / "placement02_pose.yaml", "board_to_room")
     bad = tmp_path / "placement02_pose.yaml"
-    save_transform(bad, "board_to_room", RigidTransform(T.rotation, T.translation_m + [0.05, 0.0, 0.0]))
+    save_transform(bad, "board_to_room", RigidTransform(T.rotation, T.translation_m + np.array([0.05, 0.0, 0.0])))
     code, stdout, stderr = run(capsys, *joint_args(cal, {2: bad}), "--out", out)
     assert code == 0, stderr
     image = str(cal / "floor_placements" / "placement02.png")

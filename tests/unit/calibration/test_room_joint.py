@@ -32,7 +32,7 @@ PLACES = [(0.6, 0.5), (1.5, 0.5), (2.4, 0.5), (0.6, 1.8), (1.5, 1.8), (2.4, 1.8)
 
 
 def view(rng: np.random.Generator, name: str, x: float, y: float, *, off_m: float = 0.0) -> BoardView:
-    """The board at (x, y), seen with 0.1 px noise; its pose file tape-measured (2 mm, 0.3 deg) and ``off_m`` off in x."""
+    """The board at (x, y), seen with 0.1 px noise; its pose tape-measured (2 mm, 0.3 deg) and ``off_m`` off in x."""
     yaw = float(rng.uniform(-0.4, 0.4))
     T = RigidTransform(rotation_from_rpy(0, 0, yaw), np.array([x, y, 0.0]))
     px = project_points(CAM, T_TRUE, T.apply(OBJ)) + rng.normal(0.0, 0.1, (len(OBJ), 2))
