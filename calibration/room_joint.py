@@ -167,7 +167,8 @@ class JointResult:
     Attributes:
         T_room_from_cam: camera frame -> room frame.
         cam: the intrinsics used (refined with ``refine_intrinsics``, else the given ones).
-        covariance: (6, 6) over (rotation vector of T_room_from_cam.rotation rad, translation m).
+        covariance: (6, 6) over (rotation vector of T_room_from_cam.rotation rad, translation m), given the
+            intrinsics (with refinement: given the refined ones, whose own covariance is ``intrinsics_covariance``).
         pixel_sigma_px: the pixel noise the residuals give (weights the pixels).
         residual_rms_px, residual_max_px: over all points used.
         sources: one report per source, in the order given.
@@ -603,7 +604,7 @@ class _Problem:
         Hn[:F, :F] = H
         glob = np.r_[np.arange(n_glob), F + np.arange(6)]
         Hn[np.ix_(glob, glob)] += Jc.T @ Jc
-        cov = _inv_psd(Hn)[:6, :6]
+        cov = _inv_psd(_without_intrinsics(Hn, self.n_intr))[:6, :6]
         R = _exp(x[:3]) @ self.T0.rotation
         return covariance_in_rvec_chart(R, cov)
 
@@ -635,10 +636,12 @@ class _Problem:
         self.final_x = x
         rvec, t, cam = self.camera(x)
         R = _rodrigues(rvec)
-        cov_free = self.covariance(x)
-        cov_local = cov_free[:6, :6]
+        H, _ = self.information(x)
+        intr_cov = _inv_psd(H)[6:15, 6:15].copy() if self.n_intr else None
+        # The pose's covariance given the intrinsics (their own uncertainty is reported apart, and an error
+        # budget adds it): f and the camera height trade off along the floor, which the marginal would mix in.
+        cov_local = _inv_psd(_without_intrinsics(H, self.n_intr))[:6, :6]
         cov = covariance_in_rvec_chart(R, cov_local)
-        intr_cov = cov_free[6:15, 6:15].copy() if self.n_intr else None
         res = self.image_residuals(x)
         sources: list[SourceReport] = []
         for i, v in enumerate(self.boards):
@@ -797,6 +800,14 @@ def _reintersect(cam: CameraIntrinsics, rvec: np.ndarray, t: np.ndarray, px: np.
         s = (z_m - t[2]) / rays[:, 2]
     s = np.where(np.all(np.isfinite(px), axis=1) & (np.abs(rays[:, 2]) > 1e-12) & (s > 0), s, np.nan)
     return t + s[:, None] * rays
+
+
+def _without_intrinsics(H: np.ndarray, n_intr: int) -> np.ndarray:
+    """(F, F) information over (pose 6, intrinsics n_intr, rest) -> the same without the intrinsics."""
+    if not n_intr:
+        return H
+    keep = np.r_[np.arange(6), np.arange(6 + n_intr, H.shape[0])]
+    return H[np.ix_(keep, keep)]
 
 
 def _inv_psd(H: np.ndarray) -> np.ndarray:
