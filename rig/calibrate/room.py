@@ -63,7 +63,15 @@ from calibration.coverage import (
 )
 from calibration.detect import DetectorConfig, MarkerDetections, MarkerDetector, board_object_points, to_gray
 from calibration.room import RigidTransform, RoomCalibration, load_transform, rotation_from_rpy, save_room
-from calibration.room_joint import BoardView, JointRoomError, PointsView, solve_room_joint
+from calibration.room_joint import (
+    BoardView,
+    JointResult,
+    JointRoomError,
+    PointsView,
+    predict_room_position_std_mm,
+    solve_room_joint,
+    suggest_next_placement,
+)
 from calibration.room_pose import (
     RoomPoseConfig,
     RoomPoseError,
@@ -276,6 +284,73 @@ def calibrate_room(source: Path, intrinsics_path: Path, *, board_path: Path | No
     return RoomCalibReport(room, pose, method, out_path, check_path, frames_used, coverage, tuple(setup_warnings))
 
 
+#: Grid step of the candidate placements and of the head-height points the error is predicted at, m.
+GRID_STEP_M = 0.25
+
+
+def joint_extras(result: JointResult, head_pts: np.ndarray, head_height_m: float, room_size_m: tuple[float, float],
+                 board: MarkerBoard | None) -> dict[str, Any]:
+    """-> room.yaml's ``residuals``, ``camera_to_room_covariance``, ``expected_head_error_mm``, ``next_placement``."""
+    std = predict_room_position_std_mm(result.covariance, result.cam, result.T_room_from_cam, head_pts)
+    ok = np.isfinite(std)
+    rms = float(np.sqrt(np.mean(std[ok] ** 2))) if np.any(ok) else float("nan")
+    worst = float(np.max(std[ok])) if np.any(ok) else float("nan")
+    per_source = []
+    for s in result.sources:
+        row: dict[str, Any] = {"name": s.name, "kind": s.kind, "used": s.used, "points": s.points,
+                               "rms_px": _r(s.rms_px, 4)}
+        if s.deviation_mm is not None:
+            row["deviation_from_measured_mm"] = _r(s.deviation_mm, 2)
+        if s.deviation_deg is not None:
+            row["deviation_from_measured_deg"] = _r(s.deviation_deg, 3)
+        if s.chi2 is not None:
+            row["leave_one_out_chi2"] = _r(s.chi2, 2)
+        if s.reason:
+            row["rejected_because"] = s.reason
+        per_source.append(row)
+    out: dict[str, Any] = {
+        "residuals": {"pixel_sigma_px": _r(result.pixel_sigma_px, 4), "rms_px": _r(result.residual_rms_px, 4),
+                      "max_px": _r(result.residual_max_px, 4), "per_source": per_source},
+        "camera_to_room_covariance": [[float(v) for v in row] for row in result.covariance],
+        "expected_head_error_mm": {"rms": _r(rms, 3), "max": _r(worst, 3), "head_height_m": head_height_m,
+                                   "note": "from camera_to_room_covariance alone, over the walking area"},
+    }
+    if board is not None:
+        W, D = room_size_m
+        # Candidates whose board (with its paper) lies wholly inside the room.
+        u0, u1, v0, v1 = board.extent_m(0.03)
+        r = float(np.hypot(max(abs(u0), abs(u1)), max(abs(v0), abs(v1))))
+        xs, ys = _grid(r, W - r, edges=True), _grid(r, D - r, edges=True)
+        candidates = np.array([[x, y, 0.0] for x in xs for y in ys])
+        obj = board_object_points(board, board.ids).reshape(-1, 3)
+        sug = suggest_next_placement(result, obj, candidates, head_pts)
+        if sug is not None:
+            out["next_placement"] = {"x_m": round(sug.x_m, 3), "y_m": round(sug.y_m, 3),
+                                     "expected_rms_mm": _r(sug.rms_mm, 3), "expected_max_mm": _r(sug.max_mm, 3)}
+    return out
+
+
+def head_points(room_size_m: tuple[float, float], walking_area: Any = None) -> tuple[np.ndarray, float]:
+    """-> ((P, 3) room points over the walking area at head height, GRID_STEP_M apart; the head height used)."""
+    area = getattr(walking_area, "area_m", None) or default_walking_area_m(room_size_m)
+    heights = getattr(walking_area, "head_heights_m", None) or (DEFAULT_HEAD_HEIGHT_M,)
+    h = float(max(heights))
+    x0, y0, x1, y1 = area
+    return np.array([[x, y, h] for x in _grid(x0, x1, edges=True) for y in _grid(y0, y1, edges=True)]), h
+
+
+def _grid(lo: float, hi: float, edges: bool = False) -> np.ndarray:
+    n = max(1, math.floor((hi - lo) / GRID_STEP_M + 1e-9))
+    if edges:
+        return np.linspace(lo, hi, n + 1)
+    return lo + GRID_STEP_M * (np.arange(n) + 0.5) * (hi - lo) / (n * GRID_STEP_M)
+
+
+def _r(v: float | None, nd: int) -> float | None:
+    return None if v is None or not math.isfinite(v) else round(float(v), nd)
+
+
+
 def _single_source_extras(cam: CameraIntrinsics, pose: RoomPoseResult, view: BoardView | PointsView, source: Path,
                           points_path: Path | None, board_path: Path | None, board_pose_path: Path | None,
                           intrinsics_path: Path, room_size_m: tuple[float, float],
@@ -287,7 +362,6 @@ def _single_source_extras(cam: CameraIntrinsics, pose: RoomPoseResult, view: Boa
     against.
     """
     from nlos_core.digest import file_digest
-    from rig.calibrate.room_joint import head_points, joint_extras
 
     method = "points" if isinstance(view, PointsView) else "board"
     name = view.name
@@ -678,5 +752,6 @@ def draw_walking_area(canvas: np.ndarray, image_width_px: int, cam: CameraIntrin
         cv2.putText(canvas, text, (8, top + 20 + 20 * k), font, size, (255, 255, 255), 1, cv2.LINE_AA)
 
 
-__all__ = ["FloorPoints", "RoomCalibReport", "WalkingArea", "board_pose_at", "calibrate_room", "draw_check_image",
-           "draw_walking_area", "load_floor_points", "survey_markers"]
+__all__ = ["GRID_STEP_M", "FloorPoints", "RoomCalibReport", "WalkingArea", "board_pose_at", "calibrate_room",
+           "draw_check_image", "draw_walking_area", "head_points", "joint_extras", "load_floor_points",
+           "survey_markers"]

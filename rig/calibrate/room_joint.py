@@ -13,7 +13,8 @@ file), ``camera_to_room_covariance`` (6x6: rotation vector rad, translation m), 
 (the pose's predicted position error at head height over the walking area) and ``next_placement`` (where one
 more board would lower that most).
 
-:func:`joint_extras` gives the same keys for the single-source invocation, whose pose is unchanged.
+:func:`rig.calibrate.room.joint_extras` gives the same keys for the single-source invocation too (whose pose is
+unchanged).
 """
 
 from __future__ import annotations
@@ -41,19 +42,13 @@ from calibration.room_joint import (
     JointRoomError,
     PlacementSuggestion,
     PointsView,
-    predict_room_position_std_mm,
-    suggest_next_placement,
 )
 from calibration.room_pose import camera_tilt_deg
 from nlos_core.atomic import atomic_write
 from nlos_core.digest import file_digest
 from nlos_core.errors import FormatError, MediaError, UserError
-from rig.session.manifest import DEFAULT_HEAD_HEIGHT_M, default_walking_area_m
 
 log = logging.getLogger(__name__)
-
-#: Grid step of the candidate placements and of the head-height points the error is predicted at, m.
-GRID_STEP_M = 0.25
 
 
 @dataclass(frozen=True)
@@ -107,7 +102,15 @@ def calibrate_room_joint(placements: list[Placement], intrinsics_path: Path, *, 
     refined intrinsics are written to ``intrinsics_out`` (required then). Raises UserError (FormatError for a
     malformed file) for every user mistake; nothing is written then.
     """
-    from rig.calibrate.room import _check_room_size, _detect, _not_found_message, _setup_check, load_floor_points
+    from rig.calibrate.room import (
+        _check_room_size,
+        _detect,
+        _not_found_message,
+        _setup_check,
+        head_points,
+        joint_extras,
+        load_floor_points,
+    )
 
     cfg = config or JointConfig()
     out_path, intrinsics_path = Path(out_path), Path(intrinsics_path)
@@ -215,63 +218,12 @@ def _solve(cam: CameraIntrinsics, views: list[BoardView], points: list[PointsVie
     return solve_room_joint(cam, views, points, config=cfg, intrinsics_covariance=intr_cov)
 
 
-def joint_extras(result: JointResult, head_pts: np.ndarray, head_height_m: float, room_size_m: tuple[float, float],
-                 board: MarkerBoard | None) -> dict[str, Any]:
-    """-> room.yaml's ``residuals``, ``camera_to_room_covariance``, ``expected_head_error_mm``, ``next_placement``."""
-    std = predict_room_position_std_mm(result.covariance, result.cam, result.T_room_from_cam, head_pts)
-    ok = np.isfinite(std)
-    rms = float(np.sqrt(np.mean(std[ok] ** 2))) if np.any(ok) else float("nan")
-    worst = float(np.max(std[ok])) if np.any(ok) else float("nan")
-    per_source = []
-    for s in result.sources:
-        row: dict[str, Any] = {"name": s.name, "kind": s.kind, "used": s.used, "points": s.points,
-                               "rms_px": _r(s.rms_px, 4)}
-        if s.deviation_mm is not None:
-            row["deviation_from_measured_mm"] = _r(s.deviation_mm, 2)
-        if s.deviation_deg is not None:
-            row["deviation_from_measured_deg"] = _r(s.deviation_deg, 3)
-        if s.chi2 is not None:
-            row["leave_one_out_chi2"] = _r(s.chi2, 2)
-        if s.reason:
-            row["rejected_because"] = s.reason
-        per_source.append(row)
-    out: dict[str, Any] = {
-        "residuals": {"pixel_sigma_px": _r(result.pixel_sigma_px, 4), "rms_px": _r(result.residual_rms_px, 4),
-                      "max_px": _r(result.residual_max_px, 4), "per_source": per_source},
-        "camera_to_room_covariance": [[float(v) for v in row] for row in result.covariance],
-        "expected_head_error_mm": {"rms": _r(rms, 3), "max": _r(worst, 3), "head_height_m": head_height_m,
-                                   "note": "from camera_to_room_covariance alone, over the walking area"},
-    }
-    if board is not None:
-        W, D = room_size_m
-        # Candidates whose board (with its paper) lies wholly inside the room.
-        u0, u1, v0, v1 = board.extent_m(0.03)
-        r = float(np.hypot(max(abs(u0), abs(u1)), max(abs(v0), abs(v1))))
-        xs, ys = _grid(r, W - r, edges=True), _grid(r, D - r, edges=True)
-        candidates = np.array([[x, y, 0.0] for x in xs for y in ys])
-        obj = board_object_points(board, board.ids).reshape(-1, 3)
-        sug = suggest_next_placement(result, obj, candidates, head_pts)
-        if sug is not None:
-            out["next_placement"] = {"x_m": round(sug.x_m, 3), "y_m": round(sug.y_m, 3),
-                                     "expected_rms_mm": _r(sug.rms_mm, 3), "expected_max_mm": _r(sug.max_mm, 3)}
-    return out
-
-
 def _suggestion_of(extras: dict[str, Any]) -> PlacementSuggestion | None:
     n = extras.get("next_placement")
     if n is None:
         return None
     e = extras["expected_head_error_mm"]
     return PlacementSuggestion(n["x_m"], n["y_m"], 0.0, n["expected_rms_mm"], n["expected_max_mm"], e["rms"], e["max"])
-
-
-def head_points(room_size_m: tuple[float, float], walking_area: Any = None) -> tuple[np.ndarray, float]:
-    """-> ((P, 3) room points over the walking area at head height, GRID_STEP_M apart; the head height used)."""
-    area = getattr(walking_area, "area_m", None) or default_walking_area_m(room_size_m)
-    heights = getattr(walking_area, "head_heights_m", None) or (DEFAULT_HEAD_HEIGHT_M,)
-    h = float(max(heights))
-    x0, y0, x1, y1 = area
-    return np.array([[x, y, h] for x in _grid(x0, x1, edges=True) for y in _grid(y0, y1, edges=True)]), h
 
 
 def intrinsics_covariance(cam: CameraIntrinsics, path: Path) -> np.ndarray | None:
@@ -329,16 +281,4 @@ def _check_png(result: JointResult, views: list[BoardView], images: list[np.ndar
     return bytes(buf.tobytes())
 
 
-def _grid(lo: float, hi: float, edges: bool = False) -> np.ndarray:
-    n = max(1, math.floor((hi - lo) / GRID_STEP_M + 1e-9))
-    if edges:
-        return np.linspace(lo, hi, n + 1)
-    return lo + GRID_STEP_M * (np.arange(n) + 0.5) * (hi - lo) / (n * GRID_STEP_M)
-
-
-def _r(v: float | None, nd: int) -> float | None:
-    return None if v is None or not math.isfinite(v) else round(float(v), nd)
-
-
-__all__ = ["GRID_STEP_M", "JointRoomReport", "Placement", "calibrate_room_joint", "head_points",
-           "intrinsics_covariance", "joint_extras"]
+__all__ = ["JointRoomReport", "Placement", "calibrate_room_joint", "intrinsics_covariance"]
