@@ -42,11 +42,13 @@ from calibration.room_joint import (
     JointRoomError,
     PlacementSuggestion,
     PointsView,
+    predict_room_position_std_mm,
 )
 from calibration.room_pose import camera_tilt_deg
 from nlos_core.atomic import atomic_write
 from nlos_core.digest import file_digest
 from nlos_core.errors import FormatError, MediaError, UserError
+from rig.session.manifest import default_walking_area_m
 
 log = logging.getLogger(__name__)
 
@@ -202,13 +204,60 @@ def calibrate_room_joint(placements: list[Placement], intrinsics_path: Path, *, 
             refined_extra["intrinsics_covariance"] = {"names": list(INTRINSICS_NAMES), "matrix": cov.tolist()}
         save_camera_info(Path(intrinsics_out), CameraIntrinsics(refined.width_px, refined.height_px, refined.K,
                                                                 refined.dist, refined.name, refined_extra))
+    error_map = error_map_png(result, (W, D), walking_area, views, _suggestion_of(extras)) if plot else None
     save_room(out_path, room)
     if png is not None and check_path is not None:
         atomic_write(check_path, png)
+    if error_map is not None:
+        atomic_write(out_path.with_name(f"{out_path.stem}_error_map.png"), error_map)
     e = extras["expected_head_error_mm"]
     return JointRoomReport(room, result, out_path, check_path, Path(intrinsics_out) if cfg.refine_intrinsics and
                            intrinsics_out is not None else None, e["rms"], e["max"],
                            _suggestion_of(extras), coverage, tuple(setup_warnings))
+
+
+def error_map_png(result: JointResult, room_size_m: tuple[float, float], walking_area: Any,
+                  views: list[BoardView], suggestion: PlacementSuggestion | None) -> bytes:
+    """-> a PNG map of the expected head-height position error over the room (from the pose covariance alone), with
+    the walking area, the placements (green used, red rejected) and the suggested next placement (star)."""
+    import io
+
+    from matplotlib.figure import Figure
+
+    from rig.calibrate.room import head_points
+
+    W, D = room_size_m
+    _, h = head_points(room_size_m, walking_area)
+    xs, ys = np.linspace(0.0, W, 61), np.linspace(0.0, D, int(61 * D / W) + 1)
+    gx, gy = np.meshgrid(xs, ys)
+    pts = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, h)])
+    std = predict_room_position_std_mm(result.covariance, result.cam, result.T_room_from_cam, pts).reshape(gx.shape)
+    fig = Figure(figsize=(7, 7 * D / W + 0.8), dpi=100, layout="constrained")
+    ax = fig.subplots()
+    mesh = ax.pcolormesh(gx, gy, std, shading="auto", cmap="viridis")
+    fig.colorbar(mesh, ax=ax, label=f"expected position error at {h:g} m (mm, 1 sigma)")
+    area = getattr(walking_area, "area_m", None) or default_walking_area_m(room_size_m)
+    x0, y0, x1, y1 = area
+    ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], color="white", linewidth=1.5, label="walking area")
+    problem = result._problem
+    for k, (v, s) in enumerate(zip(views, result.sources, strict=False)):
+        T = problem.board_pose(problem.final_x, k) if problem is not None and s.used else v.T_room_from_board
+        ax.plot(*T.translation_m[:2], marker="s", markersize=9, color="lime" if s.used else "red",
+                markeredgecolor="black", linestyle="none", label=None)
+    if suggestion is not None:
+        ax.plot(suggestion.x_m, suggestion.y_m, marker="*", markersize=16, color="orange", markeredgecolor="black",
+                linestyle="none", label=f"next placement ({suggestion.rms_mm:.2f} mm RMS)")
+    ax.set_xlim(0, W)
+    ax.set_ylim(0, D)
+    ax.set_aspect("equal")
+    ax.set_xlabel("room x (m, along the relay wall)")
+    ax.set_ylabel("room y (m)")
+    ax.set_title("room pose: expected head-height error (squares: placements, green used, red rejected)",
+                 fontsize=9)
+    ax.legend(loc="upper right", fontsize=8)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()
 
 
 def _solve(cam: CameraIntrinsics, views: list[BoardView], points: list[PointsView], cfg: JointConfig,

@@ -35,7 +35,8 @@ _EPILOG = textwrap.dedent("""\
     placement whose pose file disagrees with the others (leave-one-out chi-square, 6 dof, p < 0.001) is
     rejected and named (3 placements or more are needed to tell which). room.yaml then adds sources,
     residuals, camera_to_room_covariance, expected_head_error_mm and next_placement: where one more placement
-    would lower the predicted head-height error most. Every run (one source too) reports these.
+    would lower the predicted head-height error most. Every run (one source too) reports these; a joint run
+    also writes ROOM_error_map.png (unless --no-plot): the expected head-height error over the room.
 
     A video source: corners are averaged over up to 30 frames spread over it (camera and board still).
     Writes ROOM.yaml and, unless --no-plot, ROOM_check.png beside it: detected corners (green),
@@ -203,6 +204,9 @@ def _cmd_joint(args: argparse.Namespace, board_pose: object, walking: WalkingAre
               f"{g.rms_mm:.2f} mm RMS, {g.max_mm:.2f} mm max")
     if report.check_path is not None:
         print(f"  check image  {report.check_path}")
+    error_map = report.out_path.with_name(f"{report.out_path.stem}_error_map.png")
+    if not args.no_plot and error_map.is_file():
+        print(f"  error map    {error_map} (expected head-height error over the room)")
     for w in res.warnings:
         print(f"  warning: {w}")
     for w in report.setup_warnings:
