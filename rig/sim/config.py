@@ -60,12 +60,13 @@ class FloorPlacementConfig:
     ``count`` placements spread over the walking area (a jittered grid, each board wholly in view), each written
     as ``calibration/floor_placements/placementNN.png`` with ``placementNN_pose.yaml``, whose pose is the true
     one plus tape-measure noise (``sigma_m`` on x and y, ``sigma_deg`` on the yaw; the floor is flat and level);
-    the true poses go to ``truth/floor_placements.yaml``. 0: none (the single floor_board.png only).
+    the true poses go to ``truth/floor_placements.yaml``. 0 (the default; the example preset has 6): none, the
+    single floor_board.png only.
     ``heights_m``: the board's height above the floor, cycled over the placements (a board on a table or stand of
     measured height, level: it tells the focal length from the camera's height, which floor boards cannot).
     """
 
-    count: int = field(default=6, metadata=check(lambda v: 0 <= v <= 50, "0..50"))
+    count: int = field(default=0, metadata=check(lambda v: 0 <= v <= 50, "0..50"))
     heights_m: tuple[float, ...] = field(default=(0.0,), metadata=check(
         lambda v: len(v) >= 1 and all(0.0 <= h <= 2.0 for h in v), "one or more heights 0..2 m"))
     sigma_m: float = field(default=0.002, metadata=non_negative())
@@ -106,7 +107,6 @@ PRESETS: dict[str, dict[str, Any]] = {
         "wall": {"width_px": 128, "height_px": 96},
         "timing": {"walk_s": 3.0, "lead_in_s": 0.6, "tail_s": 0.5, "start_spread_s": 0.6},
         "charuco_frames": 0,
-        "floor_placements": {"count": 0},
     },
     # The bundled example session: one take long enough for a 250-frame clip, small on disk.
     "example": {
@@ -119,6 +119,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "wall": {"width_px": 160, "height_px": 120},
         "timing": {"walk_s": 11.8, "lead_in_s": 0.8, "tail_s": 0.6, "start_spread_s": 0.8, "pulses_per_mark": 3},
         "charuco_frames": 30,
+        # Six tape-measured floor-board placements for the joint room calibration (rig calibrate room --placement).
+        "floor_placements": {"count": 6},
     },
 }
 
