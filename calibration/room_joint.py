@@ -257,6 +257,10 @@ def solve_room_joint(cam: CameraIntrinsics, boards: Sequence[BoardView], points:
         x = problem.solve(problem.drop_into(x))
         problem, x = _reestimate_sigma(problem, x)
     used = [i for i, a in enumerate(problem.active) if a]
+    if cfg.refine_intrinsics and _all_on_one_height(boards, points, used):
+        warnings.append("every source lies at one height (the floor): the focal length cannot be told from the "
+                        "camera's height, so the refinement only moves it within its prior and may make head-height "
+                        "positions worse; add a placement on a stand of measured height (about head height is best)")
     if len(used) == 2 and not points and boards:
         c = problem.leave_one_out(x, used[0])[0]
         chi2 = {used[0]: c, used[1]: c}
@@ -662,6 +666,13 @@ class _Problem:
         T = RigidTransform(R, t)
         return JointResult(T, cam, cov, self.sigma_px, _rms(used), float(norms.max()) if len(norms) else 0.0,
                            tuple(sources), intr_cov, tuple(warnings), self)
+
+
+def _all_on_one_height(boards: list[BoardView], points: list[PointsView], used: list[int]) -> bool:
+    """Whether every used board placement and measured point lies within 5 cm of one height."""
+    z = [float(boards[i].T_room_from_board.translation_m[2]) for i in used]
+    z += [float(v) for p in points for v in p.points_room_m[:, 2]]
+    return bool(z) and max(z) - min(z) < 0.05
 
 
 def _reestimate_sigma(problem: _Problem, x: np.ndarray) -> tuple[_Problem, np.ndarray]:

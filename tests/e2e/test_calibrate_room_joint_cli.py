@@ -40,11 +40,13 @@ def joint_args(cal: Path, poses: dict[int, Path] | None = None) -> list[str]:
     return args
 
 
-def head_error_mm(sim: Path, room_yaml: Path) -> float:
+def head_error_mm(sim: Path, room_yaml: Path, intrinsics: Path | None = None) -> float:
+    """Head-height RMS error (mm) of room_yaml's pose (with ``intrinsics``, default the true ones) against the truth."""
     cam = load_camera_info(sim / "truth" / "ceiling_camera_info.yaml")
+    cam_est = load_camera_info(intrinsics) if intrinsics is not None else cam
     T_true = load_room(sim / "truth" / "room.yaml").T_room_from_cam
     heads = np.array([[x, y, 1.7] for x in np.linspace(0.4, 2.6, 5) for y in np.linspace(0.4, 2.1, 4)])
-    return float(np.sqrt(np.mean(head_height_error_mm(cam, T_true, cam, load_room(room_yaml).T_room_from_cam,
+    return float(np.sqrt(np.mean(head_height_error_mm(cam, T_true, cam_est, load_room(room_yaml).T_room_from_cam,
                                                       heads) ** 2)))
 
 
@@ -102,3 +104,20 @@ def test_bad_pose_file_is_one_clear_line(sim_cal: Path, tmp_path: Path, capsys: 
     lines = [line for line in stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and str(bad) in lines[0] and "board_to_room.translation_m" in lines[0], stderr
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["pose.yaml"]
+
+
+def test_refine_intrinsics_writes_them_apart(sim_cal: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cal, out, cam_out = sim_cal / "calibration", tmp_path / "room.yaml", tmp_path / "refined.yaml"
+    code, _, stderr = run(capsys, *joint_args(cal), "--out", out, "--refine-intrinsics")
+    assert code == 2 and "--intrinsics-out" in stderr and not out.exists()
+    code, stdout, stderr = run(capsys, *joint_args(cal), "--out", out, "--refine-intrinsics", "--intrinsics-out",
+                               cam_out)
+    assert code == 0, stderr
+    assert f"refined, written to {cam_out}" in stdout
+    assert "every source lies at one height" in stdout  # floor boards alone cannot fix the focal length
+    refined, given = load_camera_info(cam_out), load_camera_info(cal / "ceiling_camera_info.yaml")
+    assert np.allclose(refined.K, given.K, rtol=0.01) and refined.size == given.size
+    cov = refined.extra["intrinsics_covariance"]
+    assert cov["names"][:4] == ["fx", "fy", "cx", "cy"] and np.array(cov["matrix"]).shape == (9, 9)
+    assert yaml.safe_load(out.read_text())["intrinsics"] == str(cam_out)
+    assert head_error_mm(sim_cal, out, cam_out) < 10.0
