@@ -63,6 +63,15 @@ from calibration.coverage import (
 )
 from calibration.detect import DetectorConfig, MarkerDetections, MarkerDetector, board_object_points, to_gray
 from calibration.room import RigidTransform, RoomCalibration, load_transform, rotation_from_rpy, save_room
+from calibration.room_joint import (
+    BoardView,
+    JointResult,
+    JointRoomError,
+    PointsView,
+    predict_room_position_std_mm,
+    solve_room_joint,
+    suggest_next_placement,
+)
 from calibration.room_pose import (
     RoomPoseConfig,
     RoomPoseError,
@@ -198,6 +207,7 @@ def calibrate_room(source: Path, intrinsics_path: Path, *, board_path: Path | No
             raise UserError(f"{points_path}: {exc}") from None
         method = "points"
         observed_px, model_room_m = points.points_px, points.points_room_m
+        joint_view: BoardView | PointsView = PointsView(str(points_path), model_room_m, observed_px)
         extra["points"] = str(points_path)
     else:
         assert board_path is not None
@@ -222,6 +232,8 @@ def calibrate_room(source: Path, intrinsics_path: Path, *, board_path: Path | No
         method = "board"
         observed_px = detections.corners_px.reshape(-1, 2)
         model_room_m = T_room_from_board.apply(board_object_points(board, detections.ids).reshape(-1, 3))
+        joint_view = BoardView(str(source), board_object_points(board, detections.ids).reshape(-1, 3), observed_px,
+                               T_room_from_board)
         extra.update(board=str(board_path), board_pose=pose_desc)
 
     for w in pose.warnings:
@@ -243,6 +255,9 @@ def calibrate_room(source: Path, intrinsics_path: Path, *, board_path: Path | No
         "camera_tilt_deg": round(pose.tilt_deg, 3),
         "warnings": list(pose.warnings),
     }
+    extra.update(_single_source_extras(cam, pose, joint_view, source, Path(points_path) if points_path else None,
+                                       Path(board_path) if board_path else None, board_pose_path, intrinsics_path,
+                                       (W, D), walking_area))
     room = RoomCalibration((W, D), pose.T_room_from_cam, extra)
     coverage: tuple[Coverage, ...] = ()
     setup_warnings: list[str] = []
@@ -267,6 +282,110 @@ def calibrate_room(source: Path, intrinsics_path: Path, *, board_path: Path | No
         atomic_write(check_path, png)
     log.info("room calibration written to %s (%s, residual %.3f px)", out_path, method, pose.residual_rms_px)
     return RoomCalibReport(room, pose, method, out_path, check_path, frames_used, coverage, tuple(setup_warnings))
+
+
+#: Grid step of the candidate placements and of the head-height points the error is predicted at, m.
+GRID_STEP_M = 0.25
+
+
+def joint_extras(result: JointResult, head_pts: np.ndarray, head_height_m: float, room_size_m: tuple[float, float],
+                 board: MarkerBoard | None) -> dict[str, Any]:
+    """-> room.yaml's ``residuals``, ``camera_to_room_covariance``, ``expected_head_error_mm``, ``next_placement``."""
+    std = predict_room_position_std_mm(result.covariance, result.cam, result.T_room_from_cam, head_pts)
+    ok = np.isfinite(std)
+    rms = float(np.sqrt(np.mean(std[ok] ** 2))) if np.any(ok) else float("nan")
+    worst = float(np.max(std[ok])) if np.any(ok) else float("nan")
+    per_source = []
+    for s in result.sources:
+        row: dict[str, Any] = {"name": s.name, "kind": s.kind, "used": s.used, "points": s.points,
+                               "rms_px": _r(s.rms_px, 4)}
+        if s.deviation_mm is not None:
+            row["deviation_from_measured_mm"] = _r(s.deviation_mm, 2)
+        if s.deviation_deg is not None:
+            row["deviation_from_measured_deg"] = _r(s.deviation_deg, 3)
+        if s.chi2 is not None:
+            row["leave_one_out_chi2"] = _r(s.chi2, 2)
+        if s.reason:
+            row["rejected_because"] = s.reason
+        per_source.append(row)
+    out: dict[str, Any] = {
+        "residuals": {"pixel_sigma_px": _r(result.pixel_sigma_px, 4), "rms_px": _r(result.residual_rms_px, 4),
+                      "max_px": _r(result.residual_max_px, 4), "per_source": per_source},
+        "camera_to_room_covariance": [[float(v) for v in row] for row in result.covariance],
+        "expected_head_error_mm": {"rms": _r(rms, 3), "max": _r(worst, 3), "head_height_m": head_height_m,
+                                   "note": "from camera_to_room_covariance alone, over the walking area"},
+    }
+    if board is not None:
+        W, D = room_size_m
+        # Candidates whose board (with its paper) lies wholly inside the room.
+        u0, u1, v0, v1 = board.extent_m(0.03)
+        r = float(np.hypot(max(abs(u0), abs(u1)), max(abs(v0), abs(v1))))
+        xs, ys = _grid(r, W - r, edges=True), _grid(r, D - r, edges=True)
+        candidates = np.array([[x, y, 0.0] for x in xs for y in ys])
+        obj = board_object_points(board, board.ids).reshape(-1, 3)
+        sug = suggest_next_placement(result, obj, candidates, head_pts)
+        if sug is not None:
+            out["next_placement"] = {"x_m": round(sug.x_m, 3), "y_m": round(sug.y_m, 3),
+                                     "expected_rms_mm": _r(sug.rms_mm, 3), "expected_max_mm": _r(sug.max_mm, 3)}
+    return out
+
+
+def head_points(room_size_m: tuple[float, float], walking_area: Any = None) -> tuple[np.ndarray, float]:
+    """-> ((P, 3) room points over the walking area at head height, GRID_STEP_M apart; the head height used)."""
+    area = getattr(walking_area, "area_m", None) or default_walking_area_m(room_size_m)
+    heights = getattr(walking_area, "head_heights_m", None) or (DEFAULT_HEAD_HEIGHT_M,)
+    h = float(max(heights))
+    x0, y0, x1, y1 = area
+    return np.array([[x, y, h] for x in _grid(x0, x1, edges=True) for y in _grid(y0, y1, edges=True)]), h
+
+
+def _grid(lo: float, hi: float, edges: bool = False) -> np.ndarray:
+    n = max(1, math.floor((hi - lo) / GRID_STEP_M + 1e-9))
+    if edges:
+        return np.linspace(lo, hi, n + 1)
+    return lo + GRID_STEP_M * (np.arange(n) + 0.5) * (hi - lo) / (n * GRID_STEP_M)
+
+
+def _r(v: float | None, nd: int) -> float | None:
+    return None if v is None or not math.isfinite(v) else round(float(v), nd)
+
+
+
+def _single_source_extras(cam: CameraIntrinsics, pose: RoomPoseResult, view: BoardView | PointsView, source: Path,
+                          points_path: Path | None, board_path: Path | None, board_pose_path: Path | None,
+                          intrinsics_path: Path, room_size_m: tuple[float, float],
+                          walking_area: WalkingArea | None) -> dict[str, Any]:
+    """room.yaml's ``sources``, ``residuals``, ``camera_to_room_covariance``, ``expected_head_error_mm`` and
+    ``next_placement`` for one source, from the joint bundle linearized there (the pose written is unchanged).
+
+    A board's pose prior is the default tape-measure one (2 mm, 0.3 deg): one placement, so nothing to test it
+    against.
+    """
+    from nlos_core.digest import file_digest
+
+    method = "points" if isinstance(view, PointsView) else "board"
+    name = view.name
+    try:
+        if isinstance(view, PointsView):
+            result = solve_room_joint(cam, [], [view], T_initial=pose.T_room_from_cam)
+            board = None
+        else:
+            result = solve_room_joint(cam, [view], T_initial=pose.T_room_from_cam)
+            board = load_board(board_path) if board_path is not None else None
+    except (JointRoomError, np.linalg.LinAlgError, ValueError) as exc:
+        log.warning("no covariance for the room pose (%s)", exc)
+        return {}
+    head_pts, head_h = head_points(room_size_m, walking_area)
+    sources: dict[str, Any] = {"intrinsics": {"file": str(intrinsics_path), "digest": file_digest(intrinsics_path)}}
+    if method == "points" and points_path is not None:
+        sources["points"] = [{"file": str(points_path), "digest": file_digest(points_path)}]
+    else:
+        row: dict[str, Any] = {"image": str(source), "image_digest": file_digest(source), "board": str(board_path),
+                               "used": True}
+        if board_pose_path is not None:
+            row.update(pose=str(board_pose_path), pose_digest=file_digest(Path(board_pose_path)))
+        sources.update(placements=[row], placements_used=[name], placements_rejected=[])
+    return {"sources": sources, **joint_extras(result, head_pts, head_h, room_size_m, board)}
 
 
 def _setup_check(cam: CameraIntrinsics, T_room_from_cam: RigidTransform, room_size_m: tuple[float, float],
@@ -633,5 +752,6 @@ def draw_walking_area(canvas: np.ndarray, image_width_px: int, cam: CameraIntrin
         cv2.putText(canvas, text, (8, top + 20 + 20 * k), font, size, (255, 255, 255), 1, cv2.LINE_AA)
 
 
-__all__ = ["FloorPoints", "RoomCalibReport", "WalkingArea", "board_pose_at", "calibrate_room", "draw_check_image",
-           "draw_walking_area", "load_floor_points", "survey_markers"]
+__all__ = ["GRID_STEP_M", "FloorPoints", "RoomCalibReport", "WalkingArea", "board_pose_at", "calibrate_room",
+           "draw_check_image", "draw_walking_area", "head_points", "joint_extras", "load_floor_points",
+           "survey_markers"]

@@ -54,6 +54,26 @@ class BoardConfig:
 
 
 @dataclass(frozen=True)
+class FloorPlacementConfig:
+    """More floor-board images for the joint room calibration: the board moved over the floor, its pose measured.
+
+    ``count`` placements spread over the walking area (a jittered grid, each board wholly in view), each written
+    as ``calibration/floor_placements/placementNN.png`` with ``placementNN_pose.yaml``, whose pose is the true
+    one plus tape-measure noise (``sigma_m`` on x and y, ``sigma_deg`` on the yaw; the floor is flat and level);
+    the true poses go to ``truth/floor_placements.yaml``. 0 (the default; the example preset has 6): none, the
+    single floor_board.png only.
+    ``heights_m``: the board's height above the floor, cycled over the placements (a board on a table or stand of
+    measured height, level: it tells the focal length from the camera's height, which floor boards cannot).
+    """
+
+    count: int = field(default=0, metadata=check(lambda v: 0 <= v <= 50, "0..50"))
+    heights_m: tuple[float, ...] = field(default=(0.0,), metadata=check(
+        lambda v: len(v) >= 1 and all(0.0 <= h <= 2.0 for h in v), "one or more heights 0..2 m"))
+    sigma_m: float = field(default=0.002, metadata=non_negative())
+    sigma_deg: float = field(default=0.3, metadata=non_negative())
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """Everything ``rig simulate`` needs; saved beside its output as truth/sim_config.yaml."""
 
@@ -73,6 +93,7 @@ class SimConfig:
     timing: TimingConfig = field(default_factory=TimingConfig)
     pulse_light: PulseLightConfig = field(default_factory=PulseLightConfig)
     charuco_frames: int = field(default=40, metadata=non_negative())
+    floor_placements: FloorPlacementConfig = field(default_factory=FloorPlacementConfig)
 
 
 #: Named starting points; each is a partial SimConfig mapping applied over the defaults.
@@ -98,6 +119,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "wall": {"width_px": 160, "height_px": 120},
         "timing": {"walk_s": 11.8, "lead_in_s": 0.8, "tail_s": 0.6, "start_spread_s": 0.8, "pulses_per_mark": 3},
         "charuco_frames": 30,
+        # Six tape-measured floor-board placements for the joint room calibration (rig calibrate room --placement).
+        "floor_placements": {"count": 6},
     },
 }
 
