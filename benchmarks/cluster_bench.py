@@ -69,7 +69,7 @@ def throughput(sessions: list[Path], out: Path, repeats: int) -> dict[str, list[
 def _stages_of_one_take(session: Path) -> dict[str, Any]:
     """In this (fresh) process: each stage of the session's first take alone -> seconds, bytes, peak RSS."""
     from rig.groundtruth.track import TrackConfig
-    from rig.pipeline.process import stage_package
+    from rig.pipeline.staging import stage_package
     from rig.pipeline.takes import prepare_take, session_takes
 
     ref = session_takes(session)[0]

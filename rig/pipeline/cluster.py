@@ -2,10 +2,10 @@
 
 A task is the take's own loop, :func:`~rig.pipeline.takes.prepare_take` (the function ``--jobs`` runs, take by
 take), then its packaging into ``DATASET/.staging/<round>/<session>-<take>/``
-(:func:`~rig.pipeline.process.stage_package`)
+(:func:`~rig.pipeline.staging.stage_package`)
 on the shared file system. The client stays the dataset's one writer: it holds the dataset lock, and moves the
 staged clips in and writes the manifest in the command line's order of sessions and takes
-(:func:`~rig.pipeline.process.commit_package`), so the dataset is the one a serial run makes.
+(:func:`~rig.pipeline.staging.commit_package`), so the dataset is the one a serial run makes.
 
 A worker that dies while running a task (killed, out of memory, its node gone) has the task run again on another
 worker; after :data:`RETRIES` such reruns the take is reported failed (the scheduler's ``allowed-failures``: set for
@@ -34,7 +34,7 @@ from rig.pipeline.takes import TakeOutcome, TakeRef, prepare_take
 if TYPE_CHECKING:
     from distributed import Client
 
-    from rig.pipeline.process import StagedTake
+    from rig.pipeline.staging import StagedTake
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +99,7 @@ def take_task(ref: TakeRef, track_config: TrackConfig, config: PackageConfig, st
               held_digest: str | None) -> TakeDone:
     """One take on a worker: its stages brought up to date, then packaged into ``staging`` unless the dataset
     already holds clips of the same digest (``held_digest``: then the client decides whether to keep them)."""
-    from rig.pipeline.process import package_digest
+    from rig.pipeline.staging import package_digest
 
     outcome = prepare_take(ref, track_config=track_config, size_px=config.size_px)
     if outcome.status != "ok":
@@ -116,7 +116,7 @@ def take_task(ref: TakeRef, track_config: TrackConfig, config: PackageConfig, st
 
 def _stage(ref: TakeRef, staging: Path, config: PackageConfig, report: bool) -> StagedTake | UserError | OSError:
     """:func:`stage_package`, its user or environment error returned (the client reports it at the take's turn)."""
-    from rig.pipeline.process import stage_package
+    from rig.pipeline.staging import stage_package
 
     try:
         return stage_package(ref, staging, config, report)

@@ -55,8 +55,8 @@ CODE = {
     "wall": ("rig.pipeline.stages", "rig.package.frames", "rig.sync.signals", *_DECODE),
     "sync": ("rig.pipeline.stages", "rig.sync.signals", "rig.sync.pulses", "rig.sync.fit", "rig.sync.io",
              "rig.sync.run"),
-    "package": ("rig.pipeline.process", "rig.package.take", "rig.package.clips", "rig.package.dataset",
-                "rig.groundtruth.clean", "rig.package.frames"),
+    "package": ("rig.pipeline.staging", "rig.package.take", "rig.package.clips", "rig.package.dataset",
+                "rig.groundtruth.clean", "rig.package.frames", "rig.package.budget", "calibration.budget"),
 }
 """The modules whose source is each stage's code version."""
 

@@ -58,12 +58,13 @@ def _user_errors() -> list[type[UserError]]:
 
 
 def _example(cls: type[UserError]) -> UserError:
-    """An instance made through the class's own ``__init__``, each argument a distinct string."""
+    """An instance made through the class's own ``__init__``, each argument a distinct string (a number where the
+    signature asks for an int, e.g. a signal's number)."""
     params = [p for p in inspect.signature(cls.__init__).parameters.values()
               if p.name != "self" and p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
     if not params or params[0].kind == params[0].VAR_POSITIONAL:
         return cls(f"{cls.__name__}: the message")
-    return cls(*[f"{cls.__name__}-{p.name}" for p in params])
+    return cls(*[15 if p.annotation in (int, "int") else f"{cls.__name__}-{p.name}" for p in params])
 
 
 def test_every_user_error_survives_a_pickle_round_trip() -> None:
