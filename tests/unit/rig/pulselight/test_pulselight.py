@@ -232,7 +232,8 @@ def test_board_that_resets_on_open_is_waited_for() -> None:
             assert light.firmware is not None
             light.pulse(10)
         assert dev.received[0].startswith("PING")  # after the banner; the earlier PINGs went to the "bootloader"
-    with simulated_pulse_light(DeviceFault(boot_s=0.8)) as dev, pytest.raises(NoAnswer, match=r"no answer to PING within [0-9.]+ s \(3 PINGs"):
+    with (simulated_pulse_light(DeviceFault(boot_s=0.8)) as dev,
+          pytest.raises(NoAnswer, match=r"no answer to PING within [0-9.]+ s \(3 PINGs")):
         client(dev).open()  # waiting less than the board needs to boot
 
 
