@@ -1,13 +1,22 @@
-"""`rig process` end to end on a simulated session, and packaging throughput against decoding the wall video.
+"""`rig process` end to end on a simulated session, and its throughput against decoding the videos alone.
 
-    python benchmarks/process_bench.py [--out /tmp/bench_process] [--seeds 0 1] [--repeats 3]
+    python benchmarks/process_bench.py [--out /tmp/bench_process] [--seeds 0 1] [--repeats 5] [--speed-only]
 
 Per seed: simulates a session (default preset: 4 x 3 m room, 960x720 ceiling at 30 fps with a 0.35
 shutter, 320x240 wall at 25 fps, a 12 s walk, hands over the board now and then), runs `rig process`
 (tracking, sync, cleaning, packaging with the default policy) and compares every clip's route with
-the simulator's true position at each wall frame's mid-exposure. Then times the packaging step
-alone (decode the wall video, crop, area-average to 128x128, write the clips) against decoding the
-wall video alone, alternating, `--repeats` times, and reports the ratio of frame rates.
+the simulator's true position at each wall frame's mid-exposure (`--speed-only` skips this).
+
+Then, on the last session, `--repeats` times, each pair measured side by side:
+
+- **packaging**: decoding the wall video alone (cv2.VideoCapture, every frame) against `rig process` of
+  the take with its tracking and sync cached and the wall pass not (the wall decoded once for its pulse
+  signal and the clip frames, the sync found current, the clips cut, written and checksummed, the
+  manifest written): the ratio of the two times (target 0.9);
+- **whole run**: decoding both videos one after the other against `rig process` from scratch (nothing
+  cached, no digest remembered): the ratio (target 0.8), and hashing both videos against decoding them.
+
+Ratios are medians of the per-run ratios.
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -39,8 +49,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="/tmp/bench_process")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--clip-frames", type=int, default=100)
+    ap.add_argument("--speed-only", action="store_true", help="skip the route accuracy (sessions still simulated)")
     args = ap.parse_args()
     out = Path(args.out)
     config = PackageConfig(clip_frames=args.clip_frames, stride=args.clip_frames)
@@ -49,6 +60,8 @@ def main() -> int:
         if not (session / "session.yaml").is_file():
             cfg = build_config("default", overrides={"seed": seed, "charuco_frames": 0, "timing": {"walk_s": 12.0}})
             simulate_session(session, cfg, overwrite=True, progress=True)
+        if args.speed_only:
+            continue
         dataset = out / f"dataset{seed}"
         shutil.rmtree(dataset, ignore_errors=True)
         summary = process([session], dataset, config=config, report=False)
@@ -64,36 +77,60 @@ def main() -> int:
             e = np.concatenate(errs)
             print(f"seed {seed}: {len(errs)} clips of {args.clip_frames} frames; route vs truth RMS "
                   f"{np.sqrt(np.mean(e ** 2)):.2f} mm, max {e.max():.2f} mm, median {np.median(e):.2f} mm")
-    # Throughput of the whole run from scratch against decoding both videos once, on the last session.
     sess = load_session(session)
     take = sess.takes[0]
-    videos = [sess.path(take.wall), sess.path(take.ceiling)]
-    ratios, hash_shares = [], []
+    wall, ceiling = sess.path(take.wall), sess.path(take.ceiling)
+    speed_dataset = out / "dataset-speed"
+    cache = Path(tempfile.mkdtemp(prefix="bench-digests-"))
+    os.environ["NLOS_RIG_CACHE"] = str(cache)
+    process([session], speed_dataset, config=config, report=False)  # every stage cached, the videos' digests known
+    pack_ratios, ratios, hash_shares = [], [], []
     for i in range(args.repeats):
-        t0 = time.perf_counter()
-        n = sum(decode_all(v) for v in videos)
-        t_dec = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        for v in videos:
-            hash_bytes_of(v)
-        t_hash = time.perf_counter() - t0
+        t_wall = _timed(lambda: decode_all(wall))
+        os.environ["NLOS_RIG_CACHE"] = str(cache)
+        t_pack = _timed(lambda: _package_again(session, take.name, speed_dataset, config))
+        pack_ratios.append(t_wall / t_pack)
+        t_dec = _timed(lambda: decode_all(wall) + decode_all(ceiling))
+        t_hash = _timed(lambda: [hash_bytes_of(v) for v in (wall, ceiling)])
         shutil.rmtree(session / "processed", ignore_errors=True)
-        dataset = out / "dataset-speed"
-        shutil.rmtree(dataset, ignore_errors=True)
-        with tempfile.TemporaryDirectory() as cache:  # a first run: no digest remembered
-            os.environ["NLOS_RIG_CACHE"] = cache
-            t0 = time.perf_counter()
-            process([session], dataset, config=config, report=False)
-            t_proc = time.perf_counter() - t0
+        shutil.rmtree(speed_dataset, ignore_errors=True)
+        with tempfile.TemporaryDirectory() as fresh:  # a first run: no digest remembered
+            os.environ["NLOS_RIG_CACHE"] = fresh
+            t_proc = _timed(lambda: process([session], speed_dataset, config=config, report=False))
         ratios.append(t_dec / t_proc)
         hash_shares.append(t_hash / t_dec)
-        print(f"run {i}: decode both videos {t_dec:.2f} s, rig process from scratch {t_proc:.2f} s "
-              f"(ratio {ratios[-1]:.3f}); hashing both videos {t_hash:.3f} s = {100 * hash_shares[-1]:.1f} % "
-              "of decoding them", flush=True)
-    print(f"rig process from scratch against decoding both videos once: median ratio {statistics.median(ratios):.3f}; "
-          f"first-run hashing {100 * statistics.median(hash_shares):.1f} % of decode time ({args.repeats} runs, "
-          f"{n} frames; wall {sess.cameras.wall.resolution}, ceiling {sess.cameras.ceiling.resolution})")
+        print(f"run {i}: decode the wall {t_wall:.2f} s, packaging {t_pack:.2f} s (ratio {pack_ratios[-1]:.3f}); "
+              f"decode both videos {t_dec:.2f} s, rig process from scratch {t_proc:.2f} s (ratio {ratios[-1]:.3f}); "
+              f"hashing both videos {t_hash:.3f} s = {100 * hash_shares[-1]:.1f} % of decoding them", flush=True)
+    shutil.rmtree(cache, ignore_errors=True)
+    runs = ", ".join(f"{r:.3f}" for r in pack_ratios)
+    print(f"packaging (wall pass and packaging, tracking and sync cached) against decoding the wall alone: median "
+          f"ratio {statistics.median(pack_ratios):.3f} (runs {runs}; target 0.9)")
+    runs = ", ".join(f"{r:.3f}" for r in ratios)
+    print(f"rig process from scratch against decoding both videos one after the other: median ratio "
+          f"{statistics.median(ratios):.3f} (runs {runs}; target 0.8)")
+    print(f"first-run hashing {100 * statistics.median(hash_shares):.1f} % of decode time ({args.repeats} runs; "
+          f"wall {sess.cameras.wall.resolution}, ceiling {sess.cameras.ceiling.resolution}; load average "
+          f"{os.getloadavg()[0]:.1f} at the end)")
     return 0
+
+
+def _timed(work: Callable[[], object]) -> float:
+    t0 = time.perf_counter()
+    work()
+    return time.perf_counter() - t0
+
+
+def _package_again(session: Path, take: str, dataset: Path, config: PackageConfig) -> None:
+    """`rig process` of a take whose tracking and sync are cached but not its wall pass, into a new dataset."""
+    folder = session / "processed" / take
+    for name in ("wall_frames.npy", "wall_signal.npy", "wall.provenance.json"):
+        (folder / name).unlink(missing_ok=True)
+    shutil.rmtree(dataset, ignore_errors=True)
+    summary = process([session], dataset, config=config, report=False)
+    notes = "; ".join(n for o in summary.outcomes for n in o.notes)
+    if "ceiling" in notes or "sync" in notes:  # the packaging time must not include tracking or sync
+        raise SystemExit(f"packaging run recomputed more than the wall pass: {notes}")
 
 
 if __name__ == "__main__":

@@ -254,7 +254,7 @@ def run_track(video: Path, intrinsics_path: Path, room_path: Path, board_path: P
     expected = check_inputs(video, cam, intrinsics_path)
     tracker = BoardTracker(board, cam, room, config)
     t0 = time.perf_counter()
-    track = track_frames(decoded_frames(video), tracker, expected, progress=progress, desc=video.name,
+    track = track_frames(decoded_frames(video, buffer=16), tracker, expected, progress=progress, desc=video.name,
                          also=also)
     seconds = time.perf_counter() - t0
     if len(track) == 0:

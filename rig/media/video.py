@@ -9,9 +9,12 @@ returns a :class:`~rig.media.rawvideo.RawVideoReader` for them, which offers the
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import io
 import logging
 import queue
+import sys
 import threading
 from collections.abc import Generator, Iterator
 from dataclasses import dataclass
@@ -22,7 +25,7 @@ import cv2
 import numpy as np
 
 from nlos_core.atomic import commit_partial, discard_partial, partial_path
-from nlos_core.errors import MediaError
+from nlos_core.errors import MediaError, UserError
 from rig.media.rawvideo import RawVideoReader, RawVideoWriter, is_raw_video
 
 log = logging.getLogger(__name__)
@@ -324,14 +327,88 @@ class VideoWriter:
             self.abort()
 
 
+#: GIL switch interval (s) while a decode thread runs. A thread returning from a decode (which lets go of the GIL)
+#: waits for the GIL until the thread holding it gives it up, at the latest after the switch interval (5 ms by
+#: default): next to a Python-heavy consumer (the tracker) that is up to 5 ms a frame, a few seconds a take, in
+#: which the decoder sits idle. The recorder's grab threads use the same interval.
+DECODE_SWITCH_INTERVAL_S = 0.001
+
+_switch_lock = threading.Lock()
+_switch_users = 0
+_switch_saved = 0.005
+
+
+@contextlib.contextmanager
+def _short_gil_switch() -> Iterator[None]:
+    """Shorten the GIL switch interval while any decode thread runs (counted: passes run side by side)."""
+    global _switch_users, _switch_saved
+    with _switch_lock:
+        if _switch_users == 0:
+            _switch_saved = sys.getswitchinterval()
+            sys.setswitchinterval(min(_switch_saved, DECODE_SWITCH_INTERVAL_S))
+        _switch_users += 1
+    try:
+        yield
+    finally:
+        with _switch_lock:
+            _switch_users -= 1
+            if _switch_users == 0:
+                sys.setswitchinterval(_switch_saved)
+
+
+class DecodeStoppedError(Exception):
+    """A decode stopped because the run that started it is ending (Ctrl-C, SIGTERM)."""
+
+
+_stop_decodes: contextvars.ContextVar[threading.Event | None] = contextvars.ContextVar("stop_decodes", default=None)
+
+
+@contextlib.contextmanager
+def decodes_stopped_on_error() -> Iterator[contextvars.Context]:
+    """-> a context to run threads in: their decodes (:func:`decoded_frames`) stop at their next frame, raising
+    :class:`DecodeStoppedError`, once this block is left by an exception.
+
+    Ctrl-C (and SIGTERM turned into it) reaches only the main thread; without this, threads decoding a pass go on
+    to the end of their video (minutes for a real take) before the interpreter can exit. Give each thread its
+    own copy of the context it yields: ``pool.submit(ctx.copy().run, fn, ...)``.
+    """
+    event = threading.Event()
+    token = _stop_decodes.set(event)
+    try:
+        yield contextvars.copy_context()
+    except BaseException:
+        event.set()
+        raise
+    finally:
+        _stop_decodes.reset(token)
+
+
+def _reader_error(path: Path, exc: BaseException) -> BaseException:
+    """An error the decode thread met -> what the consumer raises: the same MediaError (or other UserError),
+    an OS or OpenCV error as a MediaError naming the file; anything else (a bug) unchanged, with its traceback."""
+    if isinstance(exc, UserError):
+        return exc
+    if isinstance(exc, OSError):
+        return MediaError(f"{path}: cannot be read ({exc.strerror or exc})")
+    if isinstance(exc, cv2.error):
+        return MediaError(f"{path}: cannot be decoded ({str(exc).strip().splitlines()[-1]})")
+    return exc
+
+
 def decoded_frames(path: Path, buffer: int = 8) -> Generator[np.ndarray, None, None]:
     """Yield a video's frames (BGR uint8), decoded in a background thread that stays ``buffer`` frames ahead.
 
-    OpenCV releases the GIL while decoding, so decoding overlaps the caller's work on the previous frames.
+    OpenCV releases the GIL while decoding, so decoding overlaps the caller's work on the previous frames. An
+    error in the decode thread is raised here, in the caller's thread (:func:`_reader_error`), after the frames
+    decoded before it; when the caller stops early (an error, Ctrl-C, SIGTERM as KeyboardInterrupt, or simply
+    not reading on), the thread is stopped and joined before the generator closes: no thread is left behind.
+    Inside :func:`decodes_stopped_on_error` the decode also stops when that block is left by an exception.
     """
     cap = open_video(path)
     q: queue.Queue[np.ndarray | None] = queue.Queue(maxsize=buffer)
     stop = threading.Event()
+    ending = _stop_decodes.get()  # set when the run that started this decode is being stopped
+    failure: list[BaseException] = []
 
     def run() -> None:
         try:
@@ -345,19 +422,33 @@ def decoded_frames(path: Path, buffer: int = 8) -> Generator[np.ndarray, None, N
                         break
                     except queue.Full:
                         continue
+        except BaseException as exc:  # handed to the consumer, which raises it in its own thread
+            failure.append(exc)
         finally:
             cap.release()
-            q.put(None)
+            while True:  # the end marker must arrive, even into a full queue the consumer no longer drains
+                try:
+                    q.put(None, timeout=0.1)
+                    break
+                except queue.Full:
+                    if stop.is_set():
+                        break
 
     thread = threading.Thread(target=run, name=f"decode {Path(path).name}", daemon=True)
-    thread.start()
-    try:
-        while (frame := q.get()) is not None:
-            yield frame
-    finally:
-        stop.set()
-        while thread.is_alive():  # unblock a producer waiting on a full queue
-            try:
-                q.get_nowait()
-            except queue.Empty:
-                thread.join(0.05)
+    with _short_gil_switch():
+        thread.start()
+        try:
+            while (frame := q.get()) is not None:
+                if ending is not None and ending.is_set():
+                    raise DecodeStoppedError(f"{path}: decoding stopped (the run is ending)")
+                yield frame
+            thread.join()
+            if failure:
+                raise _reader_error(Path(path), failure[0]) from failure[0]
+        finally:
+            stop.set()
+            while thread.is_alive():  # unblock a producer waiting on a full queue
+                try:
+                    q.get_nowait()
+                except queue.Empty:
+                    thread.join(0.05)

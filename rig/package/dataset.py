@@ -20,6 +20,7 @@ how the last run ended (its ``run``).
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import logging
@@ -94,11 +95,14 @@ def write_clip(folder: Path, clip: Clip) -> dict[str, str]:
     try:
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
+        sums: dict[str, str] = {}
         for name, content in files.items():
             current = tmp / name
-            current.write_bytes(content())
+            data = content()
+            current.write_bytes(data)
+            sums[name] = hashlib.sha256(data).hexdigest()  # of the bytes just written: no second read of the file
         current = tmp
-        sums = {p.name: hash_bytes_of(p) for p in sorted(tmp.iterdir())}
+        sums = dict(sorted(sums.items()))
         current = folder
         if folder.exists():
             shutil.rmtree(folder)

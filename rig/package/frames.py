@@ -19,7 +19,9 @@ def quantize_frames(frames_f: np.ndarray) -> np.ndarray:
 
     The one rounding of packaged frames: `rig live` uses it too, so live frames equal the packaged ones.
     """
-    return np.clip(np.rint(frames_f), 0, 255).astype(np.uint8)
+    out = np.rint(frames_f)
+    np.clip(out, 0, 255, out=out)  # in place: one temporary, not two
+    return out.astype(np.uint8)
 
 
 def wall_transform(spec: CameraSpec, size_px: int, frame_size: tuple[int, int]) -> Any:

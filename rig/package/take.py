@@ -116,9 +116,15 @@ class TakeResult:
     def clip(self, i: int) -> Clip:
         """The ``i``-th clip's content (its frames rounded as video_128.npy stores them)."""
         a, b = self.ranges[i]
-        video_f = np.transpose(np.asarray(self.frames[a:b], np.float32), (3, 0, 1, 2))  # (T, S, S, 3) -> (3, T, S, S)
+        frames_f = np.asarray(self.frames[a:b], np.float32)  # (T, S, S, 3)
+
+        def channels_first(x: np.ndarray) -> np.ndarray:  # (T, S, S, 3) -> (3, T, S, S), as the clip files hold them
+            return np.ascontiguousarray(np.transpose(x, (3, 0, 1, 2)))
+
+        # Rounded in the frames' own layout (contiguous, faster), then transposed: the same values, the same bytes.
         r = self.route
-        return Clip(quantize_frames(video_f), video_f.astype(np.float16) if self.high_precision else None,
+        return Clip(channels_first(quantize_frames(frames_f)),
+                    channels_first(frames_f.astype(np.float16)) if self.high_precision else None,
                     r.xyz_m[a:b, :2], r.xyz_m[a:b, 2], r.interpolated[a:b], np.arange(b - a) / self.fps,
                     self.info.room_size_m, {k: self.entries[i][k] for k in _SOURCE_KEYS})
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from nlos_core.errors import ConfigError, MediaError, UserError, os_error_text
 from rig.groundtruth.track import TrackConfig
+from rig.media.video import decodes_stopped_on_error
 from rig.package.take import PackageConfig
 from rig.pipeline.stages import (
     Stage,
@@ -131,8 +132,11 @@ def prepare_take(ref: TakeRef, *, track_config: TrackConfig, size_px: int, progr
     # The passes over the two videos are independent: they run side by side (decoding, OpenCV and hashing let
     # go of the GIL), then sync, which needs both.
     passes = [name for name in stages if name != "sync"]
-    with ThreadPoolExecutor(max_workers=max(len(passes), 1)) as pool:
-        results = dict(zip(passes, pool.map(attempt, passes), strict=True))
+    # On Ctrl-C or SIGTERM (raised in this thread only) the passes' decodes stop at their next frame, so that the
+    # pool's shutdown does not wait for them to decode to the end of their videos.
+    with ThreadPoolExecutor(max_workers=max(len(passes), 1)) as pool, decodes_stopped_on_error() as ctx:
+        futures = [pool.submit(ctx.copy().run, attempt, name) for name in passes]
+        results = {name: f.result() for name, f in zip(passes, futures, strict=True)}
     if "sync" in stages and not any(isinstance(r, UserError) for r in results.values()):
         results["sync"] = attempt("sync")
     for name in stages:
