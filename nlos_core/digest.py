@@ -89,6 +89,19 @@ def file_digest(path: Path) -> str:
     return f"sha256:{hash_bytes_of(path)}"
 
 
+def remember_digest(path: Path, sha256_hex: str) -> None:
+    """Remember ``sha256_hex`` as the digest of ``path`` as it is now (its writer hashed the bytes as it wrote them),
+    so that :func:`file_digest` need not read it back. The caller vouches that the file is unchanged since."""
+    path = Path(path)
+    con = _connect()
+    if con is None:
+        return
+    with contextlib.closing(con), contextlib.suppress(OSError, sqlite3.Error), con:
+        key = _stat_key(path.stat())
+        con.execute("INSERT OR REPLACE INTO digests VALUES (?, ?, ?, ?, ?, ?, ?)", (str(path.resolve()), *key,
+                                                                                    sha256_hex))
+
+
 def data_digest(data: Any) -> str:
     """``"sha256:<hex>"`` of plain data (settings), as canonical JSON: key order does not matter."""
     text = json.dumps(data, sort_keys=True, separators=(",", ":"), default=str)

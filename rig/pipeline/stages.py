@@ -18,6 +18,7 @@ it is recomputed and the log says why.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -29,7 +30,7 @@ import numpy as np
 
 from nlos_core.atomic import atomic_path
 from nlos_core.config import to_plain
-from nlos_core.digest import source_digest
+from nlos_core.digest import remember_digest, source_digest
 from nlos_core.errors import ConfigError, MediaError
 from nlos_core.provenance import digests, record_path, why_stale, write_record
 from rig.groundtruth.track import TrackConfig, run_track
@@ -190,15 +191,22 @@ def wall_stage(sess: Session, take: Take, paths: TakePaths, size_px: int, *, pro
 
         info = probe_video(video)
         transform = wall_transform(spec, size_px, (info.width, info.height))
+        # Hashed as written (hashlib lets go of the GIL), with the header the header's frame count gives: when that
+        # many frames decode (almost always), the record need not read hundreds of MB back to digest the file.
+        digest = hashlib.sha256(_npy_header(info.frames, size_px))
         with atomic_path(paths.wall_frames) as tmp, tmp.open("wb") as fh:
             fh.write(_npy_header(0, size_px))  # the count is known only at the end: rewritten in place
 
             def keep(frame: np.ndarray) -> None:
-                fh.write(np.asarray(transform(frame), np.float32).tobytes())
+                data = np.asarray(transform(frame), np.float32).tobytes()
+                fh.write(data)
+                digest.update(data)
 
             rows, _ = reduce_video(src, info=info, progress=progress, desc=f"{take.name} wall", also=keep)
             fh.seek(0)
             fh.write(_npy_header(len(rows), size_px))
+        if len(rows) == info.frames:
+            remember_digest(paths.wall_frames, digest.hexdigest())
         save_signal(paths.wall_signal, rows, info.fps, (info.width, info.height))
 
     settings = {"signal": _signal_settings(src), "frames": {"size_px": size_px, "crop": to_plain(spec.crop)}}

@@ -101,12 +101,12 @@ def test_decodes_in_other_threads_stop_when_the_run_is_interrupted(tmp_path: Pat
             time.sleep(0.05)
 
     started = time.monotonic()
-    with pytest.raises(KeyboardInterrupt):
-        with ThreadPoolExecutor(max_workers=1) as pool, decodes_stopped_on_error() as ctx:
-            future = pool.submit(ctx.copy().run, slow_pass)
-            while len(seen) < 3:
-                time.sleep(0.01)
-            raise KeyboardInterrupt  # what Ctrl-C (or SIGTERM, in rig process) raises in the main thread
+    with pytest.raises(KeyboardInterrupt), ThreadPoolExecutor(max_workers=1) as pool, \
+            decodes_stopped_on_error() as ctx:
+        future = pool.submit(ctx.copy().run, slow_pass)
+        while len(seen) < 3:
+            time.sleep(0.01)
+        raise KeyboardInterrupt  # what Ctrl-C (or SIGTERM, in rig process) raises in the main thread
     assert isinstance(future.exception(), DecodeStoppedError)
     assert time.monotonic() - started < 5 and len(seen) < 100 and _decode_threads() == []
 
@@ -124,7 +124,7 @@ def test_sigterm_stops_rig_process_while_it_decodes(example_session: Path, tmp_p
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
     sent = time.monotonic()
-    out, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=60)
     # Without stopping the passes' decodes, the run went on to the end of both videos first (about 8 s here).
     assert time.monotonic() - sent < 4, err
     assert proc.returncode == 130 and err.strip().splitlines()[-1] == "rig process: interrupted"
