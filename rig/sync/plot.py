@@ -61,8 +61,8 @@ def _zoom(ax: object, result: SyncResult, i: int) -> None:
         y = _normalized(s)
         near = np.abs(to_wall(sig.sensor_frame + 0.5) - u) < 12
         start = sig.sensor_frame[near] + 0.5 - sig.shutter / 2
-        for w0, level in zip(start, y[near], strict=True):
-            ax.plot([to_wall(w0), to_wall(w0 + sig.shutter)], [level, level], color=colour, lw=2.5)
+        # One collection of bars, not a line per frame: a hundred artists made the layout and drawing slow.
+        ax.hlines(y[near], to_wall(start), to_wall(start + sig.shutter), color=colour, lw=2.5, capstyle="projecting")
         fine = np.linspace(p.onset - 3, p.end + 3, 400)
         model = overlap_fraction(p.onset, p.end - p.onset, fine - sig.shutter / 2, sig.shutter)
         ax.plot(to_wall(fine), model, color=colour, lw=0.8, alpha=0.6)
