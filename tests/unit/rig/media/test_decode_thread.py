@@ -111,6 +111,7 @@ def test_decodes_in_other_threads_stop_when_the_run_is_interrupted(tmp_path: Pat
     assert time.monotonic() - started < 5 and len(seen) < 100 and _decode_threads() == []
 
 
+@pytest.mark.slow
 def test_sigterm_stops_rig_process_while_it_decodes(example_session: Path, tmp_path: Path) -> None:
     session = tmp_path / "example"
     subprocess.run(["cp", "-r", str(example_session), str(session)], check=True)
