@@ -99,9 +99,12 @@ def main() -> int:
             t_proc = _timed(lambda: process([session], speed_dataset, config=config, report=False))
         ratios.append(t_dec / t_proc)
         hash_shares.append(t_hash / t_dec)
+        cpu_wall, cpu_pack, cpu_dec, _, cpu_proc = _CPU_S[-5:]
         print(f"run {i}: decode the wall {t_wall:.2f} s, packaging {t_pack:.2f} s (ratio {pack_ratios[-1]:.3f}); "
               f"decode both videos {t_dec:.2f} s, rig process from scratch {t_proc:.2f} s (ratio {ratios[-1]:.3f}); "
-              f"hashing both videos {t_hash:.3f} s = {100 * hash_shares[-1]:.1f} % of decoding them", flush=True)
+              f"hashing both videos {t_hash:.3f} s = {100 * hash_shares[-1]:.1f} % of decoding them; CPU s: "
+              f"decode wall {cpu_wall:.2f}, packaging {cpu_pack:.2f}, decode both {cpu_dec:.2f}, process "
+              f"{cpu_proc:.2f}; load average {os.getloadavg()[0]:.1f}", flush=True)
     shutil.rmtree(cache, ignore_errors=True)
     runs = ", ".join(f"{r:.3f}" for r in pack_ratios)
     print(f"packaging (wall pass and packaging, tracking and sync cached) against decoding the wall alone: median "
@@ -115,9 +118,13 @@ def main() -> int:
     return 0
 
 
+_CPU_S: list[float] = []  # the CPU seconds (all threads) of each _timed call: load inflates wall time, not these
+
+
 def _timed(work: Callable[[], object]) -> float:
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     work()
+    _CPU_S.append(time.process_time() - c0)
     return time.perf_counter() - t0
 
 
