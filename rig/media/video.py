@@ -352,8 +352,8 @@ def _short_gil_switch() -> Iterator[None]:
     finally:
         with _switch_lock:
             _switch_users -= 1
-            if _switch_users == 0:
-                sys.setswitchinterval(_switch_saved)
+            if _switch_users == 0 and sys.getswitchinterval() == min(_switch_saved, DECODE_SWITCH_INTERVAL_S):
+                sys.setswitchinterval(_switch_saved)  # unless someone else (the recorder) set another since
 
 
 class DecodeStoppedError(Exception):

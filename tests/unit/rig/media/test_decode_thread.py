@@ -84,11 +84,13 @@ def test_rig_track_reports_a_decode_error_as_one_line(tmp_path: Path, example_se
 
 def test_a_caller_that_stops_early_leaves_no_decode_thread(tmp_path: Path) -> None:
     video = _raw_video(tmp_path / "wall.rawv", 40)
+    interval = sys.getswitchinterval()
     with pytest.raises(KeyboardInterrupt):
         for i, _ in enumerate(decoded_frames(video, buffer=2)):
+            assert sys.getswitchinterval() <= 0.001  # the decode thread gets the GIL back quickly
             if i == 3:
                 raise KeyboardInterrupt  # Ctrl-C while the thread waits on a full queue
-    assert _decode_threads() == []
+    assert _decode_threads() == [] and sys.getswitchinterval() == interval
 
 
 def test_decodes_in_other_threads_stop_when_the_run_is_interrupted(tmp_path: Path) -> None:
