@@ -6,7 +6,8 @@ Runs `rig process SESSION` from scratch (its work folder removed, no digest reme
 parts (wrapping the functions where the pipeline looks them up; nothing else changes), and prints, per part,
 the CPU time its threads spent in it (``time.thread_time``: not inflated by other jobs' load the way wall-clock
 time is), exclusive of the parts nested in it, and its share; then decoding both videos alone for comparison.
-The decode rows are ``cap.read()`` in the decode threads; "rest" rows are a pass's own work outside the rows
+The decode rows are ``cap.read()`` in the decode threads (FFmpeg decodes in threads of its own, which no row
+sees: the CPU of decoding alone is printed for that); "rest" rows are a pass's own work outside the rows
 named (queues, the frames file's writes and hash, the signal rows' stacking). Medians over ``--repeats`` runs.
 """
 
@@ -129,11 +130,12 @@ def main() -> int:
     sess = load_session(args.session)
     take = sess.takes[0]
     runs: list[dict[str, list[float]]] = []
-    walls, decodes, cpus = [], [], []
+    walls, decodes, cpus, decode_cpus = [], [], [], []
     for _ in range(args.repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         decode_all(sess.path(take.wall)) + decode_all(sess.path(take.ceiling))
         decodes.append(time.perf_counter() - t0)
+        decode_cpus.append(time.process_time() - c0)
         shutil.rmtree(args.session / "processed", ignore_errors=True)
         _totals.clear()
         with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as out:
@@ -152,11 +154,11 @@ def main() -> int:
         w = statistics.median(r.get(k, [0, 0])[0] for r in runs)
         named += c
         print(f"| {k} | {c:.2f} | {100 * c / cpu:.1f} % | {w:.2f} |")
-    print(f"| everything else (imports, session loading, the lock, threads) | {cpu - named:.2f} | "
-          f"{100 * (cpu - named) / cpu:.1f} % | |")
+    print(f"| not in a timed part: FFmpeg's own decoder threads (most of decoding), imports, session loading | "
+          f"{cpu - named:.2f} | {100 * (cpu - named) / cpu:.1f} % | |")
     print(f"\nrig process from scratch: {statistics.median(walls):.2f} s wall, {cpu:.2f} s CPU (median of "
-          f"{args.repeats}); decoding both videos alone: {statistics.median(decodes):.2f} s; load average "
-          f"{os.getloadavg()[0]:.1f}")
+          f"{args.repeats}); decoding both videos alone: {statistics.median(decodes):.2f} s wall, "
+          f"{statistics.median(decode_cpus):.2f} s CPU; load average {os.getloadavg()[0]:.1f}")
     return 0
 
 
