@@ -83,6 +83,7 @@ def main() -> int:
     speed_dataset = out / "dataset-speed"
     cache = Path(tempfile.mkdtemp(prefix="bench-digests-"))
     os.environ["NLOS_RIG_CACHE"] = str(cache)
+    shutil.rmtree(speed_dataset, ignore_errors=True)
     process([session], speed_dataset, config=config, report=False)  # every stage cached, the videos' digests known
     pack_ratios, ratios, hash_shares = [], [], []
     for i in range(args.repeats):
