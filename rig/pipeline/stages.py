@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -194,13 +195,14 @@ def wall_stage(sess: Session, take: Take, paths: TakePaths, size_px: int, *, pro
         # Hashed as written (hashlib lets go of the GIL), with the header the header's frame count gives: when that
         # many frames decode (almost always), the record need not read hundreds of MB back to digest the file.
         digest = hashlib.sha256(_npy_header(info.frames, size_px))
-        with atomic_path(paths.wall_frames) as tmp, tmp.open("wb") as fh:
+        with atomic_path(paths.wall_frames) as tmp, tmp.open("wb") as fh, _Flusher(fh) as flusher:
             fh.write(_npy_header(0, size_px))  # the count is known only at the end: rewritten in place
 
             def keep(frame: np.ndarray) -> None:
                 data = np.asarray(transform(frame), np.float32).tobytes()
                 fh.write(data)
                 digest.update(data)
+                flusher.wrote(len(data))
 
             rows, _ = reduce_video(src, info=info, progress=progress, desc=f"{take.name} wall", also=keep)
             fh.seek(0)
@@ -212,6 +214,34 @@ def wall_stage(sess: Session, take: Take, paths: TakePaths, size_px: int, *, pro
     settings = {"signal": _signal_settings(src), "frames": {"size_px": size_px, "crop": to_plain(spec.crop)}}
     outputs = {"wall_signal": paths.wall_signal, "wall_frames": paths.wall_frames}
     return Stage("wall", paths.folder, {"wall_video": video}, settings, outputs, run)
+
+
+class _Flusher:
+    """Sends a file being written to disk in a background thread, a batch at a time (``fdatasync``, which lets go of
+    the GIL), so that the fsync when it is committed finds little left: the frames file of a 2-minute take is
+    about 600 MB, which took seconds to flush at the end while nothing else ran."""
+
+    def __init__(self, fh: BinaryIO, every_bytes: int = 32 << 20) -> None:
+        self._fh, self._every, self._pending = fh, every_bytes, 0
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flush")
+        self._future: Future[None] | None = None
+
+    def wrote(self, nbytes: int) -> None:
+        self._pending += nbytes
+        if self._pending >= self._every and (self._future is None or self._future.done()):
+            self._fh.flush()
+            self._future = self._pool.submit(os.fdatasync, self._fh.fileno())
+            self._pending = 0
+
+    def __enter__(self) -> _Flusher:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            if self._future is not None:
+                self._future.result()  # a disk error (full, EIO) is raised here, as an OSError the writer names
+        finally:
+            self._pool.shutdown()
 
 
 _NPY_HEADER_BYTES = 128
