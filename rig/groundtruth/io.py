@@ -2,9 +2,11 @@
 
 Track CSV: a header, then one row per video frame, every frame, in order:
 ``frame,x_m,y_m,z_m,valid,markers,reproj_px`` (the contract) followed by ``rule`` (``all``: every
-marker of the board was used, the paper's policy; ``partial``: fewer, accepted by option; empty when
-invalid), ``reason`` (why an invalid frame was not measured: ``no_markers``, ``too_few_markers``,
-``reproj``, ``no_pose``), ``detected`` (markers found, used or not), ``yaw_rad`` (board heading in
+marker of the board detected and used, the paper's policy; ``partial``: fewer, accepted by option;
+``model``: detection failed and the board's rendered model was fitted to the image, every marker inside
+the image and fitting; empty when invalid; reproj_px is empty on model rows), ``reason`` (why an invalid
+frame was not measured: ``no_markers``, ``too_few_markers``, ``reproj``, ``no_pose``, ``model_fit``: a
+model fit was tried and refused), ``detected`` (markers found, used or not), ``yaw_rad`` (board heading in
 the room) and ``search`` (``roi``, ``full`` or ``none``). x, y, z are empty where ``valid`` is 0.
 
 The HDF5 file beside it (same stem, ``.h5``) keeps what the later steps and a person inspecting a
@@ -27,8 +29,8 @@ from nlos_core.errors import ConfigError, MediaError
 
 CONTRACT_COLUMNS = ("frame", "x_m", "y_m", "z_m", "valid", "markers", "reproj_px")
 COLUMNS = (*CONTRACT_COLUMNS, "rule", "reason", "detected", "yaw_rad", "search")
-RULES = ("", "all", "partial")
-REASONS = ("", "no_markers", "too_few_markers", "reproj", "no_pose")
+RULES = ("", "all", "partial", "model")
+REASONS = ("", "no_markers", "too_few_markers", "reproj", "no_pose", "model_fit")
 SEARCHES = ("none", "roi", "full")
 
 
@@ -48,6 +50,7 @@ class TrackResult:
         ambiguity: (N,) planar-twin error ratio (inf when unambiguous); NaN where no pose.
         yaw_rad: (N,) heading of the board's u axis in the room; NaN where no pose.
         rule, reason, search: (N,) uint8 codes into RULES, REASONS, SEARCHES.
+        fit_residual: (N,) RMS residual of the model fit over the fitted contrast where one was made; else NaN.
     """
 
     ids: np.ndarray
@@ -63,6 +66,7 @@ class TrackResult:
     rule: np.ndarray
     reason: np.ndarray
     search: np.ndarray
+    fit_residual: np.ndarray
 
     @staticmethod
     def empty(n_frames: int, ids: np.ndarray) -> TrackResult:
@@ -74,7 +78,7 @@ class TrackResult:
             detected=np.zeros((n_frames, k), bool), corners_px=np.full((n_frames, k, 4, 2), np.nan, np.float32),
             T_cam_from_board=np.full((n_frames, 4, 4), np.nan), reproj_px=nan.copy(), ambiguity=nan.copy(),
             yaw_rad=nan.copy(), rule=np.zeros(n_frames, np.uint8), reason=np.zeros(n_frames, np.uint8),
-            search=np.zeros(n_frames, np.uint8))
+            search=np.zeros(n_frames, np.uint8), fit_residual=nan.copy())
 
     def __len__(self) -> int:
         return len(self.valid)
@@ -113,7 +117,7 @@ def write_track_h5(path: Path, track: TrackResult, attrs: dict[str, Any]) -> Non
     with h5py.File(path, "w") as f:
         f.create_dataset("frame", data=np.arange(len(track), dtype=np.int64))
         for name in ("ids", "position_room_m", "valid", "markers", "detected", "T_cam_from_board", "reproj_px",
-                     "ambiguity", "yaw_rad", "rule", "reason", "search"):
+                     "ambiguity", "yaw_rad", "rule", "reason", "search", "fit_residual"):
             f.create_dataset(name, data=getattr(track, name))
         f.create_dataset("corners_px", data=track.corners_px, compression="gzip", compression_opts=4)
         for name, labels in (("rule", RULES), ("reason", REASONS), ("search", SEARCHES)):
@@ -125,12 +129,18 @@ def write_track_h5(path: Path, track: TrackResult, attrs: dict[str, Any]) -> Non
             f.attrs[key] = value
 
 
+#: Datasets added after the first detail files were written: filled in when an older file lacks them.
+_ADDED = ("fit_residual",)
+
+
 def read_track_h5(path: Path) -> tuple[TrackResult, dict[str, Any]]:
     """Read a detail file written by :func:`write_track_h5` -> (track, attributes)."""
     path = Path(path)
     try:
         with h5py.File(path, "r") as f:
-            data = {name: f[name][()] for name in TrackResult.__dataclass_fields__}
+            data = {name: f[name][()] for name in TrackResult.__dataclass_fields__ if name in f or name not in _ADDED}
+            n = len(data["valid"])
+            data.update({name: np.full(n, np.nan) for name in _ADDED if name not in data})
             attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
     except (OSError, KeyError) as exc:
         raise MediaError(f"{path}: not a readable track detail file ({exc})") from None

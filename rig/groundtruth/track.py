@@ -6,6 +6,13 @@ at once, and map the board origin into the room. The paper's policy is the defau
 taken only when every marker of the board is seen; ``min_markers`` accepts fewer, and each row says
 which rule produced it. Decoding runs in a background thread so that it overlaps detection.
 
+Where detection fails (motion blur, defocus) shortly after a measured frame, the board's pose is
+predicted from the last measured poses and fitted to the image by rendering the board, blurred along
+its predicted motion over the shutter (calibration.board_model); such a row's rule is ``model``, and
+it counts only when all of the board's markers lie inside the image and each fits (see
+:class:`TrackConfig`). Detection re-seeds the model whenever it succeeds; a frame whose fit is poor
+is not measured (reason ``model_fit``).
+
 Outputs (written under ``.partial`` names and renamed only once complete): the track CSV, its HDF5
 detail file and a plot of the trajectory and detection quality.
 """
@@ -25,11 +32,12 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from calibration.board_model import BoardAppearance, FitSettings, ModelFit, board_appearance, fit_board_pose
 from calibration.boards import MarkerBoard, load_board
 from calibration.camera import CameraIntrinsics, load_camera_info
 from calibration.detect import DetectorConfig, MarkerDetections, MarkerDetector
 from calibration.headpose import board_bbox_px, estimate_board_pose, yaw_roll_pitch
-from calibration.room import RigidTransform, RoomCalibration, load_room
+from calibration.room import RigidTransform, RoomCalibration, load_room, rotation_angle_deg
 from nlos_core.config import check, non_negative, positive, to_plain
 from nlos_core.errors import ConfigError, MediaError
 from rig.groundtruth.io import REASONS, RULES, SEARCHES, TrackResult, csv_text, partial_path, write_track_h5
@@ -50,6 +58,15 @@ class TrackConfig:
         roi_margin_m: how far round the board (in the board plane) that window reaches.
         prior_frames: the last pose seeds the next one for this many frames.
         refinement, adaptive_win_step: ArUco detector settings (see calibration.detect.DetectorConfig).
+        model_tracking: where detection fails, fit the board's rendered model to the image (rule ``model``).
+        exposure_ms: the ceiling camera's shutter time, for the motion blur's first guess (``rig track SESSION``
+            takes it from session.yaml); None: half the frame period (the blur is fitted in any case).
+        model_max_gap: fit only this many frames after the last measured one (the prediction goes stale).
+        model_max_residual: a marker whose RMS residual over the fitted contrast exceeds this is not fitted
+            (a hand over it, the board's edge): the frame is not measured.
+        model_max_std_mm: the board origin's standard error (x-y, from the fit's normal equations) must stay
+            below this.
+        model_max_jump_m, model_max_turn_deg: the fitted pose must stay this close to the predicted one.
     """
 
     min_markers: int = field(default=0, metadata=non_negative())
@@ -61,6 +78,13 @@ class TrackConfig:
     refinement: str = field(default="subpix", metadata=check(
         lambda v: v in ("none", "subpix", "contour", "apriltag"), "one of none, subpix, contour, apriltag"))
     adaptive_win_step: int = field(default=4, metadata=check(lambda v: v >= 1, "an integer >= 1"))
+    model_tracking: bool = True
+    exposure_ms: float | None = field(default=None, metadata=positive())
+    model_max_gap: int = field(default=6, metadata=check(lambda v: v >= 1, "an integer >= 1"))
+    model_max_residual: float = field(default=0.12, metadata=positive())
+    model_max_std_mm: float = field(default=0.5, metadata=positive())
+    model_max_jump_m: float = field(default=0.03, metadata=positive())
+    model_max_turn_deg: float = field(default=8.0, metadata=positive())
 
     def detector(self) -> DetectorConfig:
         return DetectorConfig(refinement=self.refinement, adaptive_win_step=self.adaptive_win_step,
@@ -82,13 +106,14 @@ class FrameMeasurement:
     rule: str
     reason: str
     search: str
+    fit: ModelFit | None = None
 
 
 class BoardTracker:
     """Measures the board frame by frame; keeps the last pose to seed the next frame's search and pose."""
 
     def __init__(self, board: MarkerBoard, cam: CameraIntrinsics, room: RoomCalibration,
-                 config: TrackConfig | None = None) -> None:
+                 config: TrackConfig | None = None, frame_period_s: float = 1 / 30) -> None:
         self.board, self.cam, self.room = board, cam, room
         self.config = config or TrackConfig()
         if self.config.min_markers > len(board.ids):
@@ -98,6 +123,13 @@ class BoardTracker:
         self.detector = MarkerDetector(board, self.config.detector(), K=cam.K, dist=cam.dist)
         self._last: tuple[int, RigidTransform] | None = None
         self._frame = -1
+        # Measured poses of the last frames, (frame, pose), for the model's prediction of pose and motion.
+        self._history: list[tuple[int, RigidTransform]] = []
+        self._defocus_px = 0.5
+        self._appearance: BoardAppearance | None = None
+        exposure_s = (self.config.exposure_ms / 1000.0 if self.config.exposure_ms is not None
+                      else 0.5 * frame_period_s)
+        self._shutter_frames = min(exposure_s / frame_period_s, 1.0)
 
     def _prior(self) -> RigidTransform | None:
         if self._last is None or self._frame - self._last[0] > self.config.prior_frames:
@@ -124,6 +156,29 @@ class BoardTracker:
         assert found.refined is not None
         used = found.refined
         empty = FrameMeasurement(found, used, None, None, np.nan, np.nan, np.nan, False, "", "", search)
+        m = self._detected(found, used, prior, empty)
+        if m.valid or not self.config.model_tracking:
+            if m.valid:
+                self._remember(m.T_cam_from_board)
+            return m
+        seed = self._seed(found, used, prior, m)
+        return self._model(gray, m, seed)
+
+    def _seed(self, found: MarkerDetections, used: np.ndarray, prior: RigidTransform | None,
+              m: FrameMeasurement) -> RigidTransform | None:
+        """A pose from this frame's markers that is no measurement (too few markers, or a large error) but seeds the
+        model: two or more markers whose corners agree with one pose."""
+        if m.T_cam_from_board is not None and m.reproj_px <= 3.0 * self.config.max_reproj_px:
+            return m.T_cam_from_board
+        if used.sum() < 2 or m.T_cam_from_board is not None:
+            return None
+        pose = estimate_board_pose(found.select(used), self.board, self.cam, prior)
+        if pose is None or pose.reproj_px > self.config.max_reproj_px:
+            return None
+        return pose.T_cam_from_board
+
+    def _detected(self, found: MarkerDetections, used: np.ndarray, prior: RigidTransform | None,
+                  empty: FrameMeasurement) -> FrameMeasurement:
         if len(found) == 0:
             return replace(empty, reason="no_markers")
         if used.sum() < self.need:
@@ -138,8 +193,93 @@ class BoardTracker:
                      yaw_rad=yaw, reproj_px=pose.reproj_px, ambiguity=pose.ambiguity)
         if pose.reproj_px > self.config.max_reproj_px:
             return replace(m, reason="reproj")
-        self._last = (self._frame, pose.T_cam_from_board)
         return replace(m, valid=True, rule="all" if pose.markers == len(self.board.ids) else "partial")
+
+    def _remember(self, T: RigidTransform | None) -> None:
+        assert T is not None
+        self._last = (self._frame, T)
+        kept = [(k, P) for k, P in self._history if k != self._frame]
+        self._history = [*kept[-2:], (self._frame, T)]
+
+    def _model(self, gray: np.ndarray, failed: FrameMeasurement, seed: RigidTransform | None) -> FrameMeasurement:
+        """Detection failed: fit the rendered board at its predicted pose (only shortly after a measured frame or
+        from this frame's partial detection)."""
+        recent = [(k, T) for k, T in self._history if self._frame - k <= self.config.model_max_gap + 1]
+        if seed is not None:
+            # This frame's own markers place the board; the history still gives its motion (the blur).
+            recent = [*recent, (self._frame, seed)]
+            self._history = [*self._history[-2:], (self._frame, seed)]
+        if not recent or self._frame - recent[-1][0] > self.config.model_max_gap:
+            return failed
+        if self._appearance is None:
+            self._appearance = board_appearance(self.board)
+        T_pred, T_before, T_after = predict_pose(recent, self._frame, self._shutter_frames)
+        blur = board_motion_px(self.board, self.cam, T_before, T_after)
+        gap = self._frame - recent[-1][0]
+        # A stale prediction starts from a softer image (a wider basin); the fit sharpens it as it converges.
+        start_defocus = max(self._defocus_px, min(0.5 + 0.5 * gap, 2.0))
+        fit = fit_board_pose(gray, self.cam, self.board, self._appearance, T_pred, blur, start_defocus,
+                             FitSettings())
+        refused = replace(failed, reason="model_fit", fit=fit)
+        if fit.T_cam_from_board is None or not self._fit_ok(fit, T_pred, gap):
+            if (seed is None and fit.T_cam_from_board is not None and fit.inside
+                    and np.sum(fit.marker_residual <= 2.0 * self.config.model_max_residual) >= len(self.board.ids) - 1):
+                # Most of the board fits (a hand over one marker): no measurement, but where the board is for the
+                # next frame's prediction.
+                self._history = [*self._history[-2:], (self._frame, fit.T_cam_from_board)]
+            return refused
+        T = fit.T_cam_from_board
+        T_room_from_board = self.room.T_room_from_cam.compose(T)
+        yaw, _, _ = yaw_roll_pitch(T_room_from_board.rotation)
+        self._defocus_px = float(np.clip(fit.defocus_px, 0.3, 3.0))
+        self._remember(T)
+        return replace(failed, T_cam_from_board=T, position_room_m=T_room_from_board.translation_m, yaw_rad=yaw,
+                       reproj_px=np.nan, ambiguity=np.nan, valid=True, rule="model", reason="", fit=fit)
+
+    def _fit_ok(self, fit: ModelFit, T_pred: RigidTransform, gap: int) -> bool:
+        """All markers inside the image and each fitted; a well-conditioned pose close to the prediction."""
+        c = self.config
+        assert fit.T_cam_from_board is not None
+        R_room_from_cam = self.room.T_room_from_cam.rotation
+        cov_room = R_room_from_cam @ fit.position_cov_m2 @ R_room_from_cam.T
+        std_xy_mm = 1000.0 * float(np.sqrt(max(cov_room[0, 0] + cov_room[1, 1], 0.0)))
+        jump_m = float(np.linalg.norm(fit.T_cam_from_board.translation_m - T_pred.translation_m))
+        turn = rotation_angle_deg(fit.T_cam_from_board.rotation, T_pred.rotation)
+        ok = (fit.inside and bool(np.all(fit.marker_residual <= c.model_max_residual))
+              and std_xy_mm <= c.model_max_std_mm and np.isfinite(fit.condition) and fit.condition < 1e10
+              and jump_m <= c.model_max_jump_m * max(1.0, gap / 2.0) and turn <= c.model_max_turn_deg * max(1.0, gap / 2.0))
+        log.debug("frame %d model fit: residual %s, std %.3f mm, jump %.1f mm, turn %.1f deg, cond %.2g -> %s",
+                  self._frame, np.round(fit.marker_residual, 3), std_xy_mm, 1000 * jump_m, turn, fit.condition, ok)
+        return ok
+
+
+def predict_pose(history: list[tuple[int, RigidTransform]], frame: int, shutter_frames: float
+                 ) -> tuple[RigidTransform, RigidTransform, RigidTransform]:
+    """Measured (frame, pose) pairs, oldest first -> the poses predicted at ``frame``'s mid-exposure and at its
+    shutter's opening and closing (``shutter_frames`` apart): constant velocity from the last two, else
+    the last pose standing still."""
+    k1, T1 = history[-1]
+    if len(history) < 2:
+        return T1, T1, T1
+    k0, T0 = history[-2]
+    dk = max(k1 - k0, 1)
+    v_t = (T1.translation_m - T0.translation_m) / dk
+    w, _ = cv2.Rodrigues(T1.rotation @ T0.rotation.T)
+    w = w.reshape(3) / dk
+
+    def at(frames: float) -> RigidTransform:
+        dR, _ = cv2.Rodrigues(w * frames)
+        return RigidTransform(dR @ T1.rotation, T1.translation_m + v_t * frames)
+
+    ahead = frame - k1
+    return at(ahead), at(ahead - shutter_frames / 2), at(ahead + shutter_frames / 2)
+
+
+def board_motion_px(board: MarkerBoard, cam: CameraIntrinsics, T_open: RigidTransform, T_close: RigidTransform
+                    ) -> np.ndarray:
+    """-> (2,) px: how far the board's centre moves in the image between two poses (the shutter's blur)."""
+    centre = np.array([[*board.centers_m.mean(axis=0), 0.0]])
+    return (cam.project(T_close.apply(centre)) - cam.project(T_open.apply(centre)))[0]
 
 
 def record(track: TrackResult, i: int, m: FrameMeasurement) -> None:
@@ -149,7 +289,12 @@ def record(track: TrackResult, i: int, m: FrameMeasurement) -> None:
         k = index[int(marker_id)]
         track.detected[i, k] = True
         track.corners_px[i, k] = m.detections.corners_px[j]
-    track.markers[i] = int(m.used.sum()) if m.T_cam_from_board is not None else 0
+    if m.rule == "model":
+        track.markers[i] = len(track.ids)
+    else:
+        track.markers[i] = int(m.used.sum()) if m.T_cam_from_board is not None else 0
+    if m.fit is not None and m.fit.T_cam_from_board is not None:
+        track.fit_residual[i] = m.fit.residual
     track.search[i] = SEARCHES.index(m.search)
     track.reason[i] = REASONS.index(m.reason)
     track.rule[i] = RULES.index(m.rule)
@@ -227,14 +372,14 @@ def plot_path_for(csv_path: Path) -> Path:
     return csv_path.with_name(csv_path.stem + "_track.png")
 
 
-def check_inputs(video: Path, cam: CameraIntrinsics, intrinsics_path: Path) -> int:
-    """Video and intrinsics agree on the image size -> the frame count the video's header gives."""
+def check_inputs(video: Path, cam: CameraIntrinsics, intrinsics_path: Path) -> tuple[int, float]:
+    """Video and intrinsics agree on the image size -> (the frame count the video's header gives, its rate)."""
     info = probe_video(video)
     if (info.width, info.height) != (cam.width_px, cam.height_px):
         raise ConfigError(intrinsics_path, "image_width/image_height",
                           f"the intrinsics are for {cam.width_px}x{cam.height_px} images but {video} is "
                           f"{info.width}x{info.height}: calibrate this camera at this resolution")
-    return info.frames
+    return info.frames, (info.fps if info.fps and np.isfinite(info.fps) and info.fps > 0 else 30.0)
 
 
 def run_track(video: Path, intrinsics_path: Path, room_path: Path, board_path: Path, out_csv: Path, *,
@@ -251,8 +396,8 @@ def run_track(video: Path, intrinsics_path: Path, room_path: Path, board_path: P
     cam = load_camera_info(intrinsics_path)
     room = load_room(room_path)
     board = load_board(board_path)
-    expected = check_inputs(video, cam, intrinsics_path)
-    tracker = BoardTracker(board, cam, room, config)
+    expected, fps = check_inputs(video, cam, intrinsics_path)
+    tracker = BoardTracker(board, cam, room, config, frame_period_s=1.0 / fps)
     t0 = time.perf_counter()
     track = track_frames(decoded_frames(video), tracker, expected, progress=progress, desc=video.name,
                          also=also)
@@ -278,7 +423,7 @@ def run_track(video: Path, intrinsics_path: Path, room_path: Path, board_path: P
 def _summarize(track: TrackResult, seconds: float, out_csv: Path, plot: bool) -> TrackSummary:
     by_rule = {r: int(np.sum(track.rule == i)) for i, r in enumerate(RULES) if r}
     by_reason = {r: int(np.sum(track.reason == i)) for i, r in enumerate(REASONS) if r}
-    reproj = track.reproj_px[track.valid]
+    reproj = track.reproj_px[track.valid & np.isfinite(track.reproj_px)]
     return TrackSummary(len(track), int(track.valid.sum()), by_rule, by_reason,
                         int(np.sum(track.search == SEARCHES.index("roi"))),
                         float(np.median(reproj)) if len(reproj) else float("nan"), seconds,

@@ -20,7 +20,7 @@ from calibration.camera import CameraIntrinsics, radial_fold
 from calibration.room import RigidTransform, rotation_from_rpy
 from nlos_core.config import check, non_negative, positive
 from rig.sim.render import RayCaster, Texture, board_texture, normalized_to_plane, sample_texture
-from rig.sim.walker import HeadMotion
+from rig.sim.walker import BoardMotion
 
 
 @dataclass(frozen=True)
@@ -38,6 +38,12 @@ class CeilingConfig:
     # Open for this fraction of the frame period, centred on mid-frame (k + 0.5 stays mid-exposure).
     shutter: float = field(default=0.35, metadata=check(lambda v: 0 < v <= 1, "a fraction of the period in (0, 1]"))
     motion_blur: bool = True
+    # Motion blur by integrating the scene over this many instants spread across the shutter (every layer at its
+    # own pose: rotation and perspective included); 0: the faster single line kernel of the board's mid motion.
+    blur_instants: int = field(default=0, metadata=check(lambda v: v == 0 or 2 <= v <= 64, "0, or 2..64 instants"))
+    # Defocus: a Gaussian point-spread function of this standard deviation (px) over the whole image, applied to
+    # the light before the sensor (so noise and quantization stay sharp).
+    defocus_sigma_px: float = field(default=0.0, metadata=check(lambda v: 0 <= v <= 10, "a sigma 0..10 px"))
     drop_prob: float = field(default=0.004, metadata=check(lambda v: 0 <= v < 0.5, "a probability in [0, 0.5)"))
     drop_frames: tuple[int, ...] = ()
     occlusions_per_min: float = field(default=4.0, metadata=non_negative())
@@ -162,7 +168,7 @@ class CeilingRenderer:
         self.shading = self.caster.downsample(self.shading_ss)
         self.led_px = self.cam.project(self.T_cam_from_room.apply(self.led_room_m[None, :]))[0]
 
-    def render(self, motion: HeadMotion, t_open_s: float, t_close_s: float, occluded: tuple[Occlusion, ...],
+    def render(self, motion: BoardMotion, t_open_s: float, t_close_s: float, occluded: tuple[Occlusion, ...],
                led_fraction: np.ndarray) -> np.ndarray:
         """One frame whose shutter is open over ``[t_open_s, t_close_s)`` -> (H, W, 3) uint8 BGR.
 
@@ -171,7 +177,12 @@ class CeilingRenderer:
         frame = self.background.copy()
         t_mid = 0.5 * (t_open_s + t_close_s)
         poses = [self.T_cam_from_room.compose(motion.T_room_from_board(t)) for t in (t_open_s, t_mid, t_close_s)]
-        transmit = self._composite_person(frame, poses, occluded)
+        instants = None
+        if self.cfg.motion_blur and self.cfg.blur_instants >= 2:
+            n = self.cfg.blur_instants
+            ts = t_open_s + (np.arange(n) + 0.5) / n * (t_close_s - t_open_s)
+            instants = [self.T_cam_from_room.compose(motion.T_room_from_board(float(t))) for t in ts]
+        transmit = self._composite_person(frame, poses, occluded, instants)
         # The LED stands behind the walker as the camera sees it: what the drawn layers cover of its patch (motion
         # blur included) hides its light, and so does the torso under the shoulders (not drawn: seen from above
         # the shoulders hide it, but a ray to a light low on the wall can pass below them).
@@ -179,14 +190,19 @@ class CeilingRenderer:
         torso = torso_blocks_segment(T_room_from_board.translation_m, self.T_room_from_cam.translation_m,
                                      self.led_room_m)
         self._add_led(frame, led_fraction, transmit, 0.0 if torso else 1.0)
+        if self.cfg.defocus_sigma_px > 0:
+            frame = cv2.GaussianBlur(frame, (0, 0), self.cfg.defocus_sigma_px, borderType=cv2.BORDER_REPLICATE)
         return self._sensor(frame)
 
     def _composite_person(self, frame: np.ndarray, poses: list[RigidTransform],
-                          occluded: tuple[Occlusion, ...]) -> Seen | None:
+                          occluded: tuple[Occlusion, ...], instants: list[RigidTransform] | None = None
+                          ) -> Seen | None:
         """Shoulders, board and hands at the mid-exposure pose, smeared along the image motion.
 
         Colour (premultiplied by coverage) and coverage are blurred with the same line kernel and
-        then laid over the static floor: the exact motion blur of a translating opaque object.
+        then laid over the static floor: the exact motion blur of a translating opaque object. With
+        ``instants`` (poses across the shutter) the composite is instead rendered at each and averaged:
+        the light integrated over the exposure, rotation and perspective included.
         -> (the image window drawn, (h, w) float32 there: how much of what lies behind the person still
         shows, 1 = all), or None where the person was not drawn.
         """
@@ -203,23 +219,31 @@ class CeilingRenderer:
         s = self.caster.s
         origin = np.zeros((1, 3))
         motion_px = (self.cam.project(T_close.apply(origin)) - self.cam.project(T_open.apply(origin)))[0] * s
-        kernel = _line_kernel(motion_px) if self.cfg.motion_blur else None
+        kernel = _line_kernel(motion_px) if self.cfg.motion_blur and instants is None else None
         shade = self.shading_ss[rows, cols]
-        out = self.background_ss[rows, cols].copy()
-        through = np.ones(out.shape[:2], np.float32)
-        for lift, ext, kind in layers:
-            uv, hit = self.caster.plane_uv(T_mid.compose(_lift(lift)), rows, cols)
-            if kind == "board":
-                colour, alpha = sample_texture(self._tex, uv, hit)
-            else:
-                colour, alpha = _ellipse(uv, hit, ext, _SHOULDER_BGR if kind == "shoulders" else _HAND_BGR)
-            premult = colour * (alpha[..., None] * shade)
-            if kernel is not None:
-                premult = cv2.filter2D(premult, -1, kernel, borderType=cv2.BORDER_CONSTANT)
-                alpha = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_CONSTANT)
-            out *= 1.0 - alpha[..., None]
-            out += premult
-            through *= 1.0 - alpha
+        out = np.zeros((rows.stop - rows.start, cols.stop - cols.start, 3), np.float32)
+        through = np.zeros(out.shape[:2], np.float32)
+        for T_at in instants or [T_mid]:
+            out_i = self.background_ss[rows, cols].copy()
+            through_i = np.ones(out.shape[:2], np.float32)
+            for lift, ext, kind in layers:
+                uv, hit = self.caster.plane_uv(T_at.compose(_lift(lift)), rows, cols)
+                if kind == "board":
+                    colour, alpha = sample_texture(self._tex, uv, hit)
+                else:
+                    colour, alpha = _ellipse(uv, hit, ext, _SHOULDER_BGR if kind == "shoulders" else _HAND_BGR)
+                premult = colour * (alpha[..., None] * shade)
+                if kernel is not None:
+                    premult = cv2.filter2D(premult, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+                    alpha = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+                out_i *= 1.0 - alpha[..., None]
+                out_i += premult
+                through_i *= 1.0 - alpha
+            out += out_i
+            through += through_i
+        n_instants = len(instants or [T_mid])
+        out /= n_instants
+        through /= n_instants
         window = (slice(rows.start // s, rows.stop // s), slice(cols.start // s, cols.stop // s))
         frame[window] = self.caster.downsample(out)
         return window, self.caster.downsample(through)

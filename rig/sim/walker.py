@@ -9,6 +9,7 @@ cubic spline so that cameras at any rate can sample the same continuous motion.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 from scipy.interpolate import CubicSpline
@@ -37,6 +38,8 @@ class WalkerConfig:
     gait_hz: float = field(default=1.8, metadata=positive())
     tilt_max_rad: float = field(default=0.08, metadata=check(lambda v: 0 <= v < 0.5, "an angle in [0, 0.5) rad"))
     board_yaw_offset_rad: float = 0.0
+    # The subject's pace: every step this many times the supplement's length (1.6: a brisk walk, 2.3: running).
+    speed_factor: float = field(default=1.0, metadata=check(lambda v: 0 < v <= 5, "a factor in (0, 5]"))
 
     def __post_init__(self) -> None:
         if self.step_max_m < self.step_min_m:
@@ -86,10 +89,10 @@ def walk_2d(rng: np.random.Generator, room_size_m: tuple[float, float], n_steps:
     for i in range(n_steps):
         out[i] = p
         v = v + cfg.turning_rate * rng.normal(size=2)
-        v = _steer_clear(p, v, [k for k in keep_clear if k.i0 <= i <= k.i1], cfg.step_max_m)
-        v = _steer_inside(p, v, lo, hi, cfg.step_max_m)
+        v = _steer_clear(p, v, [k for k in keep_clear if k.i0 <= i <= k.i1], cfg.step_max_m * cfg.speed_factor)
+        v = _steer_inside(p, v, lo, hi, cfg.step_max_m * cfg.speed_factor)
         v = v / np.linalg.norm(v)
-        p = p + v * rng.uniform(cfg.step_min_m, cfg.step_max_m)
+        p = p + v * rng.uniform(cfg.step_min_m, cfg.step_max_m) * cfg.speed_factor
     return out
 
 
@@ -141,6 +144,12 @@ class Hold:
         dx = np.where((before < after) & (before > 0) & (before < 1), 1.0 / self.blend_s,
                       np.where((after <= before) & (after > 0) & (after < 1), -1.0 / self.blend_s, 0.0))
         return x * x * (3 - 2 * x), 6 * x * (1 - x) * dx
+
+
+class BoardMotion(Protocol):
+    """What the ceiling renderer needs of a motion: the head board's pose at any instant."""
+
+    def T_room_from_board(self, t_s: float) -> RigidTransform: ...
 
 
 @dataclass(frozen=True)

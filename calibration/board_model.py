@@ -1,0 +1,351 @@
+"""Model-based board pose: render the printed board through the camera and fit its pose to the image.
+
+Where marker detection fails (motion blur, defocus), the board's appearance is still known exactly: its
+markers from the board YAML, seen through the calibrated camera (with distortion). This module renders
+that appearance in an image window for a board pose, smeared by an analytic point-spread function (a
+straight line of the image motion over the shutter, convolved with a Gaussian for defocus and the pixel's
+area), and fits the 6-DoF pose, the blur vector and the defocus width to the image by direct photometric
+alignment (Gauss-Newton / trust region on numeric derivatives), with a photometric gain (and its linear
+gradient over the window) and offset solved in closed form at every step (variable projection).
+
+The fit reports what its caller needs to refuse a poor result rather than guess: each marker's
+normalised residual (a hand over a marker shows there), the conditioning of the pose's normal equations
+and the standard error of the board origin.
+
+Reflectance units: 0 is the markers' ink, 1 the paper; images are (H, W) grey levels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from calibration.boards import MarkerBoard, aruco_dictionary
+from calibration.camera import CameraIntrinsics
+from calibration.room import RigidTransform
+
+# Parameter units of the fit (so that one unit moves the image by about a tenth of a pixel to a pixel):
+# rotation 10 mrad, translation 1 mm, blur and defocus 1 px.
+_ROT_UNIT_RAD = 0.01
+_T_UNIT_M = 0.001
+# Relative finite-difference step of the numeric Jacobian, in those units: large enough to stay clear of the
+# float32 rounding of the rendering, small against the image's smoothing.
+_DIFF_STEP = 0.05
+# Smoothing of the texture before it is sampled at pixel centres (px): band-limits the rendering so that it is
+# smooth in the pose (the pixel box alone has a standard deviation of 0.29 px).
+AREA_SIGMA_PX = 0.35
+# The point-spread function's Gaussian at zero defocus (px): keeps the sampled kernel smooth in its offsets.
+PSF_BASE_SIGMA_PX = 0.45
+
+
+@dataclass(frozen=True)
+class BoardAppearance:
+    """The printed board as a reflectance map, (h, w) float32 in [0, 1] covering ``extent_m``.
+
+    Row 0 lies at v = v1 (v points up in the board plane), column 0 at u = u0; paper is assumed to go on
+    beyond the extent. ``blurred(sigma)`` gives the map smoothed by ``sigma`` texels (cached), so that a
+    rendering sampled at pixel centres is area-integrated and smooth in the pose.
+    """
+
+    image: np.ndarray
+    extent_m: tuple[float, float, float, float]
+    px_per_m: float
+    _cache: dict[int, np.ndarray] = field(default_factory=dict, compare=False, repr=False)
+
+    def blurred(self, sigma_texels: float) -> np.ndarray:
+        """-> the map smoothed by a Gaussian of about ``sigma_texels`` (quantised to 1/4 texel, cached)."""
+        key = max(0, int(round(sigma_texels * 4)))
+        if key not in self._cache:
+            self._cache[key] = self.image if key == 0 else cv2.GaussianBlur(self.image, (0, 0), key / 4.0)
+        return self._cache[key]
+
+
+def board_appearance(board: MarkerBoard, px_per_m: float = 2000.0, margin_m: float = 0.03) -> BoardAppearance:
+    """The board's markers (from its YAML: dictionary, ids, centres, length) as a reflectance map."""
+    u0, u1, v0, v1 = board.extent_m(margin_m)
+    w, h = round((u1 - u0) * px_per_m), round((v1 - v0) * px_per_m)
+    img = np.ones((h, w), np.float32)
+    side = round(board.marker_length_m * px_per_m)
+    dictionary = aruco_dictionary(board.dictionary)
+    for mid, (u, v) in zip(board.ids, board.centers_m, strict=True):
+        marker = cv2.aruco.generateImageMarker(dictionary, int(mid), side, borderBits=1)
+        c = round((u - board.marker_length_m / 2 - u0) * px_per_m)
+        r = round((v1 - (v + board.marker_length_m / 2)) * px_per_m)
+        img[r:r + side, c:c + side] = (marker > 127).astype(np.float32)
+    return BoardAppearance(img, (u0, u1, v0, v1), px_per_m)
+
+
+def psf_kernel(blur_px: np.ndarray, sigma_px: float, radius_px: int, samples: int) -> np.ndarray:
+    """Line blur along ``blur_px`` (2,) (the image motion over the shutter, centred) convolved with a Gaussian
+    of ``sigma_px`` -> (2r+1, 2r+1) float32 kernel summing to 1 (smooth in both, for a fixed ``samples``)."""
+    r = int(radius_px)
+    ax = np.arange(-r, r + 1, dtype=np.float64)
+    t = np.linspace(-0.5, 0.5, max(int(samples), 1)) if samples > 1 else np.zeros(1)
+    px = t * float(blur_px[0])
+    py = t * float(blur_px[1])
+    s2 = 2.0 * max(float(sigma_px), 0.05) ** 2
+    gx = np.exp(-(ax[None, :] - px[:, None]) ** 2 / s2)  # (samples, 2r+1)
+    gy = np.exp(-(ax[None, :] - py[:, None]) ** 2 / s2)
+    k = gy.T @ gx  # sum over samples of the separable Gaussians: rows y, columns x
+    return (k / k.sum()).astype(np.float32)
+
+
+def window_rays(cam: CameraIntrinsics, x0: int, y0: int, w: int, h: int) -> np.ndarray:
+    """Pixel window (x0, y0, w, h) -> (h, w, 2) float32 undistorted normalised coordinates of each pixel's ray."""
+    xs, ys = np.meshgrid(np.arange(x0, x0 + w, dtype=np.float64), np.arange(y0, y0 + h, dtype=np.float64))
+    rays = cam.pixel_rays(np.column_stack([xs.ravel(), ys.ravel()]))[:, :2]
+    return rays.reshape(h, w, 2).astype(np.float32)
+
+
+def plane_uv(rays_xy: np.ndarray, T_cam_from_board: RigidTransform) -> np.ndarray:
+    """(..., 2) normalised rays -> (..., 2) float32 m: where they meet the board plane (w = 0)."""
+    R, t = T_cam_from_board.rotation, T_cam_from_board.translation_m
+    H = np.column_stack([R[:, 0], R[:, 1], t])
+    out = cv2.perspectiveTransform(rays_xy.reshape(-1, 1, 2), np.linalg.inv(H))
+    return out.reshape(rays_xy.shape)
+
+
+def render_reflectance(app: BoardAppearance, uv_m: np.ndarray, sigma_texels: float) -> np.ndarray:
+    """(h, w, 2) m board-plane points -> (h, w) float32 reflectance of the (area-smoothed) board there."""
+    u0, _, _, v1 = app.extent_m
+    map_x = ((uv_m[..., 0] - u0) * app.px_per_m - 0.5).astype(np.float32)
+    map_y = ((v1 - uv_m[..., 1]) * app.px_per_m - 0.5).astype(np.float32)
+    return cv2.remap(app.blurred(sigma_texels), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=1.0)
+
+
+def render_board(app: BoardAppearance, cam: CameraIntrinsics, T_cam_from_board: RigidTransform,
+                 rays_xy: np.ndarray, blur_px: np.ndarray, defocus_px: float, radius_px: int, samples: int
+                 ) -> np.ndarray:
+    """The board's image in a window whose rays are ``rays_xy`` (h, w, 2) -> (h, w) float32 reflectance,
+    blurred along ``blur_px`` over the shutter and by ``defocus_px`` (Gaussian sigma)."""
+    scale = app.px_per_m * float(T_cam_from_board.translation_m[2]) / float(cam.K[0, 0])  # texels per px
+    sharp = render_reflectance(app, plane_uv(rays_xy, T_cam_from_board), AREA_SIGMA_PX * scale)
+    kernel = psf_kernel(blur_px, float(np.hypot(defocus_px, PSF_BASE_SIGMA_PX)), radius_px, samples)
+    return cv2.filter2D(sharp, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """Limits of one model fit (see :func:`fit_board_pose`)."""
+
+    max_defocus_px: float = 3.0
+    pad_px: int = 4
+    max_iterations: int = 8
+    step_tol: float = 0.05
+
+
+@dataclass(frozen=True)
+class ModelFit:
+    """The result of one model fit.
+
+    Attributes:
+        T_cam_from_board: fitted pose (None when no fit was made: board not wholly inside the image).
+        blur_px: (2,) fitted image motion of the board over the shutter.
+        defocus_px: fitted Gaussian sigma beyond the pixel's own.
+        marker_residual: (M,) each marker's RMS residual over the fitted contrast (paper minus ink), board order.
+        residual: the same over the whole fitted region.
+        condition: condition number of the pose's (scaled) normal equations.
+        position_cov_m2: (3, 3) covariance of the board origin in the camera frame (from the normal equations).
+        pixels: how many pixels were fitted.
+        evaluations: renderings the fit needed.
+        inside: whether every marker (with its blur) lies inside the image.
+    """
+
+    T_cam_from_board: RigidTransform | None
+    blur_px: np.ndarray
+    defocus_px: float
+    marker_residual: np.ndarray
+    residual: float
+    condition: float
+    position_cov_m2: np.ndarray
+    pixels: int
+    evaluations: int
+    inside: bool
+
+
+def _vecs(T: RigidTransform) -> tuple[np.ndarray, np.ndarray]:
+    rvec, _ = cv2.Rodrigues(T.rotation)
+    return rvec.reshape(3), T.translation_m.copy()
+
+
+def _pose(rvec: np.ndarray, tvec: np.ndarray) -> RigidTransform:
+    R, _ = cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3, 1))
+    return RigidTransform(R, np.asarray(tvec, np.float64))
+
+
+def project_px(cam: CameraIntrinsics, points_cam_m: np.ndarray) -> np.ndarray:
+    """(N, 3) m in the camera frame -> (N, 2) px with plumb_bob distortion: ``cam.project`` in numpy (OpenCV's
+    projectPoints is many times slower on thousands of points)."""
+    z = points_cam_m[:, 2]
+    x, y = points_cam_m[:, 0] / z, points_cam_m[:, 1] / z
+    k1, k2, p1, p2, k3 = (float(v) for v in cam.dist)
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    K = cam.K
+    return np.column_stack([K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]])
+
+
+def markers_px(board: MarkerBoard, cam: CameraIntrinsics, T_cam_from_board: RigidTransform) -> np.ndarray:
+    """-> (M, 4, 2) px: the markers' corners (board order, TL TR BR BL) in the image."""
+    corners = board.corners_board_m().reshape(-1, 3)
+    return cam.project(T_cam_from_board.apply(corners)).reshape(len(board.ids), 4, 2)
+
+
+def _gain_basis(mask_xy: np.ndarray) -> np.ndarray:
+    """(n, 2) px (window-centred) -> (n, 3): the gain's constant and linear terms."""
+    return np.column_stack([np.ones(len(mask_xy)), mask_xy[:, 0], mask_xy[:, 1]])
+
+
+def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, app: BoardAppearance,
+                   T_pred: RigidTransform, blur_pred_px: np.ndarray, defocus_pred_px: float = 0.5,
+                   settings: FitSettings | None = None) -> ModelFit:
+    """(H, W) grey image, a predicted pose and blur -> the pose fitted by photometric alignment.
+
+    Only a window round the predicted board is rendered and fitted: the pixels whose rays meet the board's
+    marker area under the predicted pose (fixed during the fit), with a border as wide as the blur. The
+    image is modelled as ``(g0 + gx x + gy y) * render + offset``; gain and offset are solved in closed form
+    at every step. The 9 parameters (pose, blur vector, defocus) are fitted by Levenberg-Marquardt on
+    forward-difference derivatives. No fit is made (``inside`` False) when a marker, grown by the blur,
+    leaves the image.
+    """
+    st = settings or FitSettings()
+    H, W = gray.shape[:2]
+    blur0 = np.asarray(blur_pred_px, np.float64).reshape(2)
+    blur_len = float(np.hypot(*blur0))
+    max_defocus = float(min(st.max_defocus_px, max(2.0 * defocus_pred_px, 2.0)))
+    # The kernel's reach is fixed for the fit (a smooth cost): room for the blur to grow by a third and for the
+    # widest defocus allowed.
+    radius = int(np.ceil(0.5 * 1.33 * blur_len + 3.0 * np.hypot(max_defocus, PSF_BASE_SIGMA_PX))) + 1
+    samples = int(np.ceil(2.0 * 1.33 * blur_len)) + 3
+    reach = 0.5 * blur_len + 2.0 * max(defocus_pred_px, 1.0)
+    none = ModelFit(None, blur0, defocus_pred_px, np.full(len(board.ids), np.inf), np.inf, np.inf,
+                    np.full((3, 3), np.inf), 0, 0, False)
+    corners = markers_px(board, cam, T_pred)
+    if not _inside(corners, W, H, reach):
+        return none
+    pad = st.pad_px + radius + int(np.ceil(0.5 * blur_len))
+    lo = np.floor(corners.reshape(-1, 2).min(axis=0)).astype(int) - pad
+    hi = np.ceil(corners.reshape(-1, 2).max(axis=0)).astype(int) + pad + 1
+    x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+    x1, y1 = min(int(hi[0]), W), min(int(hi[1]), H)
+    rays = window_rays(cam, x0, y0, x1 - x0, y1 - y0)
+    u0, u1, v0, v1 = board.extent_m(0.0)
+    uv_pred = plane_uv(rays, T_pred)
+    on_board = (uv_pred[..., 0] >= u0) & (uv_pred[..., 0] <= u1) & (uv_pred[..., 1] >= v0) & (uv_pred[..., 1] <= v1)
+    rows, cols = np.nonzero(on_board)
+    if len(rows) < 50:
+        return none
+    size = float(max(x1 - x0, y1 - y0))
+    A_gain = np.column_stack([np.ones(len(rows)), (cols - (x1 - x0) / 2.0) / size, (rows - (y1 - y0) / 2.0) / size])
+    observed = gray[y0:y1, x0:x1][rows, cols].astype(np.float64)
+    r_pred, t_pred = _vecs(T_pred)
+
+    def unpack(p: np.ndarray) -> tuple[RigidTransform, np.ndarray, float]:
+        return _pose(r_pred + _ROT_UNIT_RAD * p[:3], t_pred + _T_UNIT_M * p[3:6]), blur0 + p[6:8], float(p[8])
+
+    board_pts = np.column_stack([uv_pred[rows, cols].astype(np.float64), np.zeros(len(rows))])
+
+    def model(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """-> (residual (n,), gain and offset (4,), the rendered window (h, w))."""
+        T, blur, defocus = unpack(p)
+        full = render_board(app, cam, T, rays, blur, defocus, radius, samples)
+        img = full[rows, cols].astype(np.float64)
+        A = np.column_stack([A_gain * img[:, None], np.ones(len(img))])
+        coef = np.linalg.solve(A.T @ A + 1e-9 * np.eye(4), A.T @ observed)
+        return observed - A @ coef, coef, full
+
+    def jacobian(p: np.ndarray, r: np.ndarray, coef: np.ndarray, full: np.ndarray) -> np.ndarray:
+        """(n, 9) derivatives of the residual. Pose: the rendered image's gradient times each pixel's image motion
+        (the blurred board moves rigidly with a small change of pose, as in Lucas-Kanade); the blur's and the
+        defocus's by forward differences of the rendering."""
+        T, _, _ = unpack(p)
+        gy, gx = np.gradient(full.astype(np.float64))
+        gain = A_gain @ coef[:3]
+        grad = np.column_stack([gx[rows, cols], gy[rows, cols]]) * gain[:, None]
+        # The board points under these pixels, for the pose at p (the window's pixels see the same board points
+        # up to the small change since the prediction: their motion is what matters).
+        x_now = project_px(cam, T.apply(board_pts))
+        out = np.empty((len(r), 9))
+        for i in range(6):
+            q = p.copy()
+            q[i] += _DIFF_STEP
+            # The image moving by dx renders B(x - dx): the residual I - gain B changes by +gain grad(B) . dx.
+            dx = project_px(cam, unpack(q)[0].apply(board_pts)) - x_now
+            out[:, i] = (grad[:, 0] * dx[:, 0] + grad[:, 1] * dx[:, 1]) / _DIFF_STEP
+        for i in range(6, 9):
+            h = _DIFF_STEP if p[i] + _DIFF_STEP <= upper[i] else -_DIFF_STEP
+            q = p.copy()
+            q[i] += h
+            out[:, i] = (model(q)[0] - r) / h
+        return out
+
+    lower = np.full(9, -np.inf)
+    upper = np.full(9, np.inf)
+    lower[8], upper[8] = 0.0, max_defocus
+    # The blur may change by a third of its predicted length (and 3 px) either way.
+    span = 0.33 * blur_len + 3.0
+    lower[6:8], upper[6:8] = -span, span
+    p = np.zeros(9)
+    p[8] = float(np.clip(defocus_pred_px, 0.0, max_defocus))
+    r, coef, full = model(p)
+    cost = _sq(r)
+    lam, evaluations = 1e-3, 1
+    J = np.zeros((len(r), 9))
+    for _ in range(st.max_iterations):
+        J = jacobian(p, r, coef, full)
+        evaluations += 3
+        JtJ, g = J.T @ J, J.T @ r
+        improved = False
+        for _ in range(6):
+            step = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-9), -g)
+            q = np.clip(p + step, lower, upper)
+            rq, cq, fq = model(q)
+            evaluations += 1
+            if _sq(rq) < cost:
+                p, r, coef, full, cost, improved = q, rq, cq, fq, _sq(rq), True
+                lam = max(lam / 3.0, 1e-7)
+                break
+            lam *= 4.0
+        if not improved or float(np.max(np.abs(step))) < st.step_tol:
+            break
+    T, blur, defocus = unpack(p)
+    gain = float(np.mean(A_gain @ coef[:3]))
+    contrast = max(abs(gain), 1e-6)
+    n, k = len(r), 9
+    s2 = cost / max(n - k, 1)
+    JtJ = J[:, :6].T @ J[:, :6]
+    try:
+        cond = float(np.linalg.cond(JtJ))
+        cov_m2 = _T_UNIT_M ** 2 * s2 * np.linalg.inv(JtJ)[3:6, 3:6]
+    except np.linalg.LinAlgError:
+        cond, cov_m2 = np.inf, np.full((3, 3), np.inf)
+    # Each marker's own residual, over the pixels that fall on its square under the fitted pose.
+    uv = plane_uv(rays, T)[rows, cols]
+    h = board.half_m
+    per_marker = np.full(len(board.ids), np.inf)
+    for j, (cu, cv) in enumerate(board.centers_m):
+        on = (np.abs(uv[:, 0] - cu) <= h) & (np.abs(uv[:, 1] - cv) <= h)
+        if on.sum() >= 20:
+            per_marker[j] = float(np.sqrt(np.mean(r[on] ** 2))) / contrast
+    if gain <= 0:  # an inverted board is no fit
+        per_marker[:] = np.inf
+    all_in = _inside(markers_px(board, cam, T), W, H, 0.5 * float(np.hypot(*blur)) + 2.0 * defocus)
+    return ModelFit(T, blur, defocus, per_marker, float(np.sqrt(cost / n)) / contrast, cond, cov_m2, n,
+                    evaluations, all_in)
+
+
+def _sq(v: np.ndarray) -> float:
+    """Sum of squares of a vector (einsum: OpenBLAS's threaded dot stalls for milliseconds on a busy machine)."""
+    return float(np.einsum("i,i->", v, v))
+
+
+def _inside(corners_px: np.ndarray, width: int, height: int, reach_px: float) -> bool:
+    """Whether every (..., 2) px point lies ``reach_px`` or more inside the image."""
+    c = corners_px.reshape(-1, 2)
+    return bool(np.all(c[:, 0] >= reach_px) and np.all(c[:, 0] <= width - 1 - reach_px)
+                and np.all(c[:, 1] >= reach_px) and np.all(c[:, 1] <= height - 1 - reach_px))
