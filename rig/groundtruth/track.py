@@ -123,8 +123,10 @@ class BoardTracker:
         self.detector = MarkerDetector(board, self.config.detector(), K=cam.K, dist=cam.dist)
         self._last: tuple[int, RigidTransform] | None = None
         self._frame = -1
-        # Measured poses of the last frames, (frame, pose), for the model's prediction of pose and motion.
+        # Poses of the last frames, (frame, pose), for the model's prediction of pose and motion: measured ones, and
+        # seeds (a partial detection, a fit refused for one marker) that place the board but measure nothing.
         self._history: list[tuple[int, RigidTransform]] = []
+        self._measured: set[int] = set()
         self._defocus_px = 0.5
         self._appearance: BoardAppearance | None = None
         exposure_s = (self.config.exposure_ms / 1000.0 if self.config.exposure_ms is not None
@@ -200,6 +202,7 @@ class BoardTracker:
         self._last = (self._frame, T)
         kept = [(k, P) for k, P in self._history if k != self._frame]
         self._history = [*kept[-2:], (self._frame, T)]
+        self._measured = {k for k in self._measured if k > self._frame - 8} | {self._frame}
 
     def _model(self, gray: np.ndarray, failed: FrameMeasurement, seed: RigidTransform | None) -> FrameMeasurement:
         """Detection failed: fit the rendered board at its predicted pose (only shortly after a measured frame or
@@ -221,7 +224,10 @@ class BoardTracker:
         fit = fit_board_pose(gray, self.cam, self.board, self._appearance, T_pred, blur, start_defocus,
                              FitSettings())
         refused = replace(failed, reason="model_fit", fit=fit)
-        if fit.T_cam_from_board is None or not self._fit_ok(fit, T_pred, gap):
+        # A prediction that rests on seeds alone is looser: the fit is judged by the image, the gate only
+        # catches a fit run away.
+        on_seeds = not all(k in self._measured for k, _ in recent[-2:] if k != self._frame)
+        if fit.T_cam_from_board is None or not self._fit_ok(fit, T_pred, gap, 3.0 if on_seeds else 1.0):
             if (seed is None and fit.T_cam_from_board is not None and fit.inside
                     and np.sum(fit.marker_residual <= 2.0 * self.config.model_max_residual) >= len(self.board.ids) - 1):
                 # Most of the board fits (a hand over one marker): no measurement, but where the board is for the
@@ -236,7 +242,7 @@ class BoardTracker:
         return replace(failed, T_cam_from_board=T, position_room_m=T_room_from_board.translation_m, yaw_rad=yaw,
                        reproj_px=np.nan, ambiguity=np.nan, valid=True, rule="model", reason="", fit=fit)
 
-    def _fit_ok(self, fit: ModelFit, T_pred: RigidTransform, gap: int) -> bool:
+    def _fit_ok(self, fit: ModelFit, T_pred: RigidTransform, gap: int, looser: float) -> bool:
         """All markers inside the image and each fitted; a well-conditioned pose close to the prediction."""
         c = self.config
         assert fit.T_cam_from_board is not None
@@ -247,9 +253,11 @@ class BoardTracker:
         turn = rotation_angle_deg(fit.T_cam_from_board.rotation, T_pred.rotation)
         ok = (fit.inside and bool(np.all(fit.marker_residual <= c.model_max_residual))
               and std_xy_mm <= c.model_max_std_mm and np.isfinite(fit.condition) and fit.condition < 1e10
-              and jump_m <= c.model_max_jump_m * max(1.0, gap / 2.0) and turn <= c.model_max_turn_deg * max(1.0, gap / 2.0))
-        log.debug("frame %d model fit: residual %s, std %.3f mm, jump %.1f mm, turn %.1f deg, cond %.2g -> %s",
-                  self._frame, np.round(fit.marker_residual, 3), std_xy_mm, 1000 * jump_m, turn, fit.condition, ok)
+              and jump_m <= c.model_max_jump_m * max(1.0, gap / 2.0) * looser
+              and turn <= c.model_max_turn_deg * max(1.0, gap / 2.0) * looser)
+        log.debug("frame %d model fit: residual %s, std %.3f mm, jump %.1f mm, turn %.1f deg, cond %.2g, gap %d -> %s",
+                  self._frame, np.round(fit.marker_residual, 3), std_xy_mm, 1000 * jump_m, turn, fit.condition, gap,
+                  ok)
         return ok
 
 

@@ -24,7 +24,8 @@ HEAD_M = 1.75
 
 @dataclass(frozen=True)
 class ScriptedRun:
-    """Back and forth across the view at ``peak_m_s`` (x amplitude ``amp_m``), then straight out from ``exit_s``."""
+    """Back and forth across the view (x amplitude ``amp_m``, ``peak_m_s`` in the middle), starting at a turn, then
+    straight out of the view from ``exit_s`` (a crossing of the middle, at full speed)."""
 
     centre_m: tuple[float, float]
     amp_m: float
@@ -32,12 +33,17 @@ class ScriptedRun:
     exit_s: float
     yaw0_rad: float = 0.4
 
+    @property
+    def w_rad_s(self) -> float:
+        return self.peak_m_s / self.amp_m
+
     def position_m(self, t: float) -> np.ndarray:
-        w = self.peak_m_s / self.amp_m
-        tt = min(t, self.exit_s)
-        x = self.amp_m * np.sin(w * tt) + (self.peak_m_s * np.cos(w * self.exit_s) * (t - self.exit_s)
-                                           if t > self.exit_s else 0.0)
-        y = 0.03 * np.sin(2 * w * tt)
+        w = self.w_rad_s
+        phase = w * min(t, self.exit_s) - np.pi / 2
+        x = self.amp_m * np.sin(phase)
+        if t > self.exit_s:
+            x += self.peak_m_s * np.cos(phase) * (t - self.exit_s)
+        y = 0.03 * np.sin(2 * phase)
         bob = 0.01 * np.sin(2 * np.pi * 3.0 * t)
         return np.array([self.centre_m[0] + x, self.centre_m[1] + y, HEAD_M + bob])
 
@@ -63,18 +69,23 @@ class Scene:
     fps: float
 
 
-def render_scene(speed_factor: float, defocus_px: float, *, frames: int = 64, seed: int = 0, fps: float = 30.0,
-                 shutter: float = 0.25) -> Scene:
+def render_scene(speed_factor: float, defocus_px: float, *, frames: int = 48, seed: int = 0, fps: float = 30.0,
+                 shutter: float = 1 / 3) -> Scene:
     """A run at ``speed_factor`` x a 1 m/s walk (2.3: running, about 10 px of motion blur here)."""
     rng = np.random.default_rng(seed)
     board = square_board("DICT_4X4_50", 0.08, 0.2)
-    cfg = CeilingConfig(width_px=600, height_px=224, fps=fps, noise_sigma=2.0, shutter=shutter, supersample=1,
-                        blur_instants=10, defocus_sigma_px=defocus_px, focal_px=520.0, mount_tilt_rad=0.0)
+    cfg = CeilingConfig(width_px=480, height_px=192, fps=fps, noise_sigma=2.0, shutter=shutter, supersample=1,
+                        blur_instants=8, defocus_sigma_px=defocus_px, focal_px=440.0, mount_tilt_rad=0.0)
     cam, T_room_from_cam = fit_ceiling_camera(cfg, ROOM_M, HEAD_M, 0.5, 0.2)
     renderer = CeilingRenderer(cfg, cam, T_room_from_cam, board, np.array([1.5, 0.0, 1.0]), rng)
     renderer.set_floor(floor_texture(rng, ROOM_M))
     period = 1.0 / fps
-    run = ScriptedRun((1.5, 1.25), 0.36, speed_factor * 1.0, exit_s=(frames - 10) * period)
+    peak = speed_factor * 1.0
+    # Out of the view at full speed 12 frames before the end: w exit_s - pi/2 = k pi, the amplitude near 0.36 m.
+    exit_s = (frames - 12) * period
+    k = max(1, round((exit_s * peak / 0.36 - np.pi / 2) / np.pi))
+    w = (k * np.pi + np.pi / 2) / exit_s
+    run = ScriptedRun((1.5, 1.25), peak / w, peak, exit_s)
     t_hand = (0.30 * frames * period, 0.42 * frames * period)
     hand = (Occlusion(int(board.ids[1]), *t_hand),)
     out = np.empty((frames, cam.height_px, cam.width_px), np.uint8)
