@@ -216,7 +216,8 @@ class BoardTracker:
             return failed
         if self._appearance is None:
             self._appearance = board_appearance(self.board)
-        T_pred, T_before, T_after = predict_pose(recent, self._frame, self._shutter_frames)
+        spin = all(k in self._measured for k, _ in recent[-2:])
+        T_pred, T_before, T_after = predict_pose(recent, self._frame, self._shutter_frames, spin)
         blur = board_motion_px(self.board, self.cam, T_before, T_after)
         gap = self._frame - recent[-1][0]
         # A stale prediction starts from a softer image (a wider basin); the fit sharpens it as it converges.
@@ -261,11 +262,11 @@ class BoardTracker:
         return ok
 
 
-def predict_pose(history: list[tuple[int, RigidTransform]], frame: int, shutter_frames: float
+def predict_pose(history: list[tuple[int, RigidTransform]], frame: int, shutter_frames: float, spin: bool = True
                  ) -> tuple[RigidTransform, RigidTransform, RigidTransform]:
-    """Measured (frame, pose) pairs, oldest first -> the poses predicted at ``frame``'s mid-exposure and at its
-    shutter's opening and closing (``shutter_frames`` apart): constant velocity from the last two, else
-    the last pose standing still."""
+    """(frame, pose) pairs, oldest first -> the poses predicted at ``frame``'s mid-exposure and at its shutter's
+    opening and closing (``shutter_frames`` apart): constant velocity from the last two, else the last pose
+    standing still. ``spin`` False keeps the last rotation (a rate from rough poses would mislead)."""
     k1, T1 = history[-1]
     if len(history) < 2:
         return T1, T1, T1
@@ -273,7 +274,7 @@ def predict_pose(history: list[tuple[int, RigidTransform]], frame: int, shutter_
     dk = max(k1 - k0, 1)
     v_t = (T1.translation_m - T0.translation_m) / dk
     w, _ = cv2.Rodrigues(T1.rotation @ T0.rotation.T)
-    w = w.reshape(3) / dk
+    w = w.reshape(3) / dk if spin else np.zeros(3)
 
     def at(frames: float) -> RigidTransform:
         dR, _ = cv2.Rodrigues(w * frames)

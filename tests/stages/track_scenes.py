@@ -41,8 +41,9 @@ class ScriptedRun:
         w = self.w_rad_s
         phase = w * min(t, self.exit_s) - np.pi / 2
         x = self.amp_m * np.sin(phase)
-        if t > self.exit_s:
-            x += self.peak_m_s * np.cos(phase) * (t - self.exit_s)
+        if t > self.exit_s:  # straight on, speeding up (6 m/s^2) so that even a walker leaves the view
+            dt = t - self.exit_s
+            x += np.sign(np.cos(phase)) * (self.peak_m_s * abs(np.cos(phase)) * dt + 3.0 * dt * dt)
         y = 0.03 * np.sin(2 * phase)
         bob = 0.01 * np.sin(2 * np.pi * 3.0 * t)
         return np.array([self.centre_m[0] + x, self.centre_m[1] + y, HEAD_M + bob])
@@ -81,9 +82,9 @@ def render_scene(speed_factor: float, defocus_px: float, *, frames: int = 48, se
     renderer.set_floor(floor_texture(rng, ROOM_M))
     period = 1.0 / fps
     peak = speed_factor * 1.0
-    # Out of the view at full speed 12 frames before the end: w exit_s - pi/2 = k pi, the amplitude near 0.36 m.
+    # Out of the view at full speed 12 frames before the end: w exit_s - pi/2 = k pi, the amplitude at most 0.36 m.
     exit_s = (frames - 12) * period
-    k = max(1, round((exit_s * peak / 0.36 - np.pi / 2) / np.pi))
+    k = max(1, int(np.ceil((exit_s * peak / 0.36 - np.pi / 2) / np.pi)))
     w = (k * np.pi + np.pi / 2) / exit_s
     run = ScriptedRun((1.5, 1.25), peak / w, peak, exit_s)
     t_hand = (0.30 * frames * period, 0.42 * frames * period)
