@@ -56,7 +56,7 @@ class BoardAppearance:
 
     def blurred(self, sigma_texels: float) -> np.ndarray:
         """-> the map smoothed by a Gaussian of about ``sigma_texels`` (quantised to 1/4 texel, cached)."""
-        key = max(0, int(round(sigma_texels * 4)))
+        key = max(0, round(sigma_texels * 4))
         if key not in self._cache:
             self._cache[key] = self.image if key == 0 else cv2.GaussianBlur(self.image, (0, 0), key / 4.0)
         return self._cache[key]
@@ -264,8 +264,9 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
         (the blurred board moves rigidly with a small change of pose, as in Lucas-Kanade); the blur's and the
         defocus's by forward differences of the rendering."""
         T, _, _ = unpack(p)
-        gy, gx = np.gradient(full.astype(np.float64))
-        gain = A_gain @ coef[:3]
+        grads = np.gradient(full.astype(np.float64))
+        gy, gx = np.asarray(grads[0]), np.asarray(grads[1])
+        gain: np.ndarray = A_gain @ coef[:3]
         grad = np.column_stack([gx[rows, cols], gy[rows, cols]]) * gain[:, None]
         # The board points under these pixels, for the pose at p (the window's pixels see the same board points
         # up to the small change since the prediction: their motion is what matters).

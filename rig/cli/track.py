@@ -15,9 +15,12 @@ def cmd_track(args: argparse.Namespace) -> int:
     from nlos_core.errors import ConfigError
     from rig.groundtruth.track import TrackConfig, run_track
 
-    options = {"min_markers": args.min_markers, "max_reproj_px": args.max_reproj_px}
+    options = {"min_markers": args.min_markers, "max_reproj_px": args.max_reproj_px,
+               "exposure_ms": args.exposure_ms}
     if args.no_roi:
         options["roi"] = False
+    if args.no_model_tracking:
+        options["model_tracking"] = False
     config = load_dataclass(TrackConfig, {k: v for k, v in options.items() if v is not None}, "rig track options")
     common = {"config": config, "progress": not args.quiet, "plot": not args.no_plot,
               "allow_truncated": args.allow_truncated}
@@ -71,6 +74,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "each row's rule column says which rule produced it")
     p.add_argument("--max-reproj-px", type=float, help="reject poses with a larger RMS reprojection error (default 1)")
     p.add_argument("--no-roi", action="store_true", help="search every whole frame (slower; for checking)")
+    p.add_argument("--no-model-tracking", action="store_true",
+                   help="detection only: no model fit where the markers cannot be detected (rule model)")
+    p.add_argument("--exposure-ms", type=float,
+                   help="the ceiling camera's shutter time, for the motion blur of the model fit (default: with a "
+                        "session folder its session.yaml's cameras.ceiling.settings.exposure_ms, else half a frame)")
     p.add_argument("--allow-truncated", action="store_true",
                    help="track a video that ends before its header's frame count, instead of refusing")
     p.add_argument("--work", help="with a session folder: put the results in WORK/<session>/<take>/ instead of "

@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -147,6 +147,9 @@ def ceiling_stage(sess: Session, take: Take, paths: TakePaths, config: TrackConf
     inputs = {"ceiling_video": video, "intrinsics": sess.path(cal.ceiling_intrinsics), "room": sess.path(cal.room),
               "head_board": sess.path(sess.boards.head)}
     src = _signal_source(sess, take, "ceiling")
+    if config.exposure_ms is None and sess.cameras.ceiling.settings.exposure_ms is not None:
+        # The shutter time the model-based tracking blurs its board by: the session's (part of the settings digest).
+        config = replace(config, exposure_ms=sess.cameras.ceiling.settings.exposure_ms)
 
     def run() -> None:
         from rig.media.video import probe_video

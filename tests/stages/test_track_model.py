@@ -7,7 +7,7 @@ lies over one marker for a while, then the board runs out of the view. Running: 
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
@@ -18,7 +18,7 @@ from tests.stages.track_scenes import Scene, render_scene
 CASES = {"running": (2.3, 0.0), "defocus": (1.0, 1.5), "running_defocus": (2.3, 1.5)}
 
 
-@lru_cache(maxsize=None)
+@cache
 def tracked(case: str, model_tracking: bool = True) -> tuple[Scene, list[FrameMeasurement]]:
     speed, defocus = CASES[case]
     scene = rendered(speed, defocus)
@@ -27,7 +27,7 @@ def tracked(case: str, model_tracking: bool = True) -> tuple[Scene, list[FrameMe
     return scene, [tracker.measure(frame) for frame in scene.frames]
 
 
-@lru_cache(maxsize=None)
+@cache
 def rendered(speed: float, defocus: float) -> Scene:
     return render_scene(speed, defocus, frames=40)
 
@@ -42,7 +42,8 @@ def test_model_tracking_measures_blurred_and_defocused_frames(case: str) -> None
     # The hard part: detection alone loses most of these frames (checked below for the running case).
     assert (rule == "model").sum() >= 10, dict(zip(*np.unique(rule, return_counts=True), strict=True))
     assert np.mean(valid[clear]) >= 0.95, (np.flatnonzero(clear & ~valid), [ms[i].reason for i in range(len(ms))])
-    pos = np.array([m.position_room_m[:2] if m.valid else (np.nan, np.nan) for m in ms])
+    pos = np.array([m.position_room_m[:2] if m.position_room_m is not None and m.valid else (np.nan, np.nan)
+                    for m in ms])
     err_mm = 1000.0 * np.linalg.norm(pos[valid] - scene.xy_m[valid], axis=1)
     assert np.sqrt(np.mean(err_mm ** 2)) <= 1.0 and err_mm.max() <= 3.0, (np.sqrt(np.mean(err_mm ** 2)), err_mm.max())
     # Never a guess: no frame with a hand over a marker, none after the board has left the view.
