@@ -24,7 +24,9 @@ def test_every_frame_has_a_row_in_the_contract_layout(tracked_example: Path, exa
     assert len(track.frame) == n_truth > 300
     assert np.array_equal(track.frame, np.arange(n_truth))
     assert np.all(np.isnan(track.position_room_m[~track.valid]))
-    assert np.all(track.markers[track.valid] == 4) and set(track.rule[track.valid]) == {"all"}
+    # Detected rows (the paper's rule) and, where detection failed, model fits of all four markers.
+    assert np.all(track.markers[track.valid] == 4) and set(track.rule[track.valid]) <= {"all", "model"}
+    assert np.sum(track.rule == "all") > 300
 
 
 def test_accuracy_against_ground_truth(tracked_example: Path, example_session: Path) -> None:

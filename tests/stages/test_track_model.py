@@ -7,7 +7,9 @@ lies over one marker for a while, then the board runs out of the view. Running: 
 
 from __future__ import annotations
 
+import json
 from functools import cache
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -59,3 +61,40 @@ def test_without_model_tracking_detection_alone_loses_the_running_frames() -> No
     valid = np.array([m.valid for m in ms])
     clear = scene.in_view & ~scene.covered
     assert np.mean(valid[clear]) < 0.5 and all(m.rule != "model" for m in ms)
+
+
+def test_rig_track_options_reach_the_tracker(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`rig track VIDEO` on the first frames of the running scene: model rows by default, none with
+    --no-model-tracking; --exposure-ms is kept with the settings; a bad value is one line naming the option."""
+    import cv2
+
+    from calibration.boards import save_board
+    from calibration.camera import save_camera_info
+    from calibration.room import save_room
+    from rig.cli import main
+    from rig.groundtruth.io import load_track_csv, read_track_h5
+    from rig.media.video import VideoWriter
+
+    scene = rendered(*CASES["running"])
+    video = tmp_path / "ceiling.mkv"
+    with VideoWriter(video, "FFV1", scene.fps, scene.cam.size) as writer:
+        for frame in scene.frames[:12]:
+            writer.write(cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR))
+    save_camera_info(tmp_path / "cam.yaml", scene.cam)
+    save_room(tmp_path / "room.yaml", scene.room)
+    save_board(tmp_path / "board.yaml", scene.board)
+    args = ["track", str(video), "--intrinsics", str(tmp_path / "cam.yaml"), "--room", str(tmp_path / "room.yaml"),
+            "--board", str(tmp_path / "board.yaml"), "-q", "--no-plot"]
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert main([*args, "--out", str(tmp_path / "a.csv"), "--exposure-ms", f"{scene.exposure_ms:.3f}"]) == 0
+    assert "model" in capsys.readouterr().out
+    track, attrs = read_track_h5(tmp_path / "a.h5")
+    assert json.loads(attrs["config"])["exposure_ms"] == pytest.approx(scene.exposure_ms, abs=1e-3)
+    assert set(load_track_csv(tmp_path / "a.csv").rule) >= {"all", "model"} and np.isfinite(track.fit_residual).any()
+    assert main([*args, "--out", str(tmp_path / "b.csv"), "--no-model-tracking"]) == 0
+    assert "model" not in set(load_track_csv(tmp_path / "b.csv").rule)
+    assert main([*args, "--out", str(tmp_path / "c.csv"), "--exposure-ms", "-3"]) == 2
+    captured = capsys.readouterr()
+    assert "exposure_ms" in captured.err and "Traceback" not in captured.err + captured.out
+    assert not (tmp_path / "c.csv").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*before, "a.csv", "a.h5", "b.csv", "b.h5"])
