@@ -2,6 +2,12 @@
 
     python benchmarks/track_accuracy.py [--out /tmp/bench_track] [--width 1920 --height 1080] [--walk-s 12]
         [--seeds 0 1 2] [--lossy] [--reuse]
+    python benchmarks/track_accuracy.py --grid [--seeds 0] [--walk-s 4] ...
+
+``--grid``: the hard cases of issue 19 (subject speed and defocus; 0.08 m markers, a quarter-frame
+shutter, noise 2 grey levels, motion blur integrated over the shutter), each tracked with detection
+alone (``--no-model-tracking``: before) and with model-based tracking (after); prints a table with the
+share of frames per method.
 
 Simulates one session per seed (ceiling camera at the given size, motion blur and noise on, the
 default 4 x 3 m room), tracks its ceiling video with the default policy (all four markers) and
@@ -24,13 +30,17 @@ from rig.groundtruth.track import TrackConfig, run_track
 from rig.sim.config import build_config
 from rig.sim.session import simulate_session
 
+#: (name, subject speed factor, defocus sigma px) of the grid.
+GRID = (("normal walk, sharp", 1.0, 0.0), ("brisk walk 1.6x", 1.6, 0.0), ("defocus sigma 0.8 px", 1.0, 0.8),
+        ("defocus sigma 1.5 px", 1.0, 1.5), ("running 2.3x + defocus 1.5 px", 2.3, 1.5))
 
-def evaluate(session: Path, take: str, config: TrackConfig, out: Path) -> dict[str, float]:
+
+def evaluate(session: Path, take: str, config: TrackConfig, out: Path, tag: str = "") -> dict[str, float]:
     raw = session / "raw" / take
     video = next(p for p in raw.iterdir() if p.stem == "ceiling" and p.suffix != ".csv")
     cal = session / "calibration"
     summary = run_track(video, cal / "ceiling_camera_info.yaml", cal / "room.yaml", cal / "head_board.yaml",
-                        out / f"{session.name}_{take}.csv", config=config, plot=True)
+                        out / f"{session.name}_{take}{tag}.csv", config=config, plot=True)
     track = load_track_csv(summary.csv_path)
     with (session / "truth" / take / "ceiling.csv").open(newline="") as fh:
         truth = list(csv.DictReader(fh))
@@ -43,7 +53,45 @@ def evaluate(session: Path, take: str, config: TrackConfig, out: Path) -> dict[s
             "measured_of_non_occluded": float(np.mean(measured[clear])),
             "measured_while_occluded": int(np.sum(measured & ~clear)),
             "rms_mm": float(np.sqrt(np.mean(e ** 2))), "max_mm": float(e.max()), "median_mm": float(np.median(e)),
-            "track_fps": summary.frames / summary.seconds}
+            "track_fps": summary.frames / summary.seconds,
+            **{f"rule_{k}": int(v) for k, v in summary.by_rule.items()}}
+
+
+def grid_session(out: Path, name: str, seed: int, speed: float, defocus_px: float, args: argparse.Namespace
+                 ) -> Path:
+    """Simulate (or reuse) one grid case's session."""
+    session = out / f"{name}_seed{seed}"
+    if args.reuse and (session / "session.yaml").is_file():
+        return session
+    ceiling = {"width_px": args.width, "height_px": args.height, "shutter": 0.25, "noise_sigma": 2.0,
+               "defocus_sigma_px": defocus_px, "blur_instants": args.blur_instants}
+    cfg = build_config("default", overrides={
+        "seed": seed, "charuco_frames": 0, "ceiling": ceiling, "timing": {"walk_s": args.walk_s},
+        "walker": {"speed_factor": speed}, "head_board": {"marker_length_m": 0.08, "spacing_m": 0.2}})
+    simulate_session(session, cfg, overwrite=True, progress=True)
+    return session
+
+
+def run_grid(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    lines = ["| condition | frames (non-occluded) | before: measured | after: measured | after: detected / model "
+             "| after: x-y RMS / max | occluded measured | fps before / after |", "|---|---|---|---|---|---|---|---|"]
+    for i, (label, speed, defocus) in enumerate(GRID):
+        for seed in args.seeds:
+            session = grid_session(out, f"grid{i}", seed, speed, defocus, args)
+            before = evaluate(session, "take01", TrackConfig(model_tracking=False), out, "_before")
+            after = evaluate(session, "take01", TrackConfig(), out, "_after")
+            print(json.dumps({"case": label, "seed": seed, "before": before, "after": after}), flush=True)
+            n = after["non_occluded"]
+            lines.append(
+                f"| {label} (seed {seed}) | {after['frames']} ({n}) | {100 * before['measured_of_non_occluded']:.1f} % "
+                f"| {100 * after['measured_of_non_occluded']:.1f} % "
+                f"| {after.get('rule_all', 0)} / {after.get('rule_model', 0)} "
+                f"| {after['rms_mm']:.2f} / {after['max_mm']:.2f} mm "
+                f"| {before['measured_while_occluded']} / {after['measured_while_occluded']} "
+                f"| {before['track_fps']:.1f} / {after['track_fps']:.1f} |")
+    print("\n".join(lines))
+    return 0
 
 
 def main() -> int:
@@ -55,7 +103,11 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--lossy", action="store_true", help="MJPG ceiling video instead of FFV1")
     ap.add_argument("--reuse", action="store_true", help="reuse sessions already simulated in --out")
+    ap.add_argument("--grid", action="store_true", help="issue 19's speed and defocus grid, before and after")
+    ap.add_argument("--blur-instants", type=int, default=6, help="--grid: instants the simulator's blur integrates")
     args = ap.parse_args()
+    if args.grid:
+        return run_grid(args)
     out = Path(args.out)
     rows = []
     for seed in args.seeds:

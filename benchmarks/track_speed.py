@@ -42,7 +42,8 @@ def main() -> int:
             track_fps.append(summary.frames / (time.perf_counter() - t0))
             print(f"run {i}: decode {decode_fps[-1]:.1f} frames/s, rig track {track_fps[-1]:.1f} frames/s, "
                   f"ratio {track_fps[-1] / decode_fps[-1]:.3f} "
-                  f"({summary.roi_frames}/{summary.frames} frames found in the window)", flush=True)
+                  f"({summary.roi_frames}/{summary.frames} frames found in the window; by rule {summary.by_rule})",
+                  flush=True)
     d, t = statistics.median(decode_fps), statistics.median(track_fps)
     per_run = statistics.median(tf / df for tf, df in zip(track_fps, decode_fps, strict=True))
     print(f"{video.name} {n} frames: decode {d:.1f} frames/s, rig track {t:.1f} frames/s; ratio of medians "
