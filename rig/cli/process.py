@@ -40,8 +40,10 @@ def cmd_process(args: argparse.Namespace) -> int:
     config = load_dataclass(PackageConfig, options, "rig process options")
     from rig.groundtruth.track import TrackConfig
 
-    track = TrackConfig() if args.min_markers is None else load_dataclass(
-        TrackConfig, {"min_markers": args.min_markers}, "rig process options")
+    track_options: dict[str, object] = {} if args.min_markers is None else {"min_markers": args.min_markers}
+    if args.no_model_tracking:
+        track_options["model_tracking"] = False
+    track = load_dataclass(TrackConfig, track_options, "rig process options")
     summary = process([Path(s) for s in args.sessions], Path(args.out), config=config, force=args.force,
                       jobs=args.jobs, progress=not args.quiet, report=not args.no_report, track_config=track,
                       skip=args.skip or (), work=Path(args.work) if args.work else None, verify=args.verify,
@@ -70,6 +72,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-fill", type=int, help="fill runs of at most this many minus one missing frames (default 10)")
     p.add_argument("--min-markers", type=int,
                    help="tracking: accept a position from this many markers (default: all, the paper's rule)")
+    p.add_argument("--no-model-tracking", action="store_true",
+                   help="tracking: detection only, no model fit of the board where detection fails")
     p.add_argument("--high-precision", action="store_true",
                    help="also write video_128_f16.npy, the area average before rounding to 8 bits")
     p.add_argument("--force", action="store_true", help="start afresh a dataset made with other settings")
