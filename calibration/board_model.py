@@ -135,6 +135,7 @@ class FitSettings:
     pad_px: int = 4
     max_iterations: int = 8
     step_tol: float = 0.05
+    covered_residual: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -203,7 +204,7 @@ def _gain_basis(mask_xy: np.ndarray) -> np.ndarray:
 
 def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, app: BoardAppearance,
                    T_pred: RigidTransform, blur_pred_px: np.ndarray, defocus_pred_px: float = 0.5,
-                   settings: FitSettings | None = None) -> ModelFit:
+                   settings: FitSettings | None = None, screen: bool = False) -> ModelFit:
     """(H, W) grey image, a predicted pose and blur -> the pose fitted by photometric alignment.
 
     Only a window round the predicted board is rendered and fitted: the pixels whose rays meet the board's
@@ -211,7 +212,9 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     image is modelled as ``(g0 + gx x + gy y) * render + offset``; gain and offset are solved in closed form
     at every step. The 9 parameters (pose, blur vector, defocus) are fitted by Levenberg-Marquardt on
     forward-difference derivatives. No fit is made (``inside`` False) when a marker, grown by the blur,
-    leaves the image.
+    leaves the image; nor, with ``screen`` (``T_pred`` measured from this image's other markers), when one
+    marker's residual at ``T_pred`` stands far above the others' (a hand over it): then ``T_cam_from_board``
+    is None and ``marker_residual`` holds those residuals.
     """
     st = settings or FitSettings()
     H, W = gray.shape[:2]
@@ -285,6 +288,18 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
             out[:, i] = (model(q)[0] - r) / h
         return out
 
+    h = board.half_m
+
+    def marker_residuals(T: RigidTransform, r: np.ndarray, contrast: float) -> np.ndarray:
+        """(M,) each marker's RMS residual over the fitted contrast, on the pixels of its square under ``T``."""
+        uv = plane_uv(rays, T)[rows, cols]
+        out = np.full(len(board.ids), np.inf)
+        for j, (cu, cv) in enumerate(board.centers_m):
+            on = (np.abs(uv[:, 0] - cu) <= h) & (np.abs(uv[:, 1] - cv) <= h)
+            if on.sum() >= 20:
+                out[j] = float(np.sqrt(np.mean(r[on] ** 2))) / contrast
+        return out
+
     lower = np.full(9, -np.inf)
     upper = np.full(9, np.inf)
     lower[8], upper[8] = 0.0, max_defocus
@@ -294,6 +309,13 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     p = np.zeros(9)
     p[8] = float(np.clip(defocus_pred_px, 0.0, max_defocus))
     r, coef, full = model(p)
+    if screen:
+        # One marker far worse than the rest at a pose the other markers were detected at: it is covered. No fit.
+        res0 = marker_residuals(T_pred, r, max(abs(float(np.mean(A_gain @ coef[:3]))), 1e-6))
+        rest = np.sort(res0)[:-1]
+        if res0.max() > st.covered_residual and res0.max() > 3.0 * float(np.median(rest)):
+            return ModelFit(None, blur0, float(p[8]), res0, float(np.sqrt(_sq(r) / len(r))), np.inf,
+                            np.full((3, 3), np.inf), len(r), 1, True)
     cost = _sq(r)
     lam, evaluations = 1e-3, 1
     J = np.zeros((len(r), 9))
@@ -325,14 +347,7 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
         cov_m2 = _T_UNIT_M ** 2 * s2 * np.linalg.inv(JtJ)[3:6, 3:6]
     except np.linalg.LinAlgError:
         cond, cov_m2 = np.inf, np.full((3, 3), np.inf)
-    # Each marker's own residual, over the pixels that fall on its square under the fitted pose.
-    uv = plane_uv(rays, T)[rows, cols]
-    h = board.half_m
-    per_marker = np.full(len(board.ids), np.inf)
-    for j, (cu, cv) in enumerate(board.centers_m):
-        on = (np.abs(uv[:, 0] - cu) <= h) & (np.abs(uv[:, 1] - cv) <= h)
-        if on.sum() >= 20:
-            per_marker[j] = float(np.sqrt(np.mean(r[on] ** 2))) / contrast
+    per_marker = marker_residuals(T, r, contrast)
     if gain <= 0:  # an inverted board is no fit
         per_marker[:] = np.inf
     all_in = _inside(markers_px(board, cam, T), W, H, 0.5 * float(np.hypot(*blur)) + 2.0 * defocus)

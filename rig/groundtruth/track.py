@@ -223,7 +223,7 @@ class BoardTracker:
         # A stale prediction starts from a softer image (a wider basin); the fit sharpens it as it converges.
         start_defocus = max(self._defocus_px, min(0.5 + 0.5 * gap, 2.0))
         fit = fit_board_pose(gray, self.cam, self.board, self._appearance, T_pred, blur, start_defocus,
-                             FitSettings())
+                             FitSettings(), screen=seed is not None)
         refused = replace(failed, reason="model_fit", fit=fit)
         # A prediction that rests on seeds alone is looser: the fit is judged by the image, the gate only
         # catches a fit run away.
