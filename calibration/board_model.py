@@ -82,7 +82,8 @@ def psf_kernel(blur_px: np.ndarray, sigma_px: float, radius_px: int, samples: in
     of ``sigma_px`` -> (2r+1, 2r+1) float32 kernel summing to 1 (smooth in both, for a fixed ``samples``)."""
     r = int(radius_px)
     ax = np.arange(-r, r + 1, dtype=np.float64)
-    t = np.linspace(-0.5, 0.5, max(int(samples), 1)) if samples > 1 else np.zeros(1)
+    n = max(int(samples), 1)
+    t = (np.arange(n) + 0.5) / n - 0.5  # the middles of n equal parts of the shutter
     px = t * float(blur_px[0])
     py = t * float(blur_px[1])
     s2 = 2.0 * max(float(sigma_px), 0.05) ** 2
