@@ -98,3 +98,15 @@ def test_rig_track_options_reach_the_tracker(tmp_path: Path, capsys: pytest.Capt
     assert "exposure_ms" in captured.err and "Traceback" not in captured.err + captured.out
     assert not (tmp_path / "c.csv").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*before, "a.csv", "a.h5", "b.csv", "b.h5"])
+
+
+def test_tracking_settings_in_the_ceiling_stage_digest(example_session: Path) -> None:
+    """The stage's settings (what its provenance digests) carry the model settings and the session's shutter."""
+    from rig.pipeline.stages import ceiling_stage
+    from rig.pipeline.takes import session_takes
+
+    ref = session_takes(example_session)[0]
+    on = ceiling_stage(ref.session, ref.take, ref.paths, TrackConfig()).settings["tracking"]
+    off = ceiling_stage(ref.session, ref.take, ref.paths, TrackConfig(model_tracking=False)).settings["tracking"]
+    assert on["model_tracking"] is True and off["model_tracking"] is False and on != off
+    assert on["exposure_ms"] == ref.session.cameras.ceiling.settings.exposure_ms is not None
