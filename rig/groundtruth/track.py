@@ -61,7 +61,8 @@ class TrackConfig:
         model_tracking: where detection fails, fit the board's rendered model to the image (rule ``model``).
         exposure_ms: the ceiling camera's shutter time, for the motion blur's first guess (``rig track SESSION``
             takes it from session.yaml); None: half the frame period (the blur is fitted in any case).
-        model_max_gap: fit only this many frames after the last measured one (the prediction goes stale).
+        model_max_gap: fit only this many frames after the last pose known (measured, or seeded by a partial
+            detection or a fit that failed on one marker only; the prediction goes stale).
         model_max_residual: a marker whose RMS residual over the fitted contrast exceeds this is not fitted
             (a hand over it, the board's edge): the frame is not measured.
         model_max_std_mm: the board origin's standard error (x-y, from the fit's normal equations) must stay
