@@ -30,6 +30,10 @@ from calibration.room import RigidTransform
 # rotation 10 mrad, translation 1 mm, blur and defocus 1 px.
 _ROT_UNIT_RAD = 0.01
 _T_UNIT_M = 0.001
+# Parameters: rotation vector (3), translation (3), blur (2), defocus, the board's turn over the shutter.
+_N_PARAMS = 10
+# The most the board may turn (in the image plane) during the shutter.
+_MAX_SPIN_RAD = 0.12
 # Relative finite-difference step of the numeric Jacobian, in those units: large enough to stay clear of the
 # float32 rounding of the rendering, small against the image's smoothing.
 _DIFF_STEP = 0.05
@@ -128,6 +132,21 @@ def render_board(app: BoardAppearance, cam: CameraIntrinsics, T_cam_from_board: 
     return cv2.filter2D(sharp, -1, kernel, borderType=cv2.BORDER_REPLICATE)
 
 
+def render_board_spinning(app: BoardAppearance, cam: CameraIntrinsics, T_cam_from_board: RigidTransform,
+                          rays_xy: np.ndarray, blur_px: np.ndarray, defocus_px: float, radius_px: int, samples: int,
+                          labels: np.ndarray) -> np.ndarray:
+    """As :func:`render_board` but each marker's region (``labels`` (h, w): index of the nearest marker) with its
+    own blur ``blur_px`` (M, 2): a board that turns during the shutter smears its markers differently."""
+    scale = app.px_per_m * float(T_cam_from_board.translation_m[2]) / float(cam.K[0, 0])
+    sharp = render_reflectance(app, plane_uv(rays_xy, T_cam_from_board), AREA_SIGMA_PX * scale)
+    sigma = float(np.hypot(defocus_px, PSF_BASE_SIGMA_PX))
+    out = np.empty_like(sharp)
+    for j, b in enumerate(blur_px):
+        part = cv2.filter2D(sharp, -1, psf_kernel(b, sigma, radius_px, samples), borderType=cv2.BORDER_REPLICATE)
+        out[labels == j] = part[labels == j]
+    return out
+
+
 @dataclass(frozen=True)
 class FitSettings:
     """Limits of one model fit (see :func:`fit_board_pose`)."""
@@ -224,12 +243,15 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     max_defocus = float(min(st.max_defocus_px, max(2.0 * defocus_pred_px, 2.0)))
     # The kernel's reach is fixed for the fit (a smooth cost): room for the blur to grow by a third and for the
     # widest defocus allowed.
-    radius = int(np.ceil(0.5 * 1.33 * blur_len + 3.0 * np.hypot(max_defocus, PSF_BASE_SIGMA_PX))) + 1
-    samples = int(np.ceil(2.0 * 1.33 * blur_len)) + 3
+    corners = markers_px(board, cam, T_pred)
+    centres0 = corners.mean(axis=1)  # (M, 2) px
+    arm = centres0 - centres0.mean(axis=0)
+    spin_px = _MAX_SPIN_RAD * float(np.max(np.hypot(arm[:, 0], arm[:, 1])))  # the most a turn adds to a marker's blur
+    radius = int(np.ceil(0.5 * (1.33 * blur_len + spin_px) + 3.0 * np.hypot(max_defocus, PSF_BASE_SIGMA_PX))) + 1
+    samples = int(np.ceil(2.0 * (1.33 * blur_len + spin_px))) + 3
     reach = 0.5 * blur_len + 2.0 * max(defocus_pred_px, 1.0)
     none = ModelFit(None, blur0, defocus_pred_px, np.full(len(board.ids), np.inf), np.inf, np.inf,
                     np.full((3, 3), np.inf), 0, 0, False)
-    corners = markers_px(board, cam, T_pred)
     if not _inside(corners, W, H, reach):
         return none
     pad = st.pad_px + radius + int(np.ceil(0.5 * blur_len))
@@ -238,6 +260,9 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
     x1, y1 = min(int(hi[0]), W), min(int(hi[1]), H)
     rays = window_rays(cam, x0, y0, x1 - x0, y1 - y0)
+    gy_, gx_ = np.mgrid[y0:y1, x0:x1]
+    d2 = (gx_[None] - centres0[:, 0, None, None]) ** 2 + (gy_[None] - centres0[:, 1, None, None]) ** 2
+    labels = np.argmin(d2, axis=0)  # each pixel's nearest marker, for its own blur
     u0, u1, v0, v1 = board.extent_m(0.0)
     uv_pred = plane_uv(rays, T_pred)
     on_board = (uv_pred[..., 0] >= u0) & (uv_pred[..., 0] <= u1) & (uv_pred[..., 1] >= v0) & (uv_pred[..., 1] <= v1)
@@ -252,12 +277,17 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     def unpack(p: np.ndarray) -> tuple[RigidTransform, np.ndarray, float]:
         return _pose(r_pred + _ROT_UNIT_RAD * p[:3], t_pred + _T_UNIT_M * p[3:6]), blur0 + p[6:8], float(p[8])
 
+    def marker_blurs(p: np.ndarray) -> np.ndarray:
+        """(M, 2) px: each marker's blur, the board's plus its turn (p[9], in 10 mrad over the shutter)."""
+        spin = _ROT_UNIT_RAD * p[9]
+        return (blur0 + p[6:8])[None, :] + spin * np.column_stack([-arm[:, 1], arm[:, 0]])
+
     board_pts = np.column_stack([uv_pred[rows, cols].astype(np.float64), np.zeros(len(rows))])
 
     def model(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """-> (residual (n,), gain and offset (4,), the rendered window (h, w))."""
-        T, blur, defocus = unpack(p)
-        full = render_board(app, cam, T, rays, blur, defocus, radius, samples)
+        T, _, defocus = unpack(p)
+        full = render_board_spinning(app, cam, T, rays, marker_blurs(p), defocus, radius, samples, labels)
         img = full[rows, cols].astype(np.float64)
         A = np.column_stack([A_gain * img[:, None], np.ones(len(img))])
         coef = np.linalg.solve(A.T @ A + 1e-9 * np.eye(4), A.T @ observed)
@@ -275,14 +305,14 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
         # The board points under these pixels, for the pose at p (the window's pixels see the same board points
         # up to the small change since the prediction: their motion is what matters).
         x_now = project_px(cam, T.apply(board_pts))
-        out = np.empty((len(r), 9))
+        out = np.empty((len(r), _N_PARAMS))
         for i in range(6):
             q = p.copy()
             q[i] += _DIFF_STEP
             # The image moving by dx renders B(x - dx): the residual I - gain B changes by +gain grad(B) . dx.
             dx = project_px(cam, unpack(q)[0].apply(board_pts)) - x_now
             out[:, i] = (grad[:, 0] * dx[:, 0] + grad[:, 1] * dx[:, 1]) / _DIFF_STEP
-        for i in range(6, 9):
+        for i in range(6, _N_PARAMS):
             h = _DIFF_STEP if p[i] + _DIFF_STEP <= upper[i] else -_DIFF_STEP
             q = p.copy()
             q[i] += h
@@ -301,13 +331,14 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
                 out[j] = float(np.sqrt(np.mean(r[on] ** 2))) / contrast
         return out
 
-    lower = np.full(9, -np.inf)
-    upper = np.full(9, np.inf)
+    lower = np.full(_N_PARAMS, -np.inf)
+    upper = np.full(_N_PARAMS, np.inf)
     lower[8], upper[8] = 0.0, max_defocus
+    lower[9], upper[9] = -_MAX_SPIN_RAD / _ROT_UNIT_RAD, _MAX_SPIN_RAD / _ROT_UNIT_RAD
     # The blur may change by a third of its predicted length (and 3 px) either way.
     span = 0.33 * blur_len + 3.0
     lower[6:8], upper[6:8] = -span, span
-    p = np.zeros(9)
+    p = np.zeros(_N_PARAMS)
     p[8] = float(np.clip(defocus_pred_px, 0.0, max_defocus))
     r, coef, full = model(p)
     if screen:
@@ -319,10 +350,10 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
                             np.full((3, 3), np.inf), len(r), 1, True)
     cost = _sq(r)
     lam, evaluations = 1e-3, 1
-    J = np.zeros((len(r), 9))
+    J = np.zeros((len(r), _N_PARAMS))
     for _ in range(st.max_iterations):
         J = jacobian(p, r, coef, full)
-        evaluations += 3
+        evaluations += _N_PARAMS - 6
         JtJ, g = J.T @ J, J.T @ r
         improved = False
         for _ in range(6):
@@ -340,7 +371,7 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     T, blur, defocus = unpack(p)
     gain = float(np.mean(A_gain @ coef[:3]))
     contrast = max(abs(gain), 1e-6)
-    n, k = len(r), 9
+    n, k = len(r), _N_PARAMS
     s2 = cost / max(n - k, 1)
     JtJ = J[:, :6].T @ J[:, :6]
     try:
