@@ -77,6 +77,8 @@ def run_grid(args: argparse.Namespace) -> int:
     lines = ["| condition | frames (non-occluded) | before: measured | after: measured | after: detected / model "
              "| after: x-y RMS / max | occluded measured | fps before / after |", "|---|---|---|---|---|---|---|---|"]
     for i, (label, speed, defocus) in enumerate(GRID):
+        if args.cases and i not in args.cases:
+            continue
         for seed in args.seeds:
             session = grid_session(out, f"grid{i}", seed, speed, defocus, args)
             before = evaluate(session, "take01", TrackConfig(model_tracking=False), out, "_before")
@@ -105,6 +107,7 @@ def main() -> int:
     ap.add_argument("--reuse", action="store_true", help="reuse sessions already simulated in --out")
     ap.add_argument("--grid", action="store_true", help="issue 19's speed and defocus grid, before and after")
     ap.add_argument("--blur-instants", type=int, default=6, help="--grid: instants the simulator's blur integrates")
+    ap.add_argument("--cases", type=int, nargs="*", help="--grid: only these cases (0-based indices)")
     args = ap.parse_args()
     if args.grid:
         return run_grid(args)
