@@ -4,8 +4,8 @@ Where marker detection fails (motion blur, defocus), the board's appearance is s
 markers from the board YAML, seen through the calibrated camera (with distortion). This module renders
 that appearance in an image window for a board pose, smeared by an analytic point-spread function (a
 straight line of the image motion over the shutter, convolved with a Gaussian for defocus and the pixel's
-area), and fits the 6-DoF pose, the blur vector and the defocus width to the image by direct photometric
-alignment (Gauss-Newton / trust region on numeric derivatives), with a photometric gain (and its linear
+area), and fits the 6-DoF pose, the blur vector, the board's turn over the shutter (each marker then has
+its own blur) and the defocus width to the image by direct photometric alignment (Gauss-Newton / trust region on numeric derivatives), with a photometric gain (and its linear
 gradient over the window) and offset solved in closed form at every step (variable projection).
 
 The fit reports what its caller needs to refuse a poor result rather than guess: each marker's
