@@ -52,7 +52,9 @@ def evaluate(session: Path, take: str, config: TrackConfig, out: Path, tag: str 
     return {"frames": len(track.valid), "non_occluded": int(clear.sum()), "measured": int(measured.sum()),
             "measured_of_non_occluded": float(np.mean(measured[clear])),
             "measured_while_occluded": int(np.sum(measured & ~clear)),
-            "rms_mm": float(np.sqrt(np.mean(e ** 2))), "max_mm": float(e.max()), "median_mm": float(np.median(e)),
+            "rms_mm": float(np.sqrt(np.mean(e ** 2))) if len(e) else float("nan"),
+            "max_mm": float(e.max()) if len(e) else float("nan"),
+            "median_mm": float(np.median(e)) if len(e) else float("nan"),
             "track_fps": summary.frames / summary.seconds,
             **{f"rule_{k}": int(v) for k, v in summary.by_rule.items()}}
 
