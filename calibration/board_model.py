@@ -5,8 +5,10 @@ markers from the board YAML, seen through the calibrated camera (with distortion
 that appearance in an image window for a board pose, smeared by an analytic point-spread function (a
 straight line of the image motion over the shutter, convolved with a Gaussian for defocus and the pixel's
 area), and fits the 6-DoF pose, the blur vector, the board's turn over the shutter (each marker then has
-its own blur) and the defocus width to the image by direct photometric alignment (Gauss-Newton / trust region on numeric derivatives), with a photometric gain (and its linear
-gradient over the window) and offset solved in closed form at every step (variable projection).
+its own blur) and the defocus width to the image by direct photometric alignment (Levenberg-Marquardt;
+the pose's derivatives from the rendering's image gradient, the rest by forward differences), with a
+photometric gain (and its linear gradient over the window) and offset solved in closed form at every
+step (variable projection).
 
 The fit reports what its caller needs to refuse a poor result rather than guess: each marker's
 normalised residual (a hand over a marker shows there), the conditioning of the pose's normal equations
