@@ -1,0 +1,112 @@
+"""Model-based tracking through motion blur and defocus (issue 19), on rendered runs whose true pose is known.
+
+Each scene (tests/stages/track_scenes.py): the board runs back and forth across a small ceiling image, a hand
+lies over one marker for a while, then the board runs out of the view. Running: about 10 px of motion blur
+(rendered by integrating the scene over the shutter); defocus: a Gaussian of sigma 1.5 px; and both.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rig.groundtruth.track import BoardTracker, FrameMeasurement, TrackConfig
+from tests.stages.track_scenes import Scene, render_scene
+
+CASES = {"running": (2.3, 0.0), "defocus": (1.0, 1.5), "running_defocus": (2.3, 1.5)}
+
+
+@cache
+def tracked(case: str, model_tracking: bool = True) -> tuple[Scene, list[FrameMeasurement]]:
+    speed, defocus = CASES[case]
+    scene = rendered(speed, defocus)
+    tracker = BoardTracker(scene.board, scene.cam, scene.room,
+                           TrackConfig(model_tracking=model_tracking, exposure_ms=scene.exposure_ms), 1 / scene.fps)
+    return scene, [tracker.measure(frame) for frame in scene.frames]
+
+
+@cache
+def rendered(speed: float, defocus: float) -> Scene:
+    return render_scene(speed, defocus, frames=40)
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_model_tracking_measures_blurred_and_defocused_frames(case: str) -> None:
+    scene, ms = tracked(case)
+    valid = np.array([m.valid for m in ms])
+    rule = np.array([m.rule for m in ms])
+    clear = scene.in_view & ~scene.covered
+    assert scene.covered.sum() >= 3 and (~scene.in_view).sum() >= 3 and clear.sum() >= 25
+    # The hard part: detection alone loses most of these frames (checked below for the running case).
+    assert (rule == "model").sum() >= 10, dict(zip(*np.unique(rule, return_counts=True), strict=True))
+    assert np.mean(valid[clear]) >= 0.95, (np.flatnonzero(clear & ~valid), [ms[i].reason for i in range(len(ms))])
+    pos = np.array([m.position_room_m[:2] if m.position_room_m is not None and m.valid else (np.nan, np.nan)
+                    for m in ms])
+    err_mm = 1000.0 * np.linalg.norm(pos[valid] - scene.xy_m[valid], axis=1)
+    assert np.sqrt(np.mean(err_mm ** 2)) <= 1.0 and err_mm.max() <= 3.0, (np.sqrt(np.mean(err_mm ** 2)), err_mm.max())
+    # Never a guess: no frame with a hand over a marker, none after the board has left the view.
+    assert not valid[scene.covered].any(), np.flatnonzero(valid & scene.covered)
+    assert not valid[~scene.in_view].any(), np.flatnonzero(valid & ~scene.in_view)
+    # Model rows: all four markers; their reason is empty, that of refused fits says so.
+    assert all(m.rule in ("all", "model") for m in ms if m.valid)
+    assert {m.reason for m in ms if not m.valid} <= {"model_fit", "no_markers", "too_few_markers", "no_pose", "reproj"}
+
+
+def test_without_model_tracking_detection_alone_loses_the_running_frames() -> None:
+    scene, ms = tracked("running_defocus", model_tracking=False)
+    valid = np.array([m.valid for m in ms])
+    clear = scene.in_view & ~scene.covered
+    assert np.mean(valid[clear]) < 0.5 and all(m.rule != "model" for m in ms)
+
+
+def test_rig_track_options_reach_the_tracker(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`rig track VIDEO` on the first frames of the running scene: model rows by default, none with
+    --no-model-tracking; --exposure-ms is kept with the settings; a bad value is one line naming the option."""
+    import cv2
+
+    from calibration.boards import save_board
+    from calibration.camera import save_camera_info
+    from calibration.room import save_room
+    from rig.cli import main
+    from rig.groundtruth.io import load_track_csv, read_track_h5
+    from rig.media.video import VideoWriter
+
+    scene = rendered(*CASES["running"])
+    video = tmp_path / "ceiling.mkv"
+    with VideoWriter(video, "FFV1", scene.fps, scene.cam.size) as writer:
+        for frame in scene.frames[:12]:
+            writer.write(cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR))
+    save_camera_info(tmp_path / "cam.yaml", scene.cam)
+    save_room(tmp_path / "room.yaml", scene.room)
+    save_board(tmp_path / "board.yaml", scene.board)
+    args = ["track", str(video), "--intrinsics", str(tmp_path / "cam.yaml"), "--room", str(tmp_path / "room.yaml"),
+            "--board", str(tmp_path / "board.yaml"), "-q", "--no-plot"]
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert main([*args, "--out", str(tmp_path / "a.csv"), "--exposure-ms", f"{scene.exposure_ms:.3f}"]) == 0
+    assert "model" in capsys.readouterr().out
+    track, attrs = read_track_h5(tmp_path / "a.h5")
+    assert json.loads(attrs["config"])["exposure_ms"] == pytest.approx(scene.exposure_ms, abs=1e-3)
+    assert set(load_track_csv(tmp_path / "a.csv").rule) >= {"all", "model"} and np.isfinite(track.fit_residual).any()
+    assert main([*args, "--out", str(tmp_path / "b.csv"), "--no-model-tracking"]) == 0
+    assert "model" not in set(load_track_csv(tmp_path / "b.csv").rule)
+    assert main([*args, "--out", str(tmp_path / "c.csv"), "--exposure-ms", "-3"]) == 2
+    captured = capsys.readouterr()
+    assert "exposure_ms" in captured.err and "Traceback" not in captured.err + captured.out
+    assert not (tmp_path / "c.csv").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*before, "a.csv", "a.h5", "b.csv", "b.h5"])
+
+
+def test_tracking_settings_in_the_ceiling_stage_digest(example_session: Path) -> None:
+    """The stage's settings (what its provenance digests) carry the model settings and the session's shutter."""
+    from rig.pipeline.stages import ceiling_stage
+    from rig.pipeline.takes import session_takes
+
+    ref = session_takes(example_session)[0]
+    on = ceiling_stage(ref.session, ref.take, ref.paths, TrackConfig()).settings["tracking"]
+    off = ceiling_stage(ref.session, ref.take, ref.paths, TrackConfig(model_tracking=False)).settings["tracking"]
+    assert on["model_tracking"] is True and off["model_tracking"] is False and on != off
+    assert on["exposure_ms"] == ref.session.cameras.ceiling.settings.exposure_ms is not None
