@@ -52,7 +52,7 @@ _DECODE = ("rig.media.video", "rig.media.rawvideo")
 CODE = {
     "ceiling": ("rig.pipeline.stages", "rig.groundtruth.track", "rig.groundtruth.io", "calibration.detect",
                 "calibration.edges", "calibration.headpose", "calibration.room", "calibration.camera",
-                "calibration.boards", "rig.sync.signals", *_DECODE),
+                "calibration.boards", "calibration.board_model", "rig.sync.signals", *_DECODE),
     "ceiling_signal": ("rig.pipeline.stages", "rig.sync.signals", *_DECODE),
     "wall": ("rig.pipeline.stages", "rig.package.frames", "rig.sync.signals", *_DECODE),
     "sync": ("rig.pipeline.stages", "rig.sync.signals", "rig.sync.pulses", "rig.sync.fit", "rig.sync.io",
