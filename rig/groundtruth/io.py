@@ -7,7 +7,8 @@ marker of the board detected and used, the paper's policy; ``partial``: fewer, a
 the image and fitting; empty when invalid; reproj_px is empty on model rows), ``reason`` (why an invalid
 frame was not measured: ``no_markers``, ``too_few_markers``, ``reproj``, ``no_pose``, ``model_fit``: a
 model fit was tried and refused), ``detected`` (markers found, used or not), ``yaw_rad`` (board heading in
-the room) and ``search`` (``roi``, ``full`` or ``none``). x, y, z are empty where ``valid`` is 0.
+the room), ``search`` (``roi``, ``full`` or ``none``) and ``method`` (``detected`` on ``all``/``partial`` rows,
+``model`` on model rows, empty when invalid). x, y, z are empty where ``valid`` is 0.
 
 The HDF5 file beside it (same stem, ``.h5``) keeps what the later steps and a person inspecting a
 take want: per frame and per board marker the corners in px, the board pose and the room position,
@@ -28,7 +29,7 @@ import numpy as np
 from nlos_core.errors import ConfigError, MediaError
 
 CONTRACT_COLUMNS = ("frame", "x_m", "y_m", "z_m", "valid", "markers", "reproj_px")
-COLUMNS = (*CONTRACT_COLUMNS, "rule", "reason", "detected", "yaw_rad", "search")
+COLUMNS = (*CONTRACT_COLUMNS, "rule", "reason", "detected", "yaw_rad", "search", "method")
 RULES = ("", "all", "partial", "model")
 REASONS = ("", "no_markers", "too_few_markers", "reproj", "no_pose", "model_fit")
 SEARCHES = ("none", "roi", "full")
@@ -93,6 +94,12 @@ def _fmt(value: float, digits: int) -> str:
     return "" if not math.isfinite(value) else f"{value:.{digits}f}"
 
 
+def _method(rule: str) -> str:
+    """How a row's position was measured: ``detected`` (the markers found by ArUco), ``model`` (the board's
+    rendered model fitted to the image), or empty (not measured)."""
+    return "model" if rule == "model" else ("detected" if rule else "")
+
+
 def csv_text(track: TrackResult) -> str:
     """-> the whole track CSV as text."""
     lines = [",".join(COLUMNS)]
@@ -103,7 +110,8 @@ def csv_text(track: TrackResult) -> str:
             str(i), _fmt(float(x), 5), _fmt(float(y), 5), _fmt(float(z), 5), "1" if valid else "0",
             str(int(track.markers[i])), _fmt(float(track.reproj_px[i]), 4), RULES[track.rule[i]],
             REASONS[track.reason[i]], str(int(track.detected[i].sum())),
-            _fmt(float(track.yaw_rad[i]), 5) if valid else "", SEARCHES[track.search[i]]]))
+            _fmt(float(track.yaw_rad[i]), 5) if valid else "", SEARCHES[track.search[i]],
+            _method(RULES[track.rule[i]])]))
     return "\n".join(lines) + "\n"
 
 

@@ -7,6 +7,7 @@ lies over one marker for a while, then the board runs out of the view. Running: 
 
 from __future__ import annotations
 
+import csv
 import json
 from functools import cache
 from pathlib import Path
@@ -91,6 +92,10 @@ def test_rig_track_options_reach_the_tracker(tmp_path: Path, capsys: pytest.Capt
     track, attrs = read_track_h5(tmp_path / "a.h5")
     assert json.loads(attrs["config"])["exposure_ms"] == pytest.approx(scene.exposure_ms, abs=1e-3)
     assert set(load_track_csv(tmp_path / "a.csv").rule) >= {"all", "model"} and np.isfinite(track.fit_residual).any()
+    with (tmp_path / "a.csv").open(newline="") as f:  # the method column: which way each row was measured
+        rows = list(csv.DictReader(f))
+    assert {(r["rule"], r["method"]) for r in rows} >= {("all", "detected"), ("model", "model")}
+    assert all(r["method"] == "" for r in rows if r["valid"] == "0")
     assert main([*args, "--out", str(tmp_path / "b.csv"), "--no-model-tracking"]) == 0
     assert "model" not in set(load_track_csv(tmp_path / "b.csv").rule)
     assert main([*args, "--out", str(tmp_path / "c.csv"), "--exposure-ms", "-3"]) == 2
