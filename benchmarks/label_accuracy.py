@@ -3,16 +3,19 @@ true calibration files and with calibrations computed from the raw calibration i
 prediction against the measured error.
 
     python benchmarks/label_accuracy.py [--out /tmp/bench_labels] [--presets example default] [--seeds 11 12 13]
-        [--clip-frames 100] [--walk-s S] [--reuse]
+        [--clip-frames 100] [--walk-s S] [--placements 6] [--heights 0 1.7] [--reuse]
 
 Per preset and seed: `rig simulate DIR --preset P --seed S` (the default preset with trains of 3 pulses per mark,
 `--set timing.pulses_per_mark=3`); then twice `rig process DIR --out DS --clip-frames N`:
 
 - "true": with the simulator's calibration files as written (calibration/ = truth/);
 - "computed": on a copy of the session whose calibration is the lab's own: `rig calibrate intrinsics` on its
-  ChArUco video, then `rig calibrate room` on its floor-board image(s) with those intrinsics. Every placement
-  the simulator lays out is used: ``calibration/floor_board.png`` with ``floor_board_pose.yaml`` and any
-  ``calibration/floor_board_<k>.png`` with ``floor_board_<k>_pose.yaml`` (see :func:`room_command`).
+  ChArUco video, then `rig calibrate room` jointly over every placement the simulator lays out
+  (``--placements N --heights H...``: `--set floor_placements.count=N --set floor_placements.heights_m=[...]`),
+  ``--placement IMAGE POSE.yaml`` each: ``calibration/floor_board.png`` with ``floor_board_pose.yaml`` and
+  ``calibration/floor_placements/placementNN.png`` with ``placementNN_pose.yaml`` (tape-measured). When some
+  stand above the floor the intrinsics are refined (``--refine-intrinsics --intrinsics-out``) and the session
+  tracks with the refined camera_info (see :func:`room_command`).
 
 Each clip's route.mat (``route_m``, ``interpolated``) is compared with truth/<take>/wall.csv at every wall
 frame: measured frames (the route rests on two measured ceiling frames) and gap-filled frames apart; the
@@ -46,34 +49,52 @@ def rig(*args: str) -> subprocess.CompletedProcess[str]:
     return proc
 
 
-def simulate(session: Path, preset: str, seed: int, walk_s: float | None, reuse: bool) -> Path:
+def placement_args(count: int, heights_m: list[float]) -> list[str]:
+    """-> the `rig simulate` overrides laying out ``count`` tape-measured floor-board placements at the heights
+    cycled (0: on the floor; e.g. 1.7: on a stand at head height)."""
+    heights = "[" + ",".join(f"{h:g}" for h in heights_m) + "]"
+    return ["--set", f"floor_placements.count={count}", "--set", f"floor_placements.heights_m={heights}"]
+
+
+def simulate(session: Path, preset: str, seed: int, walk_s: float | None, reuse: bool,
+             placements: list[str] | None = None) -> Path:
     if reuse and (session / "session.yaml").is_file():
         return session
     extra = ["--walk-s", str(walk_s)] if walk_s else []
+    extra += placements or []
     rig("simulate", str(session), "--preset", preset, "--seed", str(seed), "--overwrite", *PRESET_ARGS[preset], *extra)
     return session
 
 
 def room_sources(session: Path) -> list[tuple[Path, Path]]:
-    """The floor-board placements the simulator wrote: (image, board pose) pairs, the session's own first."""
+    """The floor-board placements the simulator wrote, (image, board pose) pairs:
+    ``calibration/floor_placements/placementNN.png`` with ``placementNN_pose.yaml`` (tape-measured poses); with
+    none, the session's own ``calibration/floor_board.png`` (whose pose file the simulator writes exact: used
+    with placements it would be a tape measure with no error, so it is left out then)."""
     cal = session / "calibration"
-    pairs = [(cal / "floor_board.png", cal / "floor_board_pose.yaml")]
-    for img in sorted(cal.glob("floor_board_*.png")):
-        pose = cal / f"{img.stem}_pose.yaml"
-        if pose.is_file():
-            pairs.append((img, pose))
-    return [(i, p) for i, p in pairs if i.is_file() and p.is_file()]
+    pairs = [(img, img.with_name(f"{img.stem}_pose.yaml")) for img in sorted((cal / "floor_placements").glob(
+        "placement*.png"))]
+    pairs = [(i, p) for i, p in pairs if i.is_file() and p.is_file()]
+    return pairs or [(cal / "floor_board.png", cal / "floor_board_pose.yaml")]
+
+
+def stand_heights(sources: list[tuple[Path, Path]]) -> bool:
+    """Whether some placement stands above the floor (its pose file's z > 5 cm): then the focal length can be
+    told from the camera's height and the intrinsics are refined."""
+    from calibration.room import load_transform
+
+    return any(abs(float(load_transform(p, "board_to_room").translation_m[2])) > 0.05 for _, p in sources)
 
 
 def room_command(sources: list[tuple[Path, Path]], intrinsics: Path, board: Path, room_size: list[float],
-                 out: Path) -> list[str]:
-    """`rig calibrate room` over every placement: one image with its --board-pose, or several images, each
-    followed by its pose (the joint calibration's form; adjust here if its command line differs)."""
+                 out: Path, intrinsics_out: Path | None = None) -> list[str]:
+    """`rig calibrate room` over every placement: ``--placement IMAGE POSE.yaml`` repeated (the joint solve; one
+    source is the joint solve of one), with ``--refine-intrinsics --intrinsics-out F`` given ``intrinsics_out``."""
     args = ["calibrate", "room"]
-    for img, _ in sources:
-        args.append(str(img))
-    for _, pose in sources:
-        args += ["--board-pose", str(pose)]
+    for img, pose in sources:
+        args += ["--placement", str(img), str(pose)]
+    if intrinsics_out is not None:
+        args += ["--refine-intrinsics", "--intrinsics-out", str(intrinsics_out)]
     return [*args, "--intrinsics", str(intrinsics), "--board", str(board), "--room-size",
             *(str(v) for v in room_size), "--out", str(out), "--no-plot"]
 
@@ -97,10 +118,14 @@ def computed_copy(session: Path, dest: Path) -> tuple[Path, dict[str, Any]]:
         "--out", str(cal / "ceiling_camera_info.yaml"))
     room_size = json.loads(json.dumps(load_room(session / "truth" / "room.yaml").room_size_m))
     sources = room_sources(dest)
+    refine = stand_heights(sources)
+    refined = cal / "ceiling_camera_info_refined.yaml"
     proc = rig(*room_command(sources, cal / "ceiling_camera_info.yaml", cal / "floor_board.yaml", list(room_size),
-                             cal / "room.yaml"))
+                             cal / "room.yaml", refined if refine else None))
     if proc.returncode:
         raise RuntimeError(f"rig calibrate room failed: {proc.stderr[-1000:]}")
+    if refine:  # the session tracks with the refined intrinsics (their covariance in that camera_info)
+        refined.replace(cal / "ceiling_camera_info.yaml")
     true_cam = load_camera_info(session / "truth" / "ceiling_camera_info.yaml")
     cam = load_camera_info(cal / "ceiling_camera_info.yaml")
     T_true = load_room(session / "truth" / "room.yaml").T_room_from_cam
@@ -108,7 +133,8 @@ def computed_copy(session: Path, dest: Path) -> tuple[Path, dict[str, Any]]:
     return dest, {"fx_pct": 100 * (cam.K[0, 0] / true_cam.K[0, 0] - 1),
                   "fy_pct": 100 * (cam.K[1, 1] / true_cam.K[1, 1] - 1),
                   "camera_mm": 1000 * float(np.linalg.norm(T.translation_m - T_true.translation_m)),
-                  "rotation_deg": rotation_angle_deg(T.rotation, T_true.rotation), "placements": len(sources)}
+                  "rotation_deg": rotation_angle_deg(T.rotation, T_true.rotation), "placements": len(sources),
+                  "refined": refine}
 
 
 def compare(session: Path, dataset: Path) -> dict[str, Any]:
@@ -161,13 +187,19 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[11, 12, 13])
     ap.add_argument("--clip-frames", type=int, default=100)
     ap.add_argument("--walk-s", type=float, default=None, help="seconds between the marks (default: the preset's)")
+    ap.add_argument("--placements", type=int, default=6,
+                    help="floor-board placements the simulator lays out (floor_placements.count; default 6)")
+    ap.add_argument("--heights", type=float, nargs="+", default=[0.0, 1.7],
+                    help="their heights, cycled (floor_placements.heights_m; default 0 1.7: every other one on a "
+                         "stand at head height, so the intrinsics are refined)")
     ap.add_argument("--reuse", action="store_true", help="reuse sessions already simulated in --out")
     args = ap.parse_args()
     out = Path(args.out)
     rows = []
     for preset in args.presets:
         for seed in args.seeds:
-            session = simulate(out / f"{preset}-{seed}", preset, seed, args.walk_s, args.reuse)
+            session = simulate(out / f"{preset}-{seed}", preset, seed, args.walk_s, args.reuse,
+                               placement_args(args.placements, args.heights))
             computed, calib = computed_copy(session, out / f"{preset}-{seed}-computed")
             for kind, folder in (("true", session), ("computed", computed)):
                 dataset = out / f"{preset}-{seed}-{kind}-ds"

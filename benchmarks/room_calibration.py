@@ -126,17 +126,9 @@ def _cov9(block: object) -> np.ndarray | None:
     """The camera_info's intrinsics_covariance (if rig calibrate intrinsics wrote one) over the 9 refined names."""
     if not isinstance(block, dict):
         return None
-    from calibration.room_joint import INTRINSICS_NAMES
+    from calibration.budget import intrinsics_covariance_of
 
-    names = list(block["names"])
-    M = np.asarray(block["matrix"], dtype=np.float64)
-    C = np.diag(np.full(9, 1e-12))
-    idx = [names.index(n) if n in names else -1 for n in INTRINSICS_NAMES]
-    for a, ia in enumerate(idx):
-        for b, ib in enumerate(idx):
-            if ia >= 0 and ib >= 0:
-                C[a, b] = M[ia, ib]
-    return C
+    return intrinsics_covariance_of({"intrinsics_covariance": block}, "camera_info", missing_variance=1e-12)
 
 
 log = logging.getLogger("room_calibration")

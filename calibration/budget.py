@@ -5,12 +5,14 @@ order, to the x-y position the tracker reports for a head board lying level at h
 walking area. Each propagation gives ``(G, 2, 2)`` covariances (m^2) of the room x-y at the ``G`` grid points.
 
 Sources:
-- ``intrinsics``: the ChArUco solve's covariance of ``fx fy cx cy k1 k2 p1 p2 k3`` (camera_info
-  ``intrinsics_covariance``). The room pose was solved with the same intrinsics from the floor board, so an
-  intrinsics error moves the room pose too, in the direction that keeps the floor board where it was seen; the
-  propagation re-solves the room pose from the floor board's (nominal) pixels for each perturbed intrinsics,
-  then re-tracks the head board (without floor observations: the room pose held).
-- ``room_pose``: the covariance of ``camera_to_room`` (rotation vector [3] rad, translation [3] m), from
+- ``intrinsics``: the covariance of ``fx fy cx cy k1 k2 p1 p2 k3`` of the intrinsics the session tracks with
+  (camera_info ``intrinsics_covariance``: the ChArUco solve's, or the joint room solve's posterior when it
+  refined them). The room pose was solved with the same intrinsics, so an intrinsics error moves the room pose
+  too: by room.yaml's ``camera_to_room_intrinsics_sensitivity`` (the room solve's d pose / d intrinsics) where
+  it is written, else (one floor-board image) by re-solving the room pose from the floor board's (nominal)
+  pixels for each perturbed intrinsics; then the head board is re-tracked.
+- ``room_pose``: the covariance of ``camera_to_room`` (rotation vector [3] rad, translation [3] m) given the
+  intrinsics (their own error is the term above, so neither is counted twice), from
   room.yaml ``camera_to_room_covariance`` or estimated for one floor-board image by :func:`single_image_pose_
   covariance` (pixel noise only: a board pose measured with a tape adds its own error, which only the joint
   room calibration states).
@@ -23,6 +25,8 @@ Axis order: points are rows; parameters in the order given above.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -31,34 +35,40 @@ from calibration.boards import MarkerBoard
 from calibration.camera import CameraIntrinsics
 from calibration.room import RigidTransform
 
-INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+# The parameter vectors and the room pose's propagation are the joint room calibration's (one rule each).
+from calibration.room_joint import INTRINSICS_NAMES as INTRINSIC_NAMES
+from calibration.room_joint import intrinsics_vector as intrinsic_vector
+from calibration.room_joint import pose_from_vector, pose_vector, room_position_covariance_xy, with_intrinsics
+from nlos_core.errors import FormatError
+
 #: Finite-difference steps of the intrinsics (relative for fx, fy; px for cx, cy; absolute for k, p).
 _STEPS = np.array([1e-4, 1e-4, 0.05, 0.05, 1e-4, 1e-4, 1e-5, 1e-5, 1e-4])
 
 
-def intrinsic_vector(cam: CameraIntrinsics) -> np.ndarray:
-    """-> (9,) fx, fy, cx, cy, k1, k2, p1, p2, k3."""
-    K = cam.K
-    return np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], cam.dist])
-
-
-def with_intrinsics(cam: CameraIntrinsics, theta: np.ndarray) -> CameraIntrinsics:
-    """(9,) parameters -> the camera with them (skew 0)."""
-    fx, fy, cx, cy = (float(v) for v in theta[:4])
-    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    return CameraIntrinsics(cam.width_px, cam.height_px, K, np.asarray(theta[4:9], float), cam.name)
-
-
-def pose_vector(T: RigidTransform) -> np.ndarray:
-    """camera_to_room -> (6,) rotation vector (rad) and translation (m), the covariance's parameters."""
-    rvec, _ = cv2.Rodrigues(T.rotation)
-    return np.concatenate([rvec.reshape(3), T.translation_m])
-
-
-def pose_from_vector(v: np.ndarray) -> RigidTransform:
-    """(6,) rotation vector and translation -> the transform."""
-    R, _ = cv2.Rodrigues(np.asarray(v[:3], float).reshape(3, 1))
-    return RigidTransform(R, np.asarray(v[3:6], float))
+def intrinsics_covariance_of(extra: dict[str, Any], path: Path | str, missing_variance: float = 0.0
+                             ) -> np.ndarray | None:
+    """A camera_info's ``intrinsics_covariance`` ({names, matrix}) -> (9, 9) over :data:`INTRINSIC_NAMES`, or None
+    if absent; a name the file lacks (a parameter held fixed) gets ``missing_variance``. Raises FormatError."""
+    entry = extra.get("intrinsics_covariance")
+    if entry is None:
+        return None
+    names = entry.get("names") if isinstance(entry, dict) else None
+    matrix = entry.get("matrix") if isinstance(entry, dict) else None
+    try:
+        m = np.asarray(matrix, dtype=np.float64)
+    except (TypeError, ValueError):
+        m = np.zeros(0)
+    if not isinstance(names, list) or m.ndim != 2 or m.shape != (len(names), len(names)) or len(names) < 4 \
+            or not np.all(np.isfinite(m)):
+        raise FormatError(path, "intrinsics_covariance", "expected {names: [fx, fy, cx, cy, ...], matrix: an N x N "
+                                                         "list of lists of numbers, N the number of names}")
+    cov = np.diag(np.full(9, float(missing_variance)))
+    idx = {str(n): i for i, n in enumerate(names)}
+    keep = [(o, idx[n]) for o, n in enumerate(INTRINSIC_NAMES) if n in idx]
+    for a, i in keep:
+        for b, j in keep:
+            cov[a, b] = m[i, j]
+    return cov
 
 
 def head_grid_m(walking_area_m: tuple[float, float, float, float], head_height_m: float, n: int = 9
@@ -126,11 +136,13 @@ def floor_observation(cam: CameraIntrinsics, T_room_from_cam: RigidTransform, fl
 
 def intrinsics_covariance_xy(cam: CameraIntrinsics, cov_intrinsics: np.ndarray, T_room_from_cam: RigidTransform,
                              head_board: MarkerBoard, points_room_m: np.ndarray,
-                             floor: FloorObservation | None = None) -> np.ndarray:
+                             floor: FloorObservation | None = None, sensitivity: np.ndarray | None = None
+                             ) -> np.ndarray:
     """(9, 9) covariance of the intrinsics -> (G, 2, 2) covariance of the tracked x-y at ``points_room_m`` (G, 3).
 
-    With ``floor`` the room pose is re-solved from the floor's pixels for each perturbed intrinsics (it was solved
-    with them); without, it is held.
+    The room pose was solved with these intrinsics, so it moves with them: by ``sensitivity`` (6, 9), the room
+    solve's d pose / d intrinsics (room.yaml ``camera_to_room_intrinsics_sensitivity``), when given; else, with
+    ``floor``, re-solved from the floor's pixels for each perturbed intrinsics (one image's solve); else held.
     """
     board_m = _board_points(head_board)
     cams = [_cam_from_level_board(T_room_from_cam, p) for p in points_room_m]
@@ -138,6 +150,7 @@ def intrinsics_covariance_xy(cam: CameraIntrinsics, cov_intrinsics: np.ndarray, 
     theta0 = intrinsic_vector(cam)
     steps = _STEPS * np.where(np.arange(9) < 2, theta0, 1.0)
     T_cam_from_room = T_room_from_cam.inverse()
+    v0 = pose_vector(T_room_from_cam)
     J = np.zeros((len(points_room_m), 2, 9))
     for i in range(9):
         xy = []
@@ -146,7 +159,9 @@ def intrinsics_covariance_xy(cam: CameraIntrinsics, cov_intrinsics: np.ndarray, 
             theta[i] += sign * steps[i]
             c = with_intrinsics(cam, theta)
             T_room = T_room_from_cam
-            if floor is not None:
+            if sensitivity is not None:
+                T_room = pose_from_vector(v0 + np.asarray(sensitivity, float)[:, i] * sign * steps[i])
+            elif floor is not None:
                 T_room = _solve(c, floor.points_room_m, floor.pixels_px, T_cam_from_room).inverse()
             xy.append(_tracked_xy(c, T_room, board_m, px, cams))
         J[:, :, i] = (xy[0] - xy[1]) / (2.0 * steps[i])
@@ -156,17 +171,10 @@ def intrinsics_covariance_xy(cam: CameraIntrinsics, cov_intrinsics: np.ndarray, 
 def room_pose_covariance_xy(cov_pose: np.ndarray, T_room_from_cam: RigidTransform, points_room_m: np.ndarray
                             ) -> np.ndarray:
     """(6, 6) covariance of camera_to_room (rotation vector, translation) -> (G, 2, 2) covariance of the x-y
-    the tracker reports at ``points_room_m`` (G, 3) (the board seen where it is, mapped by the perturbed pose)."""
-    p_cam = T_room_from_cam.inverse().apply(np.asarray(points_room_m, float))
-    v0 = pose_vector(T_room_from_cam)
-    J = np.zeros((len(p_cam), 2, 6))
-    h = np.array([1e-6] * 3 + [1e-6] * 3)
-    for i in range(6):
-        vp, vm = v0.copy(), v0.copy()
-        vp[i] += h[i]
-        vm[i] -= h[i]
-        J[:, :, i] = (pose_from_vector(vp).apply(p_cam)[:, :2] - pose_from_vector(vm).apply(p_cam)[:, :2]) / (2 * h[i])
-    return np.einsum("gai,ij,gbj->gab", J, np.asarray(cov_pose, float), J)
+    the tracker reports at ``points_room_m`` (G, 3): the head board's full pose is measured in the camera frame,
+    so the board is held there and mapped by the perturbed pose
+    (:func:`calibration.room_joint.room_position_covariance_xy`, ``along_ray=False``)."""
+    return room_position_covariance_xy(cov_pose, None, T_room_from_cam, points_room_m, along_ray=False)
 
 
 def single_image_pose_covariance(cam: CameraIntrinsics, T_room_from_cam: RigidTransform, floor: FloorObservation,

@@ -173,6 +173,10 @@ class JointResult:
         residual_rms_px, residual_max_px: over all points used.
         sources: one report per source, in the order given.
         intrinsics_covariance: (9, 9) posterior covariance of :data:`INTRINSICS_NAMES` (refined only).
+        intrinsics_sensitivity: (6, 9) d(pose, the covariance's layout) / d(intrinsics): how the solved pose
+            follows an intrinsics error (room.yaml ``camera_to_room_intrinsics_sensitivity``; the error budget
+            propagates the intrinsics' covariance through it and the pose together, so that ``covariance``,
+            given the intrinsics, and the intrinsics' own covariance add without counting either twice).
         warnings: findings, one line each.
     """
 
@@ -186,6 +190,7 @@ class JointResult:
     intrinsics_covariance: np.ndarray | None = None
     warnings: tuple[str, ...] = ()
     _problem: _Problem | None = field(default=None, repr=False, compare=False)
+    intrinsics_sensitivity: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def rejected(self) -> tuple[str, ...]:
@@ -277,37 +282,69 @@ def predict_room_position_std_mm(covariance: np.ndarray, cam: CameraIntrinsics, 
 
     A point is seen at a pixel; a tracker that knows the point's height (the head board's) finds it where that
     pixel's ray meets the plane z = that height. The pose's uncertainty moves that intersection; this is its
-    standard deviation, ``sqrt(trace)`` of the (2, 2) x, y covariance, mm (first-order, numeric Jacobian).
-    ``covariance``: over (rotation vector of ``T_room_from_cam.rotation`` rad, translation m), the layout of
-    room.yaml ``camera_to_room_covariance``. Points the camera cannot see give NaN.
+    standard deviation, ``sqrt(trace)`` of the (2, 2) x, y covariance, mm (first-order, numeric Jacobian;
+    :func:`room_position_covariance_xy` with ``along_ray``). ``covariance``: over (rotation vector of
+    ``T_room_from_cam.rotation`` rad, translation m), the layout of room.yaml ``camera_to_room_covariance``.
+    Points the camera cannot see give NaN.
     """
-    C = np.asarray(covariance, dtype=np.float64)
-    if C.shape != (6, 6):
-        raise ValueError(f"covariance must have shape (6, 6), got {C.shape}")
-    J = room_position_jacobian(cam, T_room_from_cam, points_room_m)
-    cov_xy = np.einsum("nij,jk,nlk->nil", J, C, J)
+    cov_xy = room_position_covariance_xy(covariance, cam, T_room_from_cam, points_room_m, along_ray=True)
     return 1000.0 * np.sqrt(np.maximum(cov_xy[:, 0, 0] + cov_xy[:, 1, 1], 0.0))
 
 
-def room_position_jacobian(cam: CameraIntrinsics, T_room_from_cam: RigidTransform, points_room_m: np.ndarray
-                           ) -> np.ndarray:
-    """(N, 3) room points -> (N, 2, 6): d(x, y of the re-intersected point, m) / d(rotation vector rad, t m).
+def room_position_covariance_xy(covariance: np.ndarray, cam: CameraIntrinsics | None, T_room_from_cam: RigidTransform,
+                                points_room_m: np.ndarray, *, along_ray: bool) -> np.ndarray:
+    """(6, 6) covariance of camera_to_room (rotation vector rad, translation m), (N, 3) room points -> (N, 2, 2)
+    covariance (m^2) of the x-y where a tracker puts each point: ``J C J^T``, J from :func:`room_position_jacobian`
+    (``along_ray`` picks the tracker's model there)."""
+    C = np.asarray(covariance, dtype=np.float64)
+    if C.shape != (6, 6):
+        raise ValueError(f"covariance must have shape (6, 6), got {C.shape}")
+    J = room_position_jacobian(cam, T_room_from_cam, points_room_m, along_ray=along_ray)
+    return np.asarray(np.einsum("nij,jk,nlk->nil", J, C, J))
 
-    Central differences of :func:`_reintersect` with the points' pixels held fixed (NaN rows where unseen).
+
+def room_position_jacobian(cam: CameraIntrinsics | None, T_room_from_cam: RigidTransform, points_room_m: np.ndarray,
+                           *, along_ray: bool = True) -> np.ndarray:
+    """(N, 3) room points -> (N, 2, 6): d(x, y where the tracker puts the point, m) / d(rotation vector rad, t m).
+
+    Two trackers: ``along_ray`` (one that knows the point's height: the point's pixel held, its ray re-intersected
+    with z = its height; needs ``cam``; NaN rows where unseen), else one that measures the point in the camera
+    frame (the head board's full pose, as rig's tracker does: the camera-frame point held, mapped by the
+    perturbed pose). Central differences in the rotation vector chart of room.yaml's covariance.
     """
     pts = np.asarray(points_room_m, dtype=np.float64).reshape(-1, 3)
-    rvec0 = _rvec(T_room_from_cam.rotation)
-    t0 = T_room_from_cam.translation_m
-    px = _project(cam.K, cam.dist, rvec0, t0, pts)
+    v0 = pose_vector(T_room_from_cam)
+    if along_ray:
+        if cam is None:
+            raise ValueError("along_ray needs the camera intrinsics")
+        px = _project(cam.K, cam.dist, v0[:3], v0[3:], pts)
+
+        def xy(v: np.ndarray) -> np.ndarray:
+            return _reintersect(cam, v[:3], v[3:], px, pts[:, 2])[:, :2]
+    else:
+        p_cam = T_room_from_cam.inverse().apply(pts)
+
+        def xy(v: np.ndarray) -> np.ndarray:
+            return pose_from_vector(v).apply(p_cam)[:, :2]
     J = np.zeros((len(pts), 2, 6))
+    h = 1e-6
     for k in range(6):
-        h = 1e-6
         e = np.zeros(6)
         e[k] = h
-        plus = _reintersect(cam, rvec0 + e[:3], t0 + e[3:], px, pts[:, 2])
-        minus = _reintersect(cam, rvec0 - e[:3], t0 - e[3:], px, pts[:, 2])
-        J[:, :, k] = (plus[:, :2] - minus[:, :2]) / (2 * h)
+        J[:, :, k] = (xy(v0 + e) - xy(v0 - e)) / (2 * h)
     return J
+
+
+def pose_vector(T: RigidTransform) -> np.ndarray:
+    """camera_to_room -> (6,) rotation vector (rad) and translation (m): the parameters of room.yaml's
+    ``camera_to_room_covariance``."""
+    return np.concatenate([_rvec(T.rotation), np.asarray(T.translation_m, dtype=np.float64)])
+
+
+def pose_from_vector(v: np.ndarray) -> RigidTransform:
+    """(6,) rotation vector and translation -> the transform."""
+    v = np.asarray(v, dtype=np.float64)
+    return RigidTransform(_rodrigues(v[:3]), v[3:6].copy())
 
 
 @dataclass(frozen=True)
@@ -399,6 +436,12 @@ def with_intrinsics(cam: CameraIntrinsics, p: np.ndarray) -> CameraIntrinsics:
 
 def covariance_in_rvec_chart(R: np.ndarray, cov_local: np.ndarray) -> np.ndarray:
     """(3, 3) rotation, (6, 6) covariance over (d, t) with ``R' = exp(d) R`` -> (6, 6) over (rvec of R', t)."""
+    M = _rvec_chart(R)
+    return M @ cov_local @ M.T
+
+
+def _rvec_chart(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation -> (6, 6) d(rvec of exp(d) R, t) / d(d, t) at d = 0."""
     r0 = _rvec(R)
     A = np.zeros((3, 3))
     h = 1e-7
@@ -410,7 +453,7 @@ def covariance_in_rvec_chart(R: np.ndarray, cov_local: np.ndarray) -> np.ndarray
         A[:, k] = (plus - minus) / (2 * h)
     M = np.eye(6)
     M[:3, :3] = A
-    return M @ cov_local @ M.T
+    return M
 
 
 # ---------------------------------------------------------------------------------------------
@@ -587,6 +630,24 @@ class _Problem:
         H, _ = self.information(x)
         return _inv_psd(H)
 
+    def intrinsics_sensitivity(self, x: np.ndarray) -> np.ndarray:
+        """(6, 9) d(camera pose: rotation vector rad, translation m) / d(:data:`INTRINSICS_NAMES`) at ``x``: how
+        this solve's pose follows an error of the intrinsics (the mean of the other unknowns given them,
+        ``-H_rr^-1 H_ri``), refined or not (held intrinsics still have pixel derivatives)."""
+        ext, xe = self, x
+        if not self.n_intr:
+            ext = _Problem(self.cam, self.boards, self.points, self.cfg, _intrinsics_prior(self.cam, None),
+                           self.sigma_px, self.T0, self.active, self.drop_prior)
+            xe = np.concatenate([x[:6], np.zeros(9), x[6:]])
+        H, _ = ext.information(xe)
+        intr = np.arange(6, 15)
+        rest = np.r_[np.arange(6), np.arange(15, H.shape[0])]
+        try:
+            S = -np.linalg.solve(H[np.ix_(rest, rest)], H[np.ix_(rest, intr)])[:6]
+        except np.linalg.LinAlgError:
+            S = -(np.linalg.pinv(H[np.ix_(rest, rest)], rcond=1e-12) @ H[np.ix_(rest, intr)])[:6]
+        return np.asarray(_rvec_chart(_exp(x[:3]) @ self.T0.rotation) @ S)
+
     def covariance_with_candidate(self, x: np.ndarray, H: np.ndarray, view: BoardView) -> np.ndarray:
         """(6, 6) pose covariance (rvec chart) with one more placement ``view`` (tape prior) added."""
         ext = _Problem(self.cam, [*self.boards, view], self.points, self.cfg, self.intr_prior_cov, self.sigma_px,
@@ -665,7 +726,8 @@ class _Problem:
         norms = np.linalg.norm(used, axis=1)
         T = RigidTransform(R, t)
         return JointResult(T, cam, cov, self.sigma_px, _rms(used), float(norms.max()) if len(norms) else 0.0,
-                           tuple(sources), intr_cov, tuple(warnings), self)
+                           tuple(sources), intr_cov, tuple(warnings), self,
+                           intrinsics_sensitivity=self.intrinsics_sensitivity(x))
 
 
 def _all_on_one_height(boards: list[BoardView], points: list[PointsView], used: list[int]) -> bool:
@@ -877,8 +939,27 @@ def pose_error(T: RigidTransform, T_true: RigidTransform) -> tuple[float, float]
             rotation_angle_deg(T.rotation, T_true.rotation))
 
 
-__all__ = ["DEFAULT_INTRINSICS_SIGMA", "INTRINSICS_NAMES", "BoardView", "JointConfig", "JointResult",
-           "JointRoomError", "PlacementSuggestion", "PointsView", "SourceReport", "covariance_in_rvec_chart",
-           "head_height_error_mm", "intrinsics_vector", "pose_error", "predict_room_position_std_mm",
-           "project_points", "room_position_jacobian", "solve_room_joint", "suggest_next_placement",
-           "with_intrinsics"]
+__all__ = [
+    "DEFAULT_INTRINSICS_SIGMA",
+    "INTRINSICS_NAMES",
+    "BoardView",
+    "JointConfig",
+    "JointResult",
+    "JointRoomError",
+    "PlacementSuggestion",
+    "PointsView",
+    "SourceReport",
+    "covariance_in_rvec_chart",
+    "head_height_error_mm",
+    "intrinsics_vector",
+    "pose_error",
+    "pose_from_vector",
+    "pose_vector",
+    "predict_room_position_std_mm",
+    "project_points",
+    "room_position_covariance_xy",
+    "room_position_jacobian",
+    "solve_room_joint",
+    "suggest_next_placement",
+    "with_intrinsics",
+]

@@ -290,7 +290,9 @@ GRID_STEP_M = 0.25
 
 def joint_extras(result: JointResult, head_pts: np.ndarray, head_height_m: float, room_size_m: tuple[float, float],
                  board: MarkerBoard | None) -> dict[str, Any]:
-    """-> room.yaml's ``residuals``, ``camera_to_room_covariance``, ``expected_head_error_mm``, ``next_placement``."""
+    """-> room.yaml's ``residuals``, ``camera_to_room_covariance`` (given the intrinsics),
+    ``camera_to_room_intrinsics_sensitivity`` (6 x 9: d pose / d fx fy cx cy k1 k2 p1 p2 k3, how the solved pose
+    follows an intrinsics error), ``expected_head_error_mm``, ``next_placement``."""
     std = predict_room_position_std_mm(result.covariance, result.cam, result.T_room_from_cam, head_pts)
     ok = np.isfinite(std)
     rms = float(np.sqrt(np.mean(std[ok] ** 2))) if np.any(ok) else float("nan")
@@ -312,6 +314,8 @@ def joint_extras(result: JointResult, head_pts: np.ndarray, head_height_m: float
         "residuals": {"pixel_sigma_px": _r(result.pixel_sigma_px, 4), "rms_px": _r(result.residual_rms_px, 4),
                       "max_px": _r(result.residual_max_px, 4), "per_source": per_source},
         "camera_to_room_covariance": [[float(v) for v in row] for row in result.covariance],
+        **({} if result.intrinsics_sensitivity is None else {"camera_to_room_intrinsics_sensitivity": [
+            [float(f"{v:.6g}") for v in row] for row in result.intrinsics_sensitivity]}),
         "expected_head_error_mm": {"rms": _r(rms, 3), "max": _r(worst, 3), "head_height_m": head_height_m,
                                    "note": "from camera_to_room_covariance alone, over the walking area"},
     }

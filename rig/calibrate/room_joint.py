@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from calibration.boards import MarkerBoard, load_board
+from calibration.budget import intrinsics_covariance_of
 from calibration.camera import CameraIntrinsics, load_camera_info, save_camera_info
 from calibration.coverage import Coverage
 from calibration.detect import DetectorConfig, MarkerDetector, board_object_points
@@ -47,7 +48,7 @@ from calibration.room_joint import (
 from calibration.room_pose import camera_tilt_deg
 from nlos_core.atomic import atomic_write
 from nlos_core.digest import file_digest
-from nlos_core.errors import FormatError, MediaError, UserError
+from nlos_core.errors import MediaError, UserError
 from rig.session.manifest import default_walking_area_m
 
 log = logging.getLogger(__name__)
@@ -280,27 +281,7 @@ def intrinsics_covariance(cam: CameraIntrinsics, path: Path) -> np.ndarray | Non
 
     Names the file has not (a parameter held fixed) get a tiny variance: refinement keeps them too.
     """
-    block = cam.extra.get("intrinsics_covariance")
-    if block is None:
-        return None
-    if not isinstance(block, dict) or not isinstance(block.get("names"), list):
-        raise FormatError(path, "intrinsics_covariance", "expected {names: [fx, fy, ...], matrix: NxN}")
-    names = [str(n) for n in block["names"]]
-    try:
-        M = np.asarray(block.get("matrix"), dtype=np.float64)
-    except (TypeError, ValueError):
-        raise FormatError(path, "intrinsics_covariance.matrix", "expected an NxN list of numbers") from None
-    if M.shape != (len(names), len(names)) or not np.all(np.isfinite(M)):
-        raise FormatError(path, "intrinsics_covariance.matrix",
-                          f"expected a finite {len(names)}x{len(names)} matrix (one row per name), got shape "
-                          f"{M.shape}")
-    C = np.diag(np.full(9, 1e-12))
-    idx = [names.index(n) if n in names else -1 for n in INTRINSICS_NAMES]
-    for a, ia in enumerate(idx):
-        for b, ib in enumerate(idx):
-            if ia >= 0 and ib >= 0:
-                C[a, b] = M[ia, ib]
-    return C
+    return intrinsics_covariance_of(cam.extra, path, missing_variance=1e-12)
 
 
 def _placement_source(p: Placement, pose_desc: Any, used: bool) -> dict[str, Any]:

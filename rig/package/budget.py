@@ -31,6 +31,7 @@ from calibration.budget import (
     FloorObservation,
     floor_observation,
     head_grid_m,
+    intrinsics_covariance_of,
     intrinsics_covariance_xy,
     room_pose_covariance_xy,
     single_image_pose_covariance,
@@ -84,52 +85,46 @@ class CalibrationMap:
 
 def parse_intrinsics_covariance(extra: dict[str, Any], path: Path | str) -> np.ndarray | None:
     """camera_info ``intrinsics_covariance`` -> (9, 9) covariance of fx fy cx cy k1 k2 p1 p2 k3, or None if absent."""
-    entry = extra.get("intrinsics_covariance")
-    if entry is None:
-        return None
-    names = entry.get("names") if isinstance(entry, dict) else None
-    matrix = entry.get("matrix") if isinstance(entry, dict) else None
-    try:
-        m = np.asarray(matrix, dtype=np.float64)
-    except (TypeError, ValueError):
-        m = np.zeros(0)
-    if not isinstance(names, list) or m.ndim != 2 or m.shape != (len(names), len(names)) or len(names) < 4 \
-            or not np.all(np.isfinite(m)):
-        raise FormatError(path, "intrinsics_covariance", "expected {names: [fx, fy, cx, cy, ...], matrix: an N x N "
-                                                         "list of lists of numbers, N the number of names}")
-    order = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
-    cov = np.zeros((9, 9))
-    idx = {n: i for i, n in enumerate(names)}
-    keep = [(o, idx[n]) for o, n in enumerate(order) if n in idx]
-    for a, i in keep:
-        for b, j in keep:
-            cov[a, b] = m[i, j]
-    return cov
+    return intrinsics_covariance_of(extra, path)
 
 
 def parse_room_covariance(extra: dict[str, Any] | None, path: Path | str) -> np.ndarray | None:
     """room.yaml ``camera_to_room_covariance`` -> (6, 6) covariance (rotation vector rad, translation m), or None."""
-    entry = (extra or {}).get("camera_to_room_covariance")
+    return _room_matrix(extra, path, "camera_to_room_covariance", (6, 6),
+                        "a 6 x 6 list of lists of numbers (rotation vector [3] rad, translation [3] m)")
+
+
+def parse_room_sensitivity(extra: dict[str, Any] | None, path: Path | str) -> np.ndarray | None:
+    """room.yaml ``camera_to_room_intrinsics_sensitivity`` -> (6, 9) d pose / d intrinsics, or None if absent."""
+    return _room_matrix(extra, path, "camera_to_room_intrinsics_sensitivity", (6, 9),
+                        "a 6 x 9 list of lists of numbers (d pose / d fx fy cx cy k1 k2 p1 p2 k3)")
+
+
+def _room_matrix(extra: dict[str, Any] | None, path: Path | str, key: str, shape: tuple[int, int], expected: str
+                 ) -> np.ndarray | None:
+    entry = (extra or {}).get(key)
     if entry is None:
         return None
     try:
         m = np.asarray(entry, dtype=np.float64)
     except (TypeError, ValueError):
         m = np.zeros(0)
-    if m.shape != (6, 6) or not np.all(np.isfinite(m)):
-        raise FormatError(path, "camera_to_room_covariance", "expected a 6 x 6 list of lists of numbers (rotation "
-                                                             "vector [3] rad, translation [3] m)")
+    if m.shape != shape or not np.all(np.isfinite(m)):
+        raise FormatError(path, key, f"expected {expected}")
     return m
 
 
 def calibration_map(cam: CameraIntrinsics, room: RoomCalibration, head_board: MarkerBoard,
                     walking_area_m: tuple[float, float, float, float], head_height_m: float, *,
                     cov_intrinsics: np.ndarray | None, cov_room: np.ndarray | None,
-                    floor: FloorObservation | None, floor_sigma_px: float | None, n: int = 9) -> CalibrationMap:
+                    floor: FloorObservation | None, floor_sigma_px: float | None, n: int = 9,
+                    sensitivity: np.ndarray | None = None) -> CalibrationMap:
     """The calibration sources over a grid (``n`` points across the walking area's width) -> their map.
 
     ``cov_room`` None: estimated for a single-image solve of ``floor`` with pixel noise ``floor_sigma_px``
-    (:func:`calibration.budget.single_image_pose_covariance`), when both are given.
+    (:func:`calibration.budget.single_image_pose_covariance`), when both are given. ``sensitivity``: the room
+    solve's (6, 9) d pose / d intrinsics (room.yaml); the intrinsics term moves the room pose by it (else
+    re-solves it from ``floor``), and ``cov_room`` is then the pose's covariance given the intrinsics.
     """
     xs, ys, pts = head_grid_m(walking_area_m, head_height_m, n)
     shape = (len(ys), len(xs))
@@ -137,9 +132,11 @@ def calibration_map(cam: CameraIntrinsics, room: RoomCalibration, head_board: Ma
     var: dict[str, np.ndarray] = {}
     notes: dict[str, str] = {}
     if cov_intrinsics is not None:
-        c = intrinsics_covariance_xy(cam, cov_intrinsics, T, head_board, pts, floor)
+        c = intrinsics_covariance_xy(cam, cov_intrinsics, T, head_board, pts, floor, sensitivity)
         var["intrinsics"] = np.trace(c, axis1=1, axis2=2).reshape(shape)
-        notes["intrinsics"] = ("camera_info intrinsics_covariance, the room pose re-solved from the floor board"
+        notes["intrinsics"] = ("camera_info intrinsics_covariance, the room pose moved by room.yaml "
+                               "camera_to_room_intrinsics_sensitivity" if sensitivity is not None else
+                               "camera_info intrinsics_covariance, the room pose re-solved from the floor board"
                                if floor is not None else "camera_info intrinsics_covariance, the room pose held")
     else:
         notes["intrinsics"] = "no intrinsics_covariance in camera_info (rerun `rig calibrate intrinsics`): not counted"
@@ -178,7 +175,7 @@ def session_calibration_map(sess: Any, head_height_m: float | None = None, n: in
     return calibration_map(cam, room, head_board, sess.walking_area(), height,
                            cov_intrinsics=parse_intrinsics_covariance(cam.extra, cam_path),
                            cov_room=parse_room_covariance(room.extra, room_path), floor=floor, floor_sigma_px=sigma,
-                           n=n)
+                           n=n, sensitivity=parse_room_sensitivity(room.extra, room_path))
 
 
 def _floor_sigma_px(extra: dict[str, Any], floor: FloorObservation | None) -> float | None:

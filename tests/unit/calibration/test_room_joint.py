@@ -99,3 +99,20 @@ def test_predicted_std_of_a_camera_shift_is_that_shift() -> None:
     # Rotation: the local chart and the rotation vector's agree to first order on translation-only blocks.
     C = covariance_in_rvec_chart(T_TRUE.rotation, cov)
     assert np.allclose(C[3:, 3:], cov[3:, 3:])
+
+
+def test_intrinsics_sensitivity_is_how_the_solve_follows_the_intrinsics(rng: np.random.Generator) -> None:
+    # The pose written with room.yaml's camera_to_room_intrinsics_sensitivity must be where the bundle lands when
+    # solved again with slightly other intrinsics (the error budget moves the room pose by it).
+    from calibration.room_joint import intrinsics_vector, pose_vector, with_intrinsics
+
+    views = [view(rng, f"p{i}", x, y) for i, (x, y) in enumerate(PLACES[:3])]
+    base = solve_room_joint(CAM, views)
+    S = base.intrinsics_sensitivity
+    assert S is not None and S.shape == (6, 9)
+    for k, step in ((0, 0.5), (2, 0.5)):  # fx +0.5 px, cx +0.5 px
+        p = intrinsics_vector(CAM)
+        p[k] += step
+        moved = solve_room_joint(with_intrinsics(CAM, p), views, T_initial=base.T_room_from_cam)
+        d = pose_vector(moved.T_room_from_cam) - pose_vector(base.T_room_from_cam)
+        assert np.linalg.norm(d - S[:, k] * step) < 0.03 * np.linalg.norm(S[:, k] * step), (d, S[:, k] * step)
