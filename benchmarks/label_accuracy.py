@@ -125,6 +125,7 @@ def computed_copy(session: Path, dest: Path) -> tuple[Path, dict[str, Any]]:
     if proc.returncode:
         raise RuntimeError(f"rig calibrate room failed: {proc.stderr[-1000:]}")
     if refine:  # the session tracks with the refined intrinsics (their covariance in that camera_info)
+        shutil.copy2(cal / "ceiling_camera_info.yaml", cal / "ceiling_camera_info_charuco.yaml")
         refined.replace(cal / "ceiling_camera_info.yaml")
     true_cam = load_camera_info(session / "truth" / "ceiling_camera_info.yaml")
     cam = load_camera_info(cal / "ceiling_camera_info.yaml")
@@ -192,6 +193,8 @@ def main() -> int:
     ap.add_argument("--heights", type=float, nargs="+", default=[0.0, 1.7],
                     help="their heights, cycled (floor_placements.heights_m; default 0 1.7: every other one on a "
                          "stand at head height, so the intrinsics are refined)")
+    ap.add_argument("--kinds", nargs="+", default=["true", "computed"], choices=["true", "computed"],
+                    help="which calibrations to process and compare (default both)")
     ap.add_argument("--reuse", action="store_true", help="reuse sessions already simulated in --out")
     args = ap.parse_args()
     out = Path(args.out)
@@ -200,8 +203,11 @@ def main() -> int:
         for seed in args.seeds:
             session = simulate(out / f"{preset}-{seed}", preset, seed, args.walk_s, args.reuse,
                                placement_args(args.placements, args.heights))
-            computed, calib = computed_copy(session, out / f"{preset}-{seed}-computed")
+            computed, calib = (computed_copy(session, out / f"{preset}-{seed}-computed") if "computed" in args.kinds
+                               else (session, {}))
             for kind, folder in (("true", session), ("computed", computed)):
+                if kind not in args.kinds:
+                    continue
                 dataset = out / f"{preset}-{seed}-{kind}-ds"
                 shutil.rmtree(dataset, ignore_errors=True)
                 rig("process", str(folder), "--out", str(dataset), "--clip-frames", str(args.clip_frames), "-q",
