@@ -95,3 +95,29 @@ def test_grid_covers_the_walking_area() -> None:
     xs, ys, pts = cb.head_grid_m((0.4, 0.4, 2.6, 2.1), 1.7, 9)
     assert xs[0] == 0.4 and xs[-1] == 2.6 and ys[0] == 0.4 and ys[-1] == 2.1
     assert pts.shape == (len(xs) * len(ys), 3) and np.all(pts[:, 2] == 1.7)
+
+
+def test_room_solve_sensitivity_agrees_with_the_single_image_re_solve() -> None:
+    """The intrinsics term moved by the room solve's own d pose / d intrinsics (room.yaml
+    camera_to_room_intrinsics_sensitivity) equals the single-image re-solve for a solve of that one image (its
+    tape prior made negligible): one rule, whichever the budget has. (A camera tilted a little, as mounted: the
+    rotation-vector chart is singular at exactly a half turn.)"""
+    import math
+
+    from calibration.detect import board_object_points
+    from calibration.room import rotation_from_rpy
+    from calibration.room_joint import BoardView, JointConfig, project_points, solve_room_joint
+
+    T = RigidTransform(rotation_from_rpy(math.pi + 0.04, -0.03, 0.1), np.array([1.5, 1.25, 2.9]))
+    obj = board_object_points(FLOOR, FLOOR.ids).reshape(-1, 3)
+    view = BoardView("floor", obj, project_points(CAM, T, T_FLOOR.apply(obj)), T_FLOOR)
+    cfg = JointConfig(sigma_m=1e-5, sigma_deg=5e-4, floor_sigma_m=1e-5, floor_tilt_sigma_deg=5e-4)
+    res = solve_room_joint(CAM, [view], config=cfg, T_initial=T)
+    cov = np.diag(np.array([0.5, 0.5, 0.3, 0.3, 1e-3, 1e-4, 1e-5, 1e-5, 1e-4]) ** 2)
+    floor = cb.floor_observation(CAM, T, FLOOR, T_FLOOR)
+    by_resolve = cb.radial_std_m(cb.intrinsics_covariance_xy(CAM, cov, T, HEAD, POINTS, floor))
+    by_sensitivity = cb.radial_std_m(cb.intrinsics_covariance_xy(CAM, cov, T, HEAD, POINTS,
+                                                                 sensitivity=res.intrinsics_sensitivity))
+    held = cb.radial_std_m(cb.intrinsics_covariance_xy(CAM, cov, T, HEAD, POINTS))
+    np.testing.assert_allclose(by_sensitivity, by_resolve, rtol=0.01)
+    assert np.all(np.abs(held - by_resolve) > 0.3 * by_resolve)  # the pose's response matters
