@@ -58,7 +58,8 @@ CODE = {
     "sync": ("rig.pipeline.stages", "rig.sync.signals", "rig.sync.pulses", "rig.sync.fit", "rig.sync.io",
              "rig.sync.run"),
     "package": ("rig.pipeline.staging", "rig.package.take", "rig.package.clips", "rig.package.dataset",
-                "rig.groundtruth.clean", "rig.package.frames", "rig.package.budget", "calibration.budget"),
+                "rig.groundtruth.clean", "rig.package.frames", "rig.package.budget", "calibration.budget",
+                "calibration.room_joint"),
 }
 """The modules whose source is each stage's code version."""
 
