@@ -427,7 +427,7 @@ class PreviewServer:
         ceiling = self.feeds.get("ceiling")
         snap = ceiling.sink.snapshot() if ceiling is not None else None
         if snap is not None and snap.image is not None and self.sess.boards.head is not None:
-            preflight._check_board(pre, self.sess, [snap.image])
+            preflight.check_board(pre, self.sess, [snap.image])
         if self.pulse is not None:
             pre.add("pulse light", bool(self.fired) and "error" not in self.fired[-1],
                     "fired from this page" if self.fired else "not fired yet: press Fire")

@@ -129,7 +129,7 @@ def run_preflight(sess: Session, cfg: RecordConfig, *, scratch: Path, duration_s
     if "disk" not in skip:
         _check_disk(pre, sess, cfg, scratch, duration_s)
     if "board" not in skip:
-        _check_board(pre, sess, samples.get("ceiling", []))
+        check_board(pre, sess, samples.get("ceiling", []))
     if "pulse" not in skip and pulses:
         _check_pulse(pre, sess)
     return pre
@@ -231,7 +231,9 @@ def _check_disk(pre: Preflight, sess: Session, cfg: RecordConfig, scratch: Path,
     pre.add("disk", free >= need, msg)
 
 
-def _check_board(pre: Preflight, sess: Session, images: list[np.ndarray]) -> None:
+def check_board(pre: Preflight, sess: Session, images: list[np.ndarray]) -> None:
+    """Add to ``pre`` whether the head board's markers are found in ``images`` (ceiling frames) and large enough:
+    the check `rig record`'s preflight and `rig preview`'s checks panel share."""
     from calibration.boards import load_board
     from calibration.detect import DetectorConfig, MarkerDetector
 
