@@ -356,10 +356,11 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, Any] = {"args": {k: str(v) for k, v in vars(args).items()}, "seeds": {}, "reference": {},
                                "runs": []}
     for seed in seeds:  # all data first: a seed that does not package stops the script before hours of training
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         dataset, split_file, summary = make_dataset(work / f"seed{seed}", seed, args)
         data[seed] = dataset, split_file
-        results["seeds"][seed] = {**summary, "data_s": round(time.perf_counter() - t, 1)}
+        results["seeds"][seed] = {**summary, "data_s": round(time.perf_counter() - t, 1),
+                                 "data_cpu_s": round(time.process_time() - cpu, 1)}
         results["reference"][seed] = mean_position_reference(dataset, split_file)
     print(f"data of {len(seeds)} seeds ready in {time.perf_counter() - t0:.0f} s")
     if args.data_only:
@@ -379,21 +380,22 @@ def main(argv: list[str] | None = None) -> int:
         }, "benchmarks/ablation_table.py")
         run = work / f"seed{seed}" / "runs" / conv / name
         params = sum(q.numel() for q in build_model(model_name, **options).parameters())
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         if not (args.reuse and (run / "best.pt").is_file()):
             if run.exists():
                 shutil.rmtree(run)
             train(config, dataset, run, progress=False)
-        train_s = time.perf_counter() - t
+        train_s, train_cpu_s = time.perf_counter() - t, time.process_time() - cpu
         ev = evaluate(run, dataset, split="test", batch_size=4, split_file=split_file)
         write_outputs(ev, run / "eval")
         metrics = {k: float(ev.mean[k]) for k in METRICS}
         results["runs"].append({"seed": seed, "convention": conv, "variant": name, "label": ev.label,
                                 "model": model_name, "options": options, "parameters": params,
-                                "train_s": round(train_s, 1), "test_clips": len(ev.clips), "metrics": metrics,
+                                "train_s": round(train_s, 1),
+                                "train_cpu_s": round(train_cpu_s, 1), "test_clips": len(ev.clips), "metrics": metrics,
                                 "train_loss": loss_log(run)})
         print(f"[{i}/{len(jobs)}] seed {seed} {conv} {ev.label}: RMS_x {metrics['rms_x']:.3f} m, trained in "
-              f"{train_s:.0f} s ({time.perf_counter() - t0:.0f} s so far)", flush=True)
+              f"{train_s:.0f} s, {train_cpu_s:.0f} CPU s ({time.perf_counter() - t0:.0f} s so far)", flush=True)
         text, summary = report(args, seeds, results)
         results["summary"] = summary
         results["total_s"] = round(time.perf_counter() - t0, 1)
