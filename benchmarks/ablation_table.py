@@ -1,7 +1,7 @@
 """The paper's Table 2 at reduced scale, over seeds: PAC-Net, its ablations and the CNN baseline on simulator
 clips, with the authors' model conventions (the defaults) and without them (``LEGACY_OPTIONS``).
 
-    python benchmarks/ablation_table.py [--work DIR] [--seeds 1,2,3] [--epochs 12]
+    python benchmarks/ablation_table.py [--work DIR] [--seeds 1,2,3] [--epochs 30]
                                         [--models cnn,cnet,cnet-w,pnet,pacnet,pacnet-w]
                                         [--legacy-models cnn,cnet,pnet,pacnet] [--test-takes 2]
 
@@ -278,6 +278,9 @@ def report(args: argparse.Namespace, seeds: Sequence[int], results: Mapping[str,
     reference = {int(s): v for s, v in results["reference"].items()}
     lines = [f"# Table 2 at reduced scale over seeds {', '.join(map(str, seeds))}", "",
              notes(args, seeds), ""]
+    if len(seeds) < 3:
+        lines += [f"**{len(seeds)} seed(s) only: the standard deviations (nan for one seed) and the leads in "
+                  "pooled SD do not rank anything; use at least 3 seeds.**", ""]
     summary: dict[str, Any] = {}
     for conv in CONVENTIONS:
         if not runs[conv]:
@@ -326,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backbone-width", type=int, default=8,
                    help="channels of every ResNet's stem and first stage (64: torchvision's, the paper's)")
     p.add_argument("--windows-per-clip", type=int, default=8, help="random training windows per clip and epoch")
-    p.add_argument("--epochs", type=int, default=12)
+    p.add_argument("--epochs", type=int, default=30)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
@@ -366,6 +369,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.data_only:
         return 0
 
+    eval_device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
     jobs = [(seed, conv, name) for seed in seeds for conv in CONVENTIONS
             for name in (official if conv == "official" else legacy)]
     for i, (seed, conv, name) in enumerate(jobs, 1):
@@ -386,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
                 shutil.rmtree(run)
             train(config, dataset, run, progress=False)
         train_s, train_cpu_s = time.perf_counter() - t, time.process_time() - cpu
-        ev = evaluate(run, dataset, split="test", batch_size=4, split_file=split_file)
+        ev = evaluate(run, dataset, split="test", batch_size=4, split_file=split_file, device=eval_device)
         write_outputs(ev, run / "eval")
         metrics = {k: float(ev.mean[k]) for k in METRICS}
         results["runs"].append({"seed": seed, "convention": conv, "variant": name, "label": ev.label,
