@@ -11,12 +11,13 @@ learning rate, and runs ``--warm-steps`` untimed then ``--steps`` timed optimize
 step (``model.train.predict`` + ``model.train.tracking_loss``, loss x + 500 v) on one fixed batch of random frames
 (B, T', 3, H, W) in [0, 1] already on the device: the data loader is not measured. Reports per model: seconds per
 step (median of the timed steps), steps/s, frames/s, peak allocated and reserved GPU memory (torch's
-``max_memory_allocated`` / ``max_memory_reserved``); a model that runs out of GPU memory is reported as such
-and the next one still runs. Each model stops after ``--max-seconds`` (default 240 s) of timed steps, so the
+``max_memory_allocated`` / ``max_memory_reserved``); a model that runs out of GPU memory at the requested batch is
+reported as such and retried at half the batch until one fits (``--no-halving``: not retried), then the next
+model runs. Each model stops after ``--max-seconds`` (default 240 s) of timed steps, so the
 default two models fit in 10 minutes with start-up.
 
 With ``--device cuda`` (the default) and no CUDA device it refuses with one line and exit code 2 before building
-anything. Exit code 1 if some model failed (out of memory).
+anything. Exit code 1 if some model did not fit at the requested batch size.
 """
 
 from __future__ import annotations
@@ -56,8 +57,9 @@ def model_options(name: str, args: argparse.Namespace) -> dict[str, Any]:
     return options
 
 
-def time_model(name: str, args: argparse.Namespace) -> dict[str, Any]:
-    """Build, then time ``args.steps`` training steps of model ``name`` -> its numbers (or its error)."""
+def time_model(name: str, args: argparse.Namespace, batch_size: int) -> dict[str, Any]:
+    """Build, then time ``args.steps`` training steps of model ``name`` at ``batch_size`` -> its numbers (or its
+    error)."""
     import torch
 
     from model import build_model
@@ -67,16 +69,16 @@ def time_model(name: str, args: argparse.Namespace) -> dict[str, Any]:
     cuda = device.type == "cuda"
     torch.manual_seed(0)
     options = model_options(name, args)
-    out: dict[str, Any] = {"model": name, "options": options}
+    out: dict[str, Any] = {"model": name, "options": options, "batch_size": batch_size}
     try:
         net = build_model(name, **options).to(device).train()
         out["parameters"] = sum(p.numel() for p in net.parameters())
         warmup = model_warmup(net)
         optimizer = torch.optim.AdamW(net.parameters(), lr=3e-4, weight_decay=2e-3)
         g = torch.Generator(device="cpu").manual_seed(0)
-        shape = (args.batch_size, args.window, 3, args.image_size, args.image_size)
+        shape = (batch_size, args.window, 3, args.image_size, args.image_size)
         frames = torch.rand(shape, generator=g).to(device)
-        route = torch.rand((args.batch_size, args.window, 2), generator=g).to(device)
+        route = torch.rand((batch_size, args.window, 2), generator=g).to(device)
         if cuda:
             torch.cuda.synchronize(device)
             torch.cuda.reset_peak_memory_stats(device)
@@ -102,12 +104,12 @@ def time_model(name: str, args: argparse.Namespace) -> dict[str, Any]:
             times.append(step())
         s = statistics.median(times)
         out.update({"steps": len(times), "s_per_step": round(s, 4), "steps_per_s": round(1 / s, 3),
-                    "frames_per_s": round(args.batch_size * args.window / s, 1)})
+                    "frames_per_s": round(batch_size * args.window / s, 1)})
         if cuda:
             out["peak_allocated_gib"] = round(torch.cuda.max_memory_allocated(device) / GIB, 2)
             out["peak_reserved_gib"] = round(torch.cuda.max_memory_reserved(device) / GIB, 2)
     except torch.cuda.OutOfMemoryError as exc:
-        out["error"] = f"out of GPU memory at batch {args.batch_size}: {str(exc).splitlines()[0]}"
+        out["error"] = f"out of GPU memory at batch {batch_size}: {str(exc).splitlines()[0]}"
     return out  # the model, its optimizer and the batch go with this frame; main() then empties the cache
 
 
@@ -126,6 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-seconds", type=float, default=240.0, help="stop a model's timed steps after this")
     p.add_argument("--amp", action="store_true", help="bfloat16 autocast (the trainer's run.amp)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (--device cpu)")
+    p.add_argument("--no-halving", action="store_true",
+                   help="on running out of memory, do not retry at half the batch")
     p.add_argument("--out", type=Path, help="also write the numbers to this JSON file")
     args = p.parse_args(argv)
     names = [n.strip() for n in args.models.split(",") if n.strip()]
@@ -152,17 +156,28 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.image_size} px, width {args.backbone_width}, amp {args.amp}", flush=True)
     t0 = time.perf_counter()
     results = []
+    failed = False
     for name in names:
-        r = time_model(name, args)
-        if args.device.startswith("cuda"):
-            torch.cuda.empty_cache()  # the next model starts from an empty pool
-        results.append(r)
-        if "error" in r:
+        batch = args.batch_size
+        while True:
+            r = time_model(name, args, batch)
+            if args.device.startswith("cuda"):
+                torch.cuda.empty_cache()  # the next try starts from an empty pool
+            results.append(r)
+            if "error" not in r:
+                break
+            failed = True
             print(f"{name}: {r['error']}", flush=True)
+            if args.no_halving or batch == 1:
+                break
+            batch //= 2  # the largest batch that fits says how far from the paper's setting one GPU is
+            print(f"{name}: trying batch {batch}", flush=True)
+        if "error" in r:
             continue
         mem = (f", peak {r['peak_allocated_gib']} GiB allocated / {r['peak_reserved_gib']} GiB reserved"
                if "peak_allocated_gib" in r else "")
-        print(f"{name}: {r['parameters'] / 1e6:.2f} M parameters, first step {r['first_step_s']} s, "
+        print(f"{name}: batch {r['batch_size']}, {r['parameters'] / 1e6:.2f} M parameters, "
+              f"first step {r['first_step_s']} s, "
               f"{r['s_per_step']} s/step (median of {r['steps']}), {r['steps_per_s']} steps/s, "
               f"{r['frames_per_s']} frames/s{mem}", flush=True)
     print(f"total {time.perf_counter() - t0:.0f} s")
@@ -171,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
         args.out.write_text(json.dumps({"device": where, "torch": torch.__version__,
                                         "args": {k: str(v) for k, v in vars(args).items()},
                                         "results": results}, indent=1), encoding="utf-8")
-    return 1 if any("error" in r for r in results) else 0
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
