@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from calibration.boards import MarkerBoard, aruco_dictionary
+from calibration.boards import MarkerBoard
 from calibration.camera import CameraIntrinsics
 from calibration.room import RigidTransform
 
@@ -70,17 +70,9 @@ class BoardAppearance:
 
 def board_appearance(board: MarkerBoard, px_per_m: float = 2000.0, margin_m: float = 0.03) -> BoardAppearance:
     """The board's markers (from its YAML: dictionary, ids, centres, length) as a reflectance map."""
-    u0, u1, v0, v1 = board.extent_m(margin_m)
-    w, h = round((u1 - u0) * px_per_m), round((v1 - v0) * px_per_m)
-    img = np.ones((h, w), np.float32)
-    side = round(board.marker_length_m * px_per_m)
-    dictionary = aruco_dictionary(board.dictionary)
-    for mid, (u, v) in zip(board.ids, board.centers_m, strict=True):
-        marker = cv2.aruco.generateImageMarker(dictionary, int(mid), side, borderBits=1)
-        c = round((u - board.marker_length_m / 2 - u0) * px_per_m)
-        r = round((v1 - (v + board.marker_length_m / 2)) * px_per_m)
-        img[r:r + side, c:c + side] = (marker > 127).astype(np.float32)
-    return BoardAppearance(img, (u0, u1, v0, v1), px_per_m)
+    white, extent = board.white_mask(px_per_m, margin_m)
+    img = white.astype(np.float32)
+    return BoardAppearance(img, extent, px_per_m)
 
 
 def psf_kernel(blur_px: np.ndarray, sigma_px: float, radius_px: int, samples: int) -> np.ndarray:

@@ -79,6 +79,25 @@ class MarkerBoard:
         return (float(c[..., 0].min() - margin_m), float(c[..., 0].max() + margin_m),
                 float(c[..., 1].min() - margin_m), float(c[..., 1].max() + margin_m))
 
+    def white_mask(self, px_per_m: float, margin_m: float = 0.0
+                   ) -> tuple[np.ndarray, tuple[float, float, float, float]]:
+        """-> ((H, W) bool: True where the printed board is white, each marker drawn from its dictionary with a
+        one-module black border; u right, v up, row 0 at v_max), the mask's extent_m(margin_m)).
+
+        The one rasterisation of the board: the simulator prints it, the model-based tracker fits it.
+        """
+        u0, u1, v0, v1 = self.extent_m(margin_m)
+        w, h = round((u1 - u0) * px_per_m), round((v1 - v0) * px_per_m)
+        white = np.ones((h, w), bool)
+        side = round(self.marker_length_m * px_per_m)
+        dictionary = aruco_dictionary(self.dictionary)
+        for mid, (u, v) in zip(self.ids, self.centers_m, strict=True):
+            marker = cv2.aruco.generateImageMarker(dictionary, int(mid), side, borderBits=1)
+            c = round((u - self.half_m - u0) * px_per_m)
+            r = round((v1 - (v + self.half_m)) * px_per_m)
+            white[r:r + side, c:c + side] = marker > 127
+        return white, (u0, u1, v0, v1)
+
     def cv_board(self) -> cv2.aruco.Board:
         """The equivalent cv2.aruco.Board (for matchImagePoints / drawing)."""
         obj = self.corners_board_m().astype(np.float32)

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 from scipy.interpolate import RectBivariateSpline
 
-from calibration.boards import CharucoSpec, MarkerBoard, aruco_dictionary
+from calibration.boards import CharucoSpec, MarkerBoard
 from calibration.camera import CameraIntrinsics
 from calibration.room import RigidTransform
 
@@ -35,17 +35,9 @@ class Texture:
 def board_texture(board: MarkerBoard, px_per_m: float = 2000.0, margin_m: float = 0.02,
                   paper: float = 235.0) -> Texture:
     """The printed marker board: white paper with each marker's black square at its centre."""
-    u0, u1, v0, v1 = board.extent_m(margin_m)
-    w, h = round((u1 - u0) * px_per_m), round((v1 - v0) * px_per_m)
-    img = np.full((h, w), paper, np.float32)
-    side = round(board.marker_length_m * px_per_m)
-    dictionary = aruco_dictionary(board.dictionary)
-    for mid, (u, v) in zip(board.ids, board.centers_m, strict=True):
-        marker = cv2.aruco.generateImageMarker(dictionary, int(mid), side, borderBits=1)
-        c = round((u - board.marker_length_m / 2 - u0) * px_per_m)
-        r = round((v1 - (v + board.marker_length_m / 2)) * px_per_m)
-        img[r:r + side, c:c + side] = np.where(marker > 127, paper, 20.0)
-    return Texture(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), (u0, u1, v0, v1))
+    white, extent = board.white_mask(px_per_m, margin_m)
+    img = np.where(white, np.float32(paper), np.float32(20.0))
+    return Texture(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), extent)
 
 
 def charuco_texture(spec: CharucoSpec, px_per_m: float = 3000.0, paper: float = 235.0) -> Texture:
