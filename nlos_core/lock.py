@@ -12,6 +12,9 @@ and a writer opens the file for writing as that emulation needs. On Lustre ``flo
 mounts with ``-o flock`` (``localflock`` makes it local to one node); otherwise it fails with ENOSYS or EINVAL,
 and the lock falls back to ``fcntl.lockf``; where that fails too, a writer is refused with a message saying so
 (``NLOS_RIG_UNLOCKED=1`` writes without a lock, at the user's own risk), and a reader goes on unlocked.
+``fcntl`` locks belong to the process and any close of the file drops them, so a process that holds the lock
+never opens the file again: a reader nested in its own writer or reader takes no second lock, and the holder's
+record is read through the descriptor already open.
 """
 
 from __future__ import annotations
@@ -40,6 +43,10 @@ _BUSY = {errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK}
 # Lock files this process has open. A forked child (a --jobs worker) closes its copies at once: a flock belongs
 # to the open file, which a child would otherwise keep locked after this process died.
 _OPEN_FDS: set[int] = set()
+# Locks this process holds, by the lock file's (device, inode) -> (fd, shared). The fcntl fallback's record locks
+# belong to the process, not to an open file: closing *any* descriptor of the file drops them, so while one is
+# held this process must not open and close the file again (a nested reader, or reading the holder record).
+_HELD: dict[tuple[int, int], tuple[int, bool]] = {}
 
 
 def _close_in_child() -> None:
@@ -47,6 +54,32 @@ def _close_in_child() -> None:
         with contextlib.suppress(OSError):
             os.close(fd)
     _OPEN_FDS.clear()
+    _HELD.clear()
+
+
+def _file_key(path: Path) -> tuple[int, int] | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def _held(path: Path) -> tuple[int, bool] | None:
+    """This process's own hold on the lock file at ``path`` -> (fd, shared), or None."""
+    key = _file_key(path)
+    return None if key is None else _HELD.get(key)
+
+
+@contextlib.contextmanager
+def _holding(fd: int, shared: bool) -> Iterator[None]:
+    st = os.fstat(fd)
+    key = (st.st_dev, st.st_ino)
+    _HELD[key] = (fd, shared)
+    try:
+        yield
+    finally:
+        _HELD.pop(key, None)
 
 
 os.register_at_fork(after_in_child=_close_in_child)
@@ -111,8 +144,11 @@ def _unlock(fd: int, how: str) -> None:
 
 def read_holder(folder: Path) -> dict[str, object]:
     """What the current (or last, if it crashed) writer wrote into the lock file; {} when nothing readable."""
+    path = lock_path(folder)
     try:
-        data = json.loads(lock_path(folder).read_text(encoding="utf-8") or "{}")
+        held = _held(path)
+        raw = os.pread(held[0], 1 << 16, 0) if held is not None else path.read_bytes()  # see _HELD
+        data = json.loads(raw.decode("utf-8") or "{}")
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return {}
     return data if isinstance(data, dict) else {}
@@ -177,6 +213,9 @@ def exclusive(folder: Path, *, command: str, wait_s: float = 0.0, hint: str = ""
     path = lock_path(folder)
     if folder.exists() and not folder.is_dir():
         raise MediaError(f"{folder}: not a folder (a dataset is a folder: name another one)")
+    if (mine := _held(path)) is not None:
+        held_as = "being read" if mine[1] else "being written"
+        raise LockBusyError(f"{folder}: cannot write it: it is {held_as} by this process (pid {os.getpid()})")
     try:
         folder.mkdir(parents=True, exist_ok=True)
         fd = _open(path, os.O_RDWR | os.O_CREAT)
@@ -200,7 +239,8 @@ def exclusive(folder: Path, *, command: str, wait_s: float = 0.0, hint: str = ""
                 os.ftruncate(fd, 0)
                 os.pwrite(fd, (json.dumps(me) + "\n").encode("utf-8"), 0)
         try:
-            yield path
+            with _holding(fd, shared=False):
+                yield path
         finally:
             if how is not None and _mine(fd):
                 with contextlib.suppress(OSError):
@@ -220,6 +260,9 @@ def shared(folder: Path, *, wait_s: float = 0.0, hint: str = "") -> Iterator[Pat
     """
     folder = Path(folder)
     path = lock_path(folder)
+    if _held(path) is not None:  # this process writes or reads it already: nobody else can be writing it
+        yield path
+        return
     fd = None
     for flags in (os.O_RDWR | os.O_CREAT, os.O_RDONLY):
         try:
@@ -237,7 +280,11 @@ def shared(folder: Path, *, wait_s: float = 0.0, hint: str = "") -> Iterator[Pat
             log.warning("%s: no file locks here (%s): reading without a lock", path, exc)
             how = None
         try:
-            yield None if how is None else path
+            if how is None:
+                yield None
+            else:
+                with _holding(fd, shared=True):
+                    yield path
         finally:
             if how is not None and _mine(fd):
                 _unlock(fd, how)

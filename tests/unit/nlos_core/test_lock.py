@@ -72,3 +72,50 @@ def test_a_forked_worker_does_not_keep_a_dead_writers_lock(tmp_path: Path) -> No
                 pass
         finally:
             os.kill(child, signal.SIGKILL)
+
+
+NO_FLOCK = """
+import errno, fcntl, os, sys, time
+def no_flock(fd, op):  # a file system without flock (Lustre without -o flock): fcntl's record locks still work
+    raise OSError(errno.ENOSYS, os.strerror(errno.ENOSYS))
+fcntl.flock = no_flock
+from nlos_core import lock
+folder, hold_s = sys.argv[1], float(sys.argv[2])
+with lock.exclusive(folder, command="rig process lab-b --out ds"):
+    with lock.shared(folder):  # the writer's own process opening and closing the lock file again
+        pass
+    lock.read_holder(folder)
+    print("held", flush=True)
+    time.sleep(hold_s)
+"""
+
+
+def test_where_flock_is_missing_the_fcntl_lock_keeps_a_second_writer_and_readers_out(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import errno
+    import fcntl
+    import subprocess
+    import sys
+
+    from tests.unit.nlos_core.lock_holder import REPO
+
+    def no_flock(fd: int, op: int) -> None:
+        raise OSError(errno.ENOSYS, os.strerror(errno.ENOSYS))
+
+    monkeypatch.setattr(fcntl, "flock", no_flock)
+    proc = subprocess.Popen([sys.executable, "-c", NO_FLOCK, str(tmp_path), "60"], stdout=subprocess.PIPE, text=True,
+                            cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "held"
+        with pytest.raises(lock.LockBusyError, match=f"pid {proc.pid}"), lock.exclusive(tmp_path, command="w"):
+            pass
+        with pytest.raises(lock.LockBusyError, match="being written by `rig process lab-b"), lock.shared(tmp_path):
+            pass
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        with lock.exclusive(tmp_path, command="rig process lab-a"):
+            assert lock.read_holder(tmp_path)["command"] == "rig process lab-a"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=10)
