@@ -173,7 +173,7 @@ def splits(root: Path, split_file: Path | None = None, subset: str = "real-shot"
     Read under the dataset's shared lock (nlos_core.lock): refused while ``rig process`` writes it, unless that
     ends within ``wait_s``.
     """
-    with lock.shared(Path(root), wait_s=wait_s, hint="open it when that run has ended"):
+    with lock.shared(Path(root), wait_s=wait_s, hint="open it when that run has ended (or --wait SECONDS)"):
         return _splits(Path(root), split_file, subset)
 
 
@@ -265,7 +265,7 @@ class ClipWindows(Dataset):
                  windows_per_clip: int = 1, wait_s: float = 0.0) -> None:
         self.root = Path(root)
         # Opened under the dataset's shared lock: never while rig process moves clips in (see :func:`splits`).
-        with lock.shared(self.root, wait_s=wait_s, hint="open it when that run has ended"):
+        with lock.shared(self.root, wait_s=wait_s, hint="open it when that run has ended (or --wait SECONDS)"):
             self._open(split, clip_ids, window, image_size, seed, random, subset, video_file, split_file,
                        windows_per_clip)
 

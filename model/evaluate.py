@@ -146,11 +146,12 @@ def predict_clips(net: nn.Module, frames: torch.Tensor, route: torch.Tensor) -> 
 
 def evaluate(checkpoint: Path, dataset: Path, *, split: str = "test", batch_size: int = 1,
              device: str | torch.device = "cpu", split_file: Path | None = None,
-             progress: bool = False) -> EvaluationResult:
+             progress: bool = False, wait_s: float = 0.0) -> EvaluationResult:
     """Checkpoint (file or RUN folder) and dataset folder -> per-clip metrics and predictions of ``split``.
 
     Clips of equal length are batched ``batch_size`` at a time (only a speed setting: the metrics are per clip).
     A split without clips is refused (ModelInputError with the split sizes): it does not fall back to another.
+    ``wait_s``: how long to wait for a ``rig process`` writing ``dataset`` to end before refusing.
     """
     from model.checkpoint import load_model
     from model.data import clips_folder, load_clip, splits, to_frames
@@ -164,7 +165,7 @@ def evaluate(checkpoint: Path, dataset: Path, *, split: str = "test", batch_size
     dev = parse_device(device)
     net, ckpt = load_model(ckpt_path, map_location=dev)
     data = _data_settings(ckpt)
-    used, clip_ids, notes = _select_split(splits(dataset, split_file, data["subset"]), split,
+    used, clip_ids, notes = _select_split(splits(dataset, split_file, data["subset"], wait_s=wait_s), split,
                                           split_file if split_file is not None else dataset)
     trained = set(((ckpt.get("dataset") or {}).get("splits") or {}).get("train") or [])
     same_data = str((ckpt.get("dataset") or {}).get("path", "")) in (str(dataset), str(dataset.resolve()))

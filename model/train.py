@@ -300,13 +300,14 @@ def validate(model: nn.Module, dataset: ClipWindows, device: torch.device, batch
 
 
 def train(config: TrainConfig, dataset: Path, out: Path, *, resume: bool = False, progress: bool = True,
-          until_epoch: int | None = None) -> TrainResult:
+          until_epoch: int | None = None, wait_s: float = 0.0) -> TrainResult:
     """Train ``config.model`` on the clips of ``dataset`` into the run folder ``out`` -> :class:`TrainResult`.
 
     ``resume=True`` continues the run in ``out`` from RUN/last.pt at the next epoch (model, optimizer,
     scheduler, epoch, step, best and generator states restored). ``until_epoch`` stops after that many
-    completed epochs of the ``optim.epochs`` schedule (a job with a time limit; resume later). Under torchrun
-    (WORLD_SIZE > 1) every rank calls this; only rank 0 writes.
+    completed epochs of the ``optim.epochs`` schedule (a job with a time limit; resume later). ``wait_s``: how
+    long to wait for a ``rig process`` writing ``dataset`` to end before refusing (it is opened under its lock).
+    Under torchrun (WORLD_SIZE > 1) every rank calls this; only rank 0 writes.
     """
     dataset, out = Path(dataset), Path(out)
     d = _dist_env()
@@ -316,17 +317,17 @@ def train(config: TrainConfig, dataset: Path, out: Path, *, resume: bool = False
         dist.init_process_group(backend)
         own_group = True
     try:
-        return _train(config, dataset, out, resume, progress, d, until_epoch)
+        return _train(config, dataset, out, resume, progress, d, until_epoch, wait_s)
     finally:
         if own_group:
             dist.destroy_process_group()
 
 
 def _train(config: TrainConfig, dataset: Path, out: Path, resume: bool, progress: bool, d: _Dist,
-           until_epoch: int | None) -> TrainResult:
+           until_epoch: int | None, wait_s: float = 0.0) -> TrainResult:
     """The run: set up (or resume), then per epoch train, validate when due, record and save."""
     with _Signals() as signals:
-        run, done = _setup(config, dataset, out, resume, d)
+        run, done = _setup(config, dataset, out, resume, d, wait_s)
         stop = config.optim.epochs if until_epoch is None else min(config.optim.epochs, int(until_epoch))
         try:
             for epoch in range(done.epoch, stop):
@@ -452,7 +453,8 @@ class _Progress:
     history: list[dict[str, float]] = field(default_factory=list)
 
 
-def _setup(config: TrainConfig, dataset: Path, out: Path, resume: bool, d: _Dist) -> tuple[_Run, _Progress]:
+def _setup(config: TrainConfig, dataset: Path, out: Path, resume: bool, d: _Dist, wait_s: float = 0.0
+           ) -> tuple[_Run, _Progress]:
     """Run folder, model, optimizer, data loader and, when resuming, their saved states -> the run, its progress.
 
     The order matters for repeatability: the seed before the model (its initial weights), the saved generator
@@ -462,12 +464,12 @@ def _setup(config: TrainConfig, dataset: Path, out: Path, resume: bool, d: _Dist
     device = _device(config, d)
     dc, oc = config.data, config.optim
     _seed_all(config.run.seed)
-    split = splits(dataset, Path(dc.split_file) if dc.split_file else None, dc.subset)
+    split = splits(dataset, Path(dc.split_file) if dc.split_file else None, dc.subset, wait_s=wait_s)
     _check_splits(dataset, split)
     ckpt = _checkpoint_to_resume(config, dataset, out, split) if resume else None
     net = _build(config, ckpt)
     warmup = model_warmup(net)
-    train_ds, val_ds = _datasets(config, dataset, split, warmup)
+    train_ds, val_ds = _datasets(config, dataset, split, warmup, wait_s)
     if ckpt is None and config.model.backbone_weights:
         n = _load_backbones(net, Path(config.model.backbone_weights))
         log.info("loaded %s into %d ResNet encoders", config.model.backbone_weights, n)
@@ -522,8 +524,8 @@ def _check_folders(dataset: Path, out: Path, resume: bool) -> None:
                               "folder")
 
 
-def _datasets(config: TrainConfig, dataset: Path, split: Mapping[str, list[str]], warmup: int
-              ) -> tuple[ClipWindows, ClipWindows | None]:
+def _datasets(config: TrainConfig, dataset: Path, split: Mapping[str, list[str]], warmup: int,
+              wait_s: float = 0.0) -> tuple[ClipWindows, ClipWindows | None]:
     """-> random training windows of the train clips, whole validation clips (None without a val split)."""
     dc, seed = config.data, config.run.seed
     if dc.window < warmup + 2:
@@ -531,7 +533,7 @@ def _datasets(config: TrainConfig, dataset: Path, split: Mapping[str, list[str]]
                               f"{warmup} warm-up frames")
     train_ds = ClipWindows(dataset, clip_ids=split["train"], window=dc.window, image_size=dc.image_size,
                            seed=seed, random=True, subset=dc.subset, video_file=dc.video_file,
-                           windows_per_clip=dc.windows_per_clip)
+                           windows_per_clip=dc.windows_per_clip, wait_s=wait_s)
     if not split["val"]:
         return train_ds, None  # _check_splits warned
     clips_dir = clips_folder(dataset, dc.subset)
@@ -540,7 +542,7 @@ def _datasets(config: TrainConfig, dataset: Path, split: Mapping[str, list[str]]
         raise ModelInputError(f"data.val_window: {val_window} frames leave fewer than 2 to track after "
                               f"{warmup} warm-up frames")
     val_ds = ClipWindows(dataset, clip_ids=split["val"], window=val_window, image_size=dc.image_size,
-                         seed=seed, random=False, subset=dc.subset, video_file=dc.video_file)
+                         seed=seed, random=False, subset=dc.subset, video_file=dc.video_file, wait_s=wait_s)
     return train_ds, val_ds
 
 
@@ -800,6 +802,9 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out at its next epoch (with --epochs N beyond the run's: extend it, "
                         "a new cosine from the current learning rate over the added epochs)")
+    p.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
+                   help="when a `rig process` is writing the dataset, wait up to SECONDS for it to end (default: "
+                        "refuse at once)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
@@ -853,7 +858,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format=f"%(levelname)s rank{rank} %(name)s: %(message)s")
     try:
         config = config_from_args(args)
-        result = train(config, Path(args.dataset), Path(args.out), resume=args.resume, progress=not args.quiet)
+        result = train(config, Path(args.dataset), Path(args.out), resume=args.resume, progress=not args.quiet,
+                       wait_s=args.wait)
     except TrainingInterrupted as exc:
         print(f"model.train: {exc}", file=sys.stderr)
         return exc.exit_code

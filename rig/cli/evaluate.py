@@ -19,7 +19,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     result = evaluate(Path(args.checkpoint), Path(args.dataset), split=args.split, batch_size=args.batch_size,
                       device=args.device, split_file=Path(args.split_file) if args.split_file else None,
-                      progress=not args.quiet)
+                      progress=not args.quiet, wait_s=args.wait)
     out = Path(args.out) if args.out else default_out(Path(args.checkpoint), result.split)
     paths = write_outputs(result, out)
     for note in result.notes:
@@ -45,5 +45,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", help="output folder (default: RUN/eval-SPLIT, or beside the checkpoint file)")
     p.add_argument("--batch-size", type=int, default=1, help="clips per forward pass (speed only; default 1)")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
+    p.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
+                   help="when a `rig process` is writing the dataset, wait up to SECONDS for it to end (default: "
+                        "refuse at once)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_evaluate)

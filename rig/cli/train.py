@@ -16,7 +16,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     config = config_from_args(args)
     try:
-        result = train(config, Path(args.dataset), Path(args.out), resume=args.resume, progress=not args.quiet)
+        result = train(config, Path(args.dataset), Path(args.out), resume=args.resume, progress=not args.quiet,
+                       wait_s=args.wait)
     except TrainingInterrupted as exc:  # Ctrl-C or SIGTERM: saved where it was; exit 130 or 143
         print(f"rig train: {exc}", file=sys.stderr)
         return exc.exit_code
@@ -49,6 +50,9 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out at its next epoch (with --epochs N beyond the run's: extend it, "
                         "a new cosine from the current learning rate over the added epochs)")
+    p.add_argument("--wait", type=float, default=0.0, metavar="SECONDS",
+                   help="when a `rig process` is writing the dataset, wait up to SECONDS for it to end (default: "
+                        "refuse at once)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 

@@ -52,3 +52,17 @@ def test_cli_user_errors(pac_ckpt: Path, synthetic_dataset: Path, tmp_path: Path
 
     assert main(["evaluate", str(pac_ckpt), str(synthetic_dataset), "--device", "gpu7", "-q"]) == 2
     assert "device" in capsys.readouterr().err
+
+
+def test_a_dataset_being_written_is_refused_or_waited_for(pac_ckpt: Path, synthetic_dataset: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    from tests.unit.nlos_core.lock_holder import holder
+
+    with holder(synthetic_dataset, hold_s=60):  # a `rig process` writing it, in another process
+        assert main(["evaluate", str(pac_ckpt), str(synthetic_dataset), "--out", str(tmp_path / "a"), "-q"]) == 75
+        err = capsys.readouterr().err
+        assert "being written by `rig process lab-b" in err and "--wait SECONDS" in err and "Traceback" not in err
+    with holder(synthetic_dataset, hold_s=1.0):  # a run that ends a second from now
+        assert main(["evaluate", str(pac_ckpt), str(synthetic_dataset), "--out", str(tmp_path / "b"), "-q",
+                     "--wait", "30"]) == 0
+    assert (tmp_path / "b" / "metrics.csv").is_file()

@@ -85,6 +85,18 @@ def test_bad_input_exits_2_with_a_message(synthetic_dataset: Path, tmp_path: Pat
     assert code == 2 and "warmup" in capsys.readouterr().err
 
 
+def test_a_dataset_being_written_is_refused_naming_the_writer(synthetic_dataset: Path, tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    from tests.unit.nlos_core.lock_holder import holder
+
+    with holder(synthetic_dataset, hold_s=60):
+        code = main(["train", str(synthetic_dataset), "--out", str(tmp_path / "r"), "--device", "cpu", "-q",
+                     "--wait", "0.5"])
+    err = capsys.readouterr().err
+    assert code == 75 and "being written by `rig process lab-b" in err and "waited 0.5 s" in err
+    assert not (tmp_path / "r" / "last.pt").exists()
+
+
 def test_training_steps_reduce_the_loss(example_dataset: Path, tmp_path: Path,
                                        capsys: pytest.CaptureFixture[str]) -> None:
     """`rig train`: ten steps on windows of the five simulator-recorded example clips (warm-up 2) lower the loss."""
