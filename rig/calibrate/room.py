@@ -258,13 +258,14 @@ def calibrate_room(source: Path, intrinsics_path: Path, *, board_path: Path | No
     extra.update(_single_source_extras(cam, pose, joint_view, source, Path(points_path) if points_path else None,
                                        Path(board_path) if board_path else None, board_pose_path, intrinsics_path,
                                        (W, D), walking_area))
-    room = RoomCalibration((W, D), pose.T_room_from_cam, extra)
     coverage: tuple[Coverage, ...] = ()
     setup_warnings: list[str] = []
     if walking_area is not None and head_board is not None:
         coverage, setup_warnings = _setup_check(cam, pose.T_room_from_cam, (W, D), walking_area, head_board)
         for w in setup_warnings:
             log.warning("%s", w)
+        extra["setup_check"] = setup_check_record(coverage, setup_warnings)
+    room = RoomCalibration((W, D), pose.T_room_from_cam, extra)
 
     png: bytes | None = None
     check_path: Path | None = None
@@ -390,6 +391,19 @@ def _single_source_extras(cam: CameraIntrinsics, pose: RoomPoseResult, view: Boa
             row.update(pose=str(board_pose_path), pose_digest=file_digest(Path(board_pose_path)))
         sources.update(placements=[row], placements_used=[name], placements_rejected=[])
     return {"sources": sources, **joint_extras(result, head_pts, head_h, room_size_m, board)}
+
+
+def setup_check_record(coverage: tuple[Coverage, ...], warnings: list[str]) -> dict[str, Any]:
+    """The set-up check as room.yaml keeps it (``setup_check``): per head height checked, the share of the walking
+    area in view and the smallest marker against the detector's minimum; and the warnings given."""
+    return {
+        "walking_area_m": [round(float(v), 4) for v in coverage[0].area_m] if coverage else None,
+        "heights": [{"head_height_m": round(c.head_height_m, 3), "fraction_in_view": round(c.fraction_in_view, 4),
+                     "smallest_marker_px": None if c.marker_side_px is None else round(c.marker_side_px, 2),
+                     "detector_min_marker_px": round(c.limit.side_px, 2),
+                     "fraction_measurable": round(c.fraction_measurable, 4)} for c in coverage],
+        "warnings": list(warnings),
+    }
 
 
 def _setup_check(cam: CameraIntrinsics, T_room_from_cam: RigidTransform, room_size_m: tuple[float, float],

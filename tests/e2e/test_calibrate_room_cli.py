@@ -267,6 +267,10 @@ def test_setup_check_warns_and_draws_the_walking_area(example_session: Path, cal
     assert code == 0, stderr
     assert "walking area [0.4, 0.4, 2.6, 2.1] m at head height 1.7 m: 100% in view" in stdout
     assert "the detector needs 15.0 px" in stdout and "outside the ceiling camera's view" not in stdout
+    kept = yaml.safe_load(out.read_text())["setup_check"]  # room.yaml keeps what the check found
+    assert kept["walking_area_m"] == [0.4, 0.4, 2.6, 2.1] and kept["warnings"] == []
+    assert kept["heights"][0]["head_height_m"] == 1.7 and kept["heights"][0]["fraction_in_view"] == 1.0
+    assert kept["heights"][0]["smallest_marker_px"] > kept["heights"][0]["detector_min_marker_px"] == 15.0
 
     # Out to the walls with a tall subject: a warning that says how much, which sides and what to do; the check
     # image draws the area at head height in red where the board cannot be measured, green where it can.
@@ -277,6 +281,8 @@ def test_setup_check_warns_and_draws_the_walking_area(example_session: Path, cal
     assert warning.startswith("  warning: ") and "of the walking area [0.00, 0.00, 3.00, 2.50] m at head height " \
                                                   "1.9 m" in warning
     assert "the y0 side (y = 0 m) 100% out" in warning and "make walking_area_m smaller (e.g. [" in warning
+    kept = yaml.safe_load(out.read_text())["setup_check"]
+    assert [w in warning for w in kept["warnings"]] == [True] and kept["heights"][0]["fraction_in_view"] < 1.0
     check = cv2.imread(str(tmp_path / "room_check.png"))
     assert check is not None
     red = (check[..., 2] > 200) & (check[..., 1] < 60) & (check[..., 0] < 60)
