@@ -79,8 +79,28 @@ class _TimedCapture:
         return getattr(self._cap, name)
 
 
+def _gc_timer(phase: str, info: dict[str, Any]) -> None:
+    """Time the garbage collector's passes as a part of their own (subtracted from the part they interrupt)."""
+    if phase == "start":
+        _local.gc = (time.perf_counter(), time.thread_time())
+        return
+    w0, c0 = getattr(_local, "gc", (time.perf_counter(), time.thread_time()))
+    w, c = time.perf_counter() - w0, time.thread_time() - c0
+    with _lock:
+        _totals[f"garbage collection (generation {info['generation']})"][0] += w
+        _totals[f"garbage collection (generation {info['generation']})"][1] += c
+    stack = getattr(_local, "stack", None)
+    if stack:
+        stack[-1][0] += w
+        stack[-1][1] += c
+
+
 def install() -> None:
+    import gc
+
     import rig.media.video as video
+
+    gc.callbacks.append(_gc_timer)
 
     real_open = video.open_video
     video.open_video = lambda path: _TimedCapture(  # type: ignore[assignment,return-value]
@@ -97,11 +117,20 @@ def install() -> None:
         ("rig.pipeline.stages", "sync_signals", "sync: pulses and clock fit"),
         ("rig.sync.plot", "plot_sync", "sync: plot"),
         ("rig.pipeline.stages", "write_sync_outputs", "sync: JSON"),
-        ("rig.pipeline.process", "package_take", "package: clean and route"),
+        ("rig.pipeline.staging", "package_take", "package: clean and route"),
+        ("rig.pipeline.staging", "_label_budgets", "package: error budgets"),
         ("rig.package.take", "TakeResult.clip", "package: clip frames read and rounded"),
         ("rig.package.take", "write_clip", "package: clip files (npy, mat) written and checksummed"),
         ("rig.pipeline.process", "write_manifest", "package: manifest writes"),
+        ("rig.pipeline.staging", "write_manifest", "package: manifest writes"),
         ("rig.pipeline.stages", "write_record", "provenance records (output digests)"),
+        ("rig.pipeline.stages", "why_stale", "provenance checks of cached stages"),
+        ("rig.pipeline.stages", "source_digest", "code digests"),
+        ("rig.pipeline.staging", "source_digest", "code digests"),
+        ("rig.pipeline.process", "session_takes", "sessions and takes loaded"),
+        ("rig.pipeline.process", "write_card", "dataset card"),
+        ("rig.pipeline.process", "small_dataset_warnings", "dataset warnings"),
+        ("rig.pipeline.process", "kept_prefix", "kept takes checked"),
         ("nlos_core.provenance", "file_digest", "digest cache (SQLite)"),
         ("nlos_core.digest", "hash_bytes_of", "hashing files (sha256)"),
         ("rig.package.dataset", "hash_bytes_of", "hashing files (sha256)"),
@@ -122,6 +151,8 @@ def main() -> int:
     ap.add_argument("session", type=Path)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--clip-frames", type=int, default=100)
+    ap.add_argument("--packaging", action="store_true",
+                    help="time packaging instead: the take's tracking and sync cached, its wall pass not")
     args = ap.parse_args()
     install()
     from rig.pipeline import process
@@ -131,20 +162,33 @@ def main() -> int:
     take = sess.takes[0]
     runs: list[dict[str, list[float]]] = []
     walls, decodes, cpus, decode_cpus = [], [], [], []
+    cache = tempfile.mkdtemp(prefix="profile-digests-")
+    if args.packaging:  # every stage computed once, the videos' digests remembered
+        os.environ["NLOS_RIG_CACHE"] = cache
+        with tempfile.TemporaryDirectory() as out:
+            process([args.session], Path(out) / "ds", config=config, report=False)
+    videos = [sess.path(take.wall)] if args.packaging else [sess.path(take.wall), sess.path(take.ceiling)]
     for _ in range(args.repeats):
         t0, c0 = time.perf_counter(), time.process_time()
-        decode_all(sess.path(take.wall)) + decode_all(sess.path(take.ceiling))
+        for v in videos:
+            decode_all(v)
         decodes.append(time.perf_counter() - t0)
         decode_cpus.append(time.process_time() - c0)
-        shutil.rmtree(args.session / "processed", ignore_errors=True)
+        if args.packaging:
+            for name in ("wall_frames.npy", "wall_signal.npy", "wall.provenance.json"):
+                (args.session / "processed" / take.name / name).unlink(missing_ok=True)
+        else:
+            shutil.rmtree(args.session / "processed", ignore_errors=True)
+            shutil.rmtree(cache, ignore_errors=True)  # a first run: no digest remembered
         _totals.clear()
-        with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as out:
+        with tempfile.TemporaryDirectory() as out:
             os.environ["NLOS_RIG_CACHE"] = cache
             c0, t0 = time.process_time(), time.perf_counter()
             process([args.session], Path(out) / "ds", config=config, report=False)
             walls.append(time.perf_counter() - t0)
             cpus.append(time.process_time() - c0)
         runs.append({k: list(v) for k, v in _totals.items()})
+    shutil.rmtree(cache, ignore_errors=True)
     labels = sorted({k for r in runs for k in r}, key=lambda k: -statistics.median(r.get(k, [0, 0])[1] for r in runs))
     cpu = statistics.median(cpus)
     print("| part | CPU s | share of CPU | wall s in it (threads overlap) |\n|---|---|---|---|")
@@ -156,8 +200,9 @@ def main() -> int:
         print(f"| {k} | {c:.2f} | {100 * c / cpu:.1f} % | {w:.2f} |")
     print(f"| not in a timed part: FFmpeg's own decoder threads (most of decoding), imports, session loading | "
           f"{cpu - named:.2f} | {100 * (cpu - named) / cpu:.1f} % | |")
-    print(f"\nrig process from scratch: {statistics.median(walls):.2f} s wall, {cpu:.2f} s CPU (median of "
-          f"{args.repeats}); decoding both videos alone: {statistics.median(decodes):.2f} s wall, "
+    what, baseline = ("packaging", "the wall") if args.packaging else ("from scratch", "both videos")
+    print(f"\nrig process {what}: {statistics.median(walls):.2f} s wall, {cpu:.2f} s CPU (median of "
+          f"{args.repeats}); decoding {baseline} alone: {statistics.median(decodes):.2f} s wall, "
           f"{statistics.median(decode_cpus):.2f} s CPU; load average {os.getloadavg()[0]:.1f}")
     return 0
 

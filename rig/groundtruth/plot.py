@@ -10,13 +10,18 @@ from matplotlib.figure import Figure  # a bare Figure renders to files without p
 from nlos_core.atomic import atomic_path
 from rig.groundtruth.io import REASONS, TrackResult
 
+_FAST_PNG = {"compress_level": 1}  # zlib level 1, not 6: the same picture, ~10 % larger, encoded ~4x faster
+
 
 def plot_track(track: TrackResult, room_size_m: tuple[float, float], path: Path, title: str = "") -> None:
     """Write a PNG: the x-y path over the room outline, and per frame markers used, error and validity."""
     W, D = room_size_m
     frames = np.arange(len(track))
-    fig = Figure(figsize=(11, 7), layout="constrained")
-    grid = fig.add_gridspec(3, 2, width_ratios=[1.1, 1.0])
+    # Fixed margins, not a layout engine: constrained layout measured every tick label (twice) and took about half
+    # of the plot's CPU, in the serial tail of `rig process`; these margins leave the same room round the text.
+    fig = Figure(figsize=(11, 7))
+    grid = fig.add_gridspec(3, 2, width_ratios=[1.1, 1.0], left=0.065, right=0.985, bottom=0.075, top=0.955,
+                            wspace=0.16, hspace=0.22)
     ax = fig.add_subplot(grid[:, 0])
     ax.plot([0, W, W, 0, 0], [0, 0, D, D, 0], color="0.3", lw=1)
     xy = track.position_room_m[:, :2]
@@ -50,4 +55,4 @@ def plot_track(track: TrackResult, room_size_m: tuple[float, float], path: Path,
     a3.set(xlabel="frame", yticks=[], ylabel="status")
     a3.legend(fontsize=7, loc="upper right", ncol=3)
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+        fig.savefig(tmp, dpi=110, format="png", pil_kwargs=_FAST_PNG)

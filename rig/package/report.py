@@ -16,7 +16,7 @@ def take_report(sess: Session, take: str, result: TakeResult, path: Path, clip_f
                 ) -> None:
     """Write a PNG: route in the room (measured, filled, missing), clips over time, and differences of clip frames.
 
-    ``clip_frames``: the take's wall frames as clips store them, ``(N, S, S, 3)`` float RGB (the wall pass's output,
+    ``clip_frames``: the take's wall frames as clips store them, ``(N, S, S, 3)`` RGB, uint8 (the wall pass's output,
     so the report decodes nothing).
     """
     W, D = sess.room_size_m

@@ -115,27 +115,38 @@ class TakeResult:
     fps: float
     info: TakeInfo
     high_precision: bool = False
+    frames_f16: np.ndarray | None = field(default=None, repr=False)
 
     def clip(self, i: int) -> Clip:
         """The ``i``-th clip's content (its frames rounded as video_128.npy stores them)."""
         a, b = self.ranges[i]
-        frames_f = np.asarray(self.frames[a:b], np.float32)  # (T, S, S, 3)
 
         def channels_first(x: np.ndarray) -> np.ndarray:  # (T, S, S, 3) -> (3, T, S, S), as the clip files hold them
             return np.ascontiguousarray(np.transpose(x, (3, 0, 1, 2)))
 
-        # Rounded in the frames' own layout (contiguous, faster), then transposed: the same values, the same bytes.
+        if self.frames.dtype == np.uint8:  # rounded already (the wall pass's frames file), by quantize_frames
+            rounded = np.asarray(self.frames[a:b])
+            unrounded = None
+            if self.high_precision:
+                if self.frames_f16 is None:
+                    raise ValueError("high_precision clips of uint8 frames need those before rounding (frames_f16)")
+                unrounded = np.asarray(self.frames_f16[a:b], np.float16)
+        else:
+            frames_f = np.asarray(self.frames[a:b], np.float32)  # (T, S, S, 3)
+            # Rounded in the frames' own layout (contiguous, faster), then transposed: the same values and bytes.
+            rounded, unrounded = quantize_frames(frames_f), frames_f.astype(np.float16) if self.high_precision else None
         r = self.route
-        return Clip(channels_first(quantize_frames(frames_f)),
-                    channels_first(frames_f.astype(np.float16)) if self.high_precision else None,
+        return Clip(channels_first(rounded), channels_first(unrounded) if unrounded is not None else None,
                     r.xyz_m[a:b, :2], r.xyz_m[a:b, 2], r.interpolated[a:b], np.arange(b - a) / self.fps,
                     self.info.room_size_m, {k: self.entries[i][k] for k in _SOURCE_KEYS})
 
 
 def package_take(frames: np.ndarray, track: TrackTable, sync: SyncMap, sync_data: dict[str, Any], info: TakeInfo,
-                 config: PackageConfig) -> TakeResult:
-    """``(N, S, S, 3) float32`` RGB wall frames as clips store them (before rounding), the track, the sync (and the
-    sync JSON's content) -> the take's clips, cut where the track is usable between the start and stop marks."""
+                 config: PackageConfig, *, frames_f16: np.ndarray | None = None) -> TakeResult:
+    """``(N, S, S, 3)`` RGB wall frames as clips store them (float before rounding, or uint8 rounded by
+    :func:`~rig.package.frames.quantize_frames` with, for ``high_precision``, ``frames_f16`` the float16 values
+    before rounding), the track, the sync (and the sync JSON's content) -> the take's clips, cut where the track is
+    usable between the start and stop marks."""
     n_wall = len(frames)
     if len(sync.wall.sensor_of_video) != n_wall:
         raise ConfigError("sync.json", "wall.frames", f"says {len(sync.wall.sensor_of_video)} frames but the wall "
@@ -156,7 +167,7 @@ def package_take(frames: np.ndarray, track: TrackTable, sync: SyncMap, sync_data
                "clips": len(entries), "frames_in_clips": len(entries) * config.clip_frames,
                "clean": cleaned.summary()}
     return TakeResult(info.take, list(ranges), cleaned, route, window, n_wall, summary, entries, frames,
-                      float(sync_data["wall"]["fps"]), info, config.high_precision)
+                      float(sync_data["wall"]["fps"]), info, config.high_precision, frames_f16)
 
 
 def _longest_run(mask: np.ndarray) -> int:

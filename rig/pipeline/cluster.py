@@ -101,7 +101,8 @@ def take_task(ref: TakeRef, track_config: TrackConfig, config: PackageConfig, st
     already holds clips of the same digest (``held_digest``: then the client decides whether to keep them)."""
     from rig.pipeline.staging import package_digest
 
-    outcome = prepare_take(ref, track_config=track_config, size_px=config.size_px)
+    outcome = prepare_take(ref, track_config=track_config, size_px=config.size_px,
+                           high_precision=config.high_precision)
     if outcome.status != "ok":
         return TakeDone(outcome)
     try:

@@ -180,7 +180,7 @@ def _process_locked(sessions: list[Path], dataset: Path, run: RunRecord, *, conf
     staged: dict[tuple[str, str], Any] = {}  # on a cluster: what the workers packaged into staging
     try:
         if client is None:
-            prepared = prepare_all(todo, track_config, config.size_px, progress, jobs)
+            prepared = prepare_all(todo, track_config, config.size_px, progress, jobs, config.high_precision)
         else:
             from rig.pipeline.cluster import run_takes
 

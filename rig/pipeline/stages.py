@@ -5,7 +5,7 @@ Per take, each video is decoded once:
 - **ceiling** pass: the head board tracked in every frame (track CSV, HDF5 detail, plot) and, from the same
   decoded frames, the ceiling's pulse-light reductions;
 - **wall** pass: the wall's pulse-light reductions and every wall frame reduced as clips store it (the crop,
-  area-averaged to ``size_px`` square, before rounding);
+  area-averaged to ``size_px`` square and rounded; before rounding too, for ``--high-precision``);
 - **sync**: pulses found in both signals, paired, clock model fitted (sync JSON, plot): no decoding;
 - **package** (:mod:`rig.pipeline.process`): the cleaned track sampled at every wall frame, cut into clips,
   written into the dataset.
@@ -18,6 +18,7 @@ it is recomputed and the log says why.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import os
@@ -25,6 +26,7 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
+from types import TracebackType
 from typing import Any, BinaryIO
 
 import numpy as np
@@ -35,7 +37,7 @@ from nlos_core.digest import remember_digest, source_digest
 from nlos_core.errors import ConfigError, MediaError
 from nlos_core.provenance import digests, record_path, why_stale, write_record
 from rig.groundtruth.track import TrackConfig, run_track
-from rig.package.frames import wall_transform
+from rig.package.frames import quantize_frames, wall_transform
 from rig.session.layout import TakePaths
 from rig.session.manifest import FPS_TOLERANCE, Session, Take, fps_agrees
 from rig.sync.fit import SyncError, sync_signals
@@ -185,47 +187,104 @@ def ceiling_signal_stage(sess: Session, take: Take, paths: TakePaths, *, progres
                  {"ceiling_signal": paths.ceiling_signal}, run)
 
 
-def wall_stage(sess: Session, take: Take, paths: TakePaths, size_px: int, *, progress: bool = False) -> Stage:
-    """Reduce the wall's pulse light and every wall frame as clips store it, in one decode of the wall video."""
+def wall_frames_f16_path(paths: TakePaths) -> Path:
+    """Where the wall pass keeps the frames before rounding (float16), for ``--high-precision`` clips."""
+    return paths.wall_frames.with_name("wall_frames_f16.npy")
+
+
+def wall_stage(sess: Session, take: Take, paths: TakePaths, size_px: int, *, high_precision: bool = False,
+               progress: bool = False) -> Stage:
+    """Reduce the wall's pulse light and every wall frame as clips store it, in one decode of the wall video.
+
+    The frames file holds them rounded to uint8 (:func:`rig.package.frames.quantize_frames`, the clips' own
+    rounding, frame by frame: the same bytes as rounding a clip at once); with ``high_precision`` a second file
+    holds them before rounding, as float16 (``video_128_f16.npy``'s values). Before, one float32 file held them
+    unrounded: four times the bytes to write, hash, send to disk and read back, for the one option that needs them.
+    """
     video = sess.path(take.wall)
     src = _signal_source(sess, take, "wall")
     spec = sess.cameras.wall
+    f16_path = wall_frames_f16_path(paths)
 
     def run() -> None:
         from rig.media.video import probe_video
 
         info = probe_video(video)
         transform = wall_transform(spec, size_px, (info.width, info.height))
-        # Hashed as written (hashlib lets go of the GIL), with the header the header's frame count gives: when that
-        # many frames decode (almost always), the record need not read hundreds of MB back to digest the file.
-        digest = hashlib.sha256(_npy_header(info.frames, size_px))
-        with atomic_path(paths.wall_frames) as tmp, tmp.open("wb") as fh, _Flusher(fh) as flusher:
-            fh.write(_npy_header(0, size_px))  # the count is known only at the end: rewritten in place
+        f16_path.unlink(missing_ok=True)  # an earlier run's, with the option on: not a result of this one
+        with contextlib.ExitStack() as files:
+            rounded = files.enter_context(_FramesFile(paths.wall_frames, info.frames, size_px, np.uint8))
+            unrounded = (files.enter_context(_FramesFile(f16_path, info.frames, size_px, np.float16))
+                         if high_precision else None)
 
             def keep(frame: np.ndarray) -> None:
-                data = np.asarray(transform(frame), np.float32).tobytes()
-                fh.write(data)
-                digest.update(data)
-                flusher.wrote(len(data))
+                small = transform(frame)  # (S, S, 3) float32 RGB
+                rounded.write(quantize_frames(small))
+                if unrounded is not None:
+                    unrounded.write(small.astype(np.float16))
 
             rows, _ = reduce_video(src, info=info, progress=progress, desc=f"{take.name} wall", also=keep)
-            fh.seek(0)
-            fh.write(_npy_header(len(rows), size_px))
-        if len(rows) == info.frames:
-            remember_digest(paths.wall_frames, digest.hexdigest())
         save_signal(paths.wall_signal, rows, info.fps, (info.width, info.height))
 
-    settings = {"signal": _signal_settings(src), "frames": {"size_px": size_px, "crop": to_plain(spec.crop)}}
+    settings = {"signal": _signal_settings(src),
+                "frames": {"size_px": size_px, "crop": to_plain(spec.crop), "high_precision": high_precision}}
     outputs = {"wall_signal": paths.wall_signal, "wall_frames": paths.wall_frames}
+    if high_precision:
+        outputs["wall_frames_f16"] = f16_path
     return Stage("wall", paths.folder, {"wall_video": video}, settings, outputs, run)
+
+
+class _FramesFile:
+    """A ``(N, S, S, 3)`` .npy file written a frame at a time (atomically: it appears whole, on a clean exit).
+
+    Hashed as written (hashlib lets go of the GIL), with the header the video header's frame count gives: when that
+    many frames are written (almost always), the record need not read the file back to digest it. Sent to disk in
+    the background as it grows (:class:`_Flusher`).
+    """
+
+    def __init__(self, path: Path, expected_frames: int, size_px: int, dtype: type[np.generic]) -> None:
+        self._path, self._expected, self._size, self._dtype = path, expected_frames, size_px, np.dtype(dtype)
+        self._digest = hashlib.sha256(_npy_header(expected_frames, size_px, self._dtype))
+        self._frames = 0
+        self._stack = contextlib.ExitStack()
+
+    def __enter__(self) -> _FramesFile:
+        with self._stack as stack:
+            tmp = stack.enter_context(atomic_path(self._path))
+            self._fh = stack.enter_context(tmp.open("wb"))
+            self._flusher = stack.enter_context(_Flusher(self._fh))
+            self._fh.write(_npy_header(0, self._size, self._dtype))  # the count is known only at the end
+            self._stack = stack.pop_all()
+        return self
+
+    def write(self, frame: np.ndarray) -> None:
+        """Append one ``(S, S, 3)`` frame of the file's dtype."""
+        assert frame.dtype == self._dtype and frame.shape == (self._size, self._size, 3)
+        data = np.ascontiguousarray(frame).data.cast("B")
+        self._fh.write(data)
+        self._digest.update(data)
+        self._flusher.wrote(len(data))
+        self._frames += 1
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+                 ) -> None:
+        if exc_type is not None:  # the partial file is discarded
+            self._stack.__exit__(exc_type, exc, tb)
+            return
+        with self._stack:  # committed unless rewriting the header fails (a full disk)
+            self._fh.seek(0)
+            self._fh.write(_npy_header(self._frames, self._size, self._dtype))
+        if self._frames == self._expected:
+            remember_digest(self._path, self._digest.hexdigest())
 
 
 class _Flusher:
     """Sends a file being written to disk in a background thread, a batch at a time (``fdatasync``, which lets go of
-    the GIL), so that the fsync when it is committed finds little left: the frames file of a 2-minute take is
-    about 600 MB, which took seconds to flush at the end while nothing else ran."""
+    the GIL), so that the fsync when it is committed finds little left (at most a batch): the frames file of a
+    2-minute take is about 150 MB (600 MB when it was float32), which took seconds to flush at the end while nothing
+    else ran."""
 
-    def __init__(self, fh: BinaryIO, every_bytes: int = 32 << 20) -> None:
+    def __init__(self, fh: BinaryIO, every_bytes: int = 8 << 20) -> None:
         self._fh, self._every, self._pending = fh, every_bytes, 0
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flush")
         self._future: Future[None] | None = None
@@ -251,21 +310,23 @@ class _Flusher:
 _NPY_HEADER_BYTES = 128
 
 
-def _npy_header(frames: int, size_px: int) -> bytes:
-    """A .npy (format 1.0) header for ``(frames, S, S, 3) float32`` of a fixed length, so it can be rewritten."""
-    text = f"{{'descr': '<f4', 'fortran_order': False, 'shape': ({frames}, {size_px}, {size_px}, 3), }}"
+def _npy_header(frames: int, size_px: int, dtype: np.dtype[Any]) -> bytes:
+    """A .npy (format 1.0) header for ``(frames, S, S, 3)`` of ``dtype``, of a fixed length so it can be rewritten."""
+    text = f"{{'descr': '{dtype.str}', 'fortran_order': False, 'shape': ({frames}, {size_px}, {size_px}, 3), }}"
     text = text.ljust(_NPY_HEADER_BYTES - 10 - 1) + "\n"
     return b"\x93NUMPY\x01\x00" + len(text).to_bytes(2, "little") + text.encode("latin1")
 
 
-def load_wall_frames(path: Path, size_px: int) -> np.ndarray:
-    """The wall pass's reduced frames -> ``(N, S, S, 3) float32`` RGB (memory-mapped, read-only)."""
+def load_wall_frames(path: Path, size_px: int, dtype: type[np.generic] = np.uint8) -> np.ndarray:
+    """The wall pass's reduced frames -> ``(N, S, S, 3)`` RGB (memory-mapped, read-only): uint8 as clips store them,
+    or (``dtype=np.float16``, :func:`wall_frames_f16_path`) before rounding."""
+    want = np.dtype(dtype)
     try:
         frames = np.load(path, mmap_mode="r")
     except (OSError, ValueError) as exc:
         raise MediaError(f"{path}: not a readable frames file ({exc})") from exc
-    if frames.dtype != np.float32 or frames.ndim != 4 or frames.shape[1:] != (size_px, size_px, 3):
-        raise MediaError(f"{path}: holds {frames.dtype} {frames.shape}, not (N, {size_px}, {size_px}, 3) float32")
+    if frames.dtype != want or frames.ndim != 4 or frames.shape[1:] != (size_px, size_px, 3):
+        raise MediaError(f"{path}: holds {frames.dtype} {frames.shape}, not (N, {size_px}, {size_px}, 3) {want}")
     return frames
 
 

@@ -27,7 +27,7 @@ from rig.groundtruth.io import TrackTable, load_track_csv
 from rig.package.card import take_facts
 from rig.package.dataset import SUBSET, next_clip_id, refresh_manifest, write_manifest
 from rig.package.take import PackageConfig, TakeInfo, TakeResult, package_take, split_of, write_take_clips
-from rig.pipeline.stages import CODE, load_wall_frames
+from rig.pipeline.stages import CODE, load_wall_frames, wall_frames_f16_path
 from rig.pipeline.takes import TakeRef
 from rig.session.manifest import Session
 from rig.sync.io import load_sync
@@ -100,9 +100,12 @@ def stage_package(ref: TakeRef, staging: Path, config: PackageConfig, report: bo
     # staging the client removed.
     stage.mkdir()
     frames = load_wall_frames(p.wall_frames, config.size_px)
+    frames_f16 = (load_wall_frames(wall_frames_f16_path(p), config.size_px, np.float16) if config.high_precision
+                  else None)
     track = load_track_csv(p.track_csv)
     sync_map, sync_data = load_sync(p.sync_json), json.loads(p.sync_json.read_text(encoding="utf-8"))
-    result = package_take(frames, track, sync_map, sync_data, TakeInfo.of(sess, ref.take.name), config)
+    result = package_take(frames, track, sync_map, sync_data, TakeInfo.of(sess, ref.take.name), config,
+                          frames_f16=frames_f16)
     written = write_take_clips(result, stage)
     budgets = _label_budgets(sess, ref.take.name, result, track, sync_data, sync_map, config)
     no_report = ""

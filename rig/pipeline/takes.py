@@ -5,9 +5,10 @@
 
 from __future__ import annotations
 
+import importlib
 import logging
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -97,16 +98,20 @@ def _diagnostic(ref: TakeRef, stage: str) -> Path | None:
 
 def prepare_take(ref: TakeRef, *, track_config: TrackConfig, size_px: int, progress: bool = False,
                  stages: Sequence[str] = ("ceiling", "wall", "sync"), plot: bool = True,
-                 max_drift_ppm: float = 1000.0, raise_errors: bool = False, allow_truncated: bool = False
-                 ) -> TakeOutcome:
-    """Bring a take's cached stages up to date -> its outcome (a failure is caught and described, not raised)."""
+                 max_drift_ppm: float = 1000.0, raise_errors: bool = False, allow_truncated: bool = False,
+                 high_precision: bool = False) -> TakeOutcome:
+    """Bring a take's cached stages up to date -> its outcome (a failure is caught and described, not raised).
+
+    ``size_px`` and ``high_precision`` are the packaging's (:class:`~rig.package.take.PackageConfig`): the wall
+    pass keeps the frames as its clips store them."""
     out = TakeOutcome(str(ref.layout.session), ref.take.name, paths=ref.paths)
     context = f"{ref.label}: "
     builders: dict[str, Callable[[], Stage]] = {
         "ceiling": lambda: ceiling_stage(ref.session, ref.take, ref.paths, track_config, progress=progress,
                                          plot=plot, allow_truncated=allow_truncated),
         "ceiling_signal": lambda: ceiling_signal_stage(ref.session, ref.take, ref.paths, progress=progress),
-        "wall": lambda: wall_stage(ref.session, ref.take, ref.paths, size_px, progress=progress),
+        "wall": lambda: wall_stage(ref.session, ref.take, ref.paths, size_px, high_precision=high_precision,
+                                   progress=progress),
         "sync": lambda: sync_stage(ref.session, ref.take, ref.paths, max_drift_ppm=max_drift_ppm, plot=plot),
     }
     # The manifest's frame rates are checked against the videos first: cheap (headers only), and a mismatch
@@ -134,9 +139,20 @@ def prepare_take(ref: TakeRef, *, track_config: TrackConfig, size_px: int, progr
     passes = [name for name in stages if name != "sync"]
     # On Ctrl-C or SIGTERM (raised in this thread only) the passes' decodes stop at their next frame, so that the
     # pool's shutdown does not wait for them to decode to the end of their videos.
+    running: dict[str, Future[str | UserError | None]] = {}
+
+    def attempt_pass(name: str) -> str | UserError | None:
+        why = attempt(name)
+        ceiling = running.get("ceiling")
+        if plot and name == "wall" and ceiling is not None and not ceiling.done():
+            # The ceiling pass is still decoding, so it is tracking and will plot (and the sync after it): matplotlib
+            # is imported here, beside its decode, rather than in the serial tail after it (about 0.4 CPU s).
+            _import_plotting()
+        return why
+
     with ThreadPoolExecutor(max_workers=max(len(passes), 1)) as pool, decodes_stopped_on_error() as ctx:
-        futures = [pool.submit(ctx.copy().run, attempt, name) for name in passes]
-        results = {name: f.result() for name, f in zip(passes, futures, strict=True)}
+        running.update((name, pool.submit(ctx.copy().run, attempt_pass, name)) for name in passes)
+        results = {name: running[name].result() for name in passes}
     if "sync" in stages and not any(isinstance(r, UserError) for r in results.values()):
         results["sync"] = attempt("sync")
     for name in stages:
@@ -154,9 +170,19 @@ def prepare_take(ref: TakeRef, *, track_config: TrackConfig, size_px: int, progr
     return out
 
 
-def prepare_session(refs: list[TakeRef], track_config: TrackConfig, size_px: int, progress: bool
-                     ) -> list[TakeOutcome]:
-    return [prepare_take(r, track_config=track_config, size_px=size_px, progress=progress) for r in refs]
+def _import_plotting() -> None:
+    """Import the plot modules (and matplotlib with them); an import that fails is left for the plot to report."""
+    try:
+        for module in ("rig.groundtruth.plot", "rig.sync.plot"):
+            importlib.import_module(module)
+    except ImportError as exc:
+        log.debug("plot modules not imported ahead: %s", exc)
+
+
+def prepare_session(refs: list[TakeRef], track_config: TrackConfig, size_px: int, progress: bool,
+                    high_precision: bool = False) -> list[TakeOutcome]:
+    return [prepare_take(r, track_config=track_config, size_px=size_px, progress=progress,
+                         high_precision=high_precision) for r in refs]
 
 
 def track_session(session: Path, *, takes: list[str] | None = None, config: TrackConfig | None = None,

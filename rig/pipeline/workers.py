@@ -14,13 +14,13 @@ from rig.pipeline.takes import TakeOutcome, TakeRef, prepare_session
 log = logging.getLogger(__name__)
 
 
-def prepare_all(todo: list[list[TakeRef]], track_config: TrackConfig, size_px: int, progress: bool, jobs: int
-                 ) -> list[tuple[TakeOutcome, TakeRef]]:
+def prepare_all(todo: list[list[TakeRef]], track_config: TrackConfig, size_px: int, progress: bool, jobs: int,
+                high_precision: bool = False) -> list[tuple[TakeOutcome, TakeRef]]:
     """Tracking, the wall pass and sync of every take: the heavy, independent part (worker processes if asked)."""
     if jobs > 1 and len(todo) > 1:
-        results = _prepare_in_workers(todo, track_config, size_px, jobs)
+        results = _prepare_in_workers(todo, track_config, size_px, jobs, high_precision)
     else:
-        results = [prepare_session(refs, track_config, size_px, progress) for refs in todo]
+        results = [prepare_session(refs, track_config, size_px, progress, high_precision) for refs in todo]
     return [(o, r) for refs, outs in zip(todo, results, strict=True) for o, r in zip(outs, refs, strict=True)]
 
 
@@ -31,8 +31,8 @@ def _failed_session(refs: list[TakeRef], reason: str) -> list[TakeOutcome]:
     return [TakeOutcome(str(r.layout.session), r.take.name, "failed", reason, paths=r.paths) for r in refs]
 
 
-def _prepare_in_workers(todo: list[list[TakeRef]], track_config: TrackConfig, size_px: int, jobs: int
-                        ) -> list[list[TakeOutcome]]:
+def _prepare_in_workers(todo: list[list[TakeRef]], track_config: TrackConfig, size_px: int, jobs: int,
+                        high_precision: bool = False) -> list[list[TakeOutcome]]:
     """:func:`prepare_session` of each session in worker processes -> each session's outcomes, in order.
 
     An error a worker raises fails only its session's takes. A worker that dies breaks the whole pool, and every
@@ -43,7 +43,8 @@ def _prepare_in_workers(todo: list[list[TakeRef]], track_config: TrackConfig, si
     broken: list[int] = []
 
     def run(pool: ProcessPoolExecutor, indices: list[int]) -> None:
-        futures = {i: pool.submit(prepare_session, todo[i], track_config, size_px, False) for i in indices}
+        futures = {i: pool.submit(prepare_session, todo[i], track_config, size_px, False, high_precision)
+                   for i in indices}
         for i, future in futures.items():
             try:
                 results[i] = future.result()

@@ -11,6 +11,8 @@ from nlos_core.atomic import atomic_path
 from rig.sync.fit import StreamSync, SyncResult
 from rig.sync.pulses import overlap_fraction
 
+_FAST_PNG = {"compress_level": 1}  # zlib level 1, not 6: the same picture, ~10 % larger, encoded ~4x faster
+
 
 def _normalized(s: StreamSync) -> np.ndarray:
     """(N,) per-frame signal minus its baseline, over the pulses' mean height (1 = fully lit)."""
@@ -23,8 +25,15 @@ def plot_sync(result: SyncResult, path: Path) -> None:
     """Write a PNG: top, both signals against wall frames; below, each pulse pair close up."""
     wall, ceil = result.wall, result.ceiling
     n = len(wall.detection.pulses)
-    fig = Figure(figsize=(12, 3.2 + 2.6 * ((n + 1) // 2)), layout="constrained")
-    grid = fig.add_gridspec(1 + (n + 1) // 2, 2)
+    rows = 1 + (n + 1) // 2
+    height_in = 3.2 + 2.6 * ((n + 1) // 2)
+    # Fixed margins (in inches, so any number of pulse rows keeps them), not a layout engine: constrained layout
+    # measured every tick label twice and took about half of the plot's CPU, in the serial tail of `rig process`.
+    fig = Figure(figsize=(12, height_in))
+    bottom_in, top_in, gap_in = 0.55, 0.3, 0.75  # below the last x label, above the first title, between rows
+    axes_in = (height_in - bottom_in - top_in - (rows - 1) * gap_in) / rows
+    grid = fig.add_gridspec(rows, 2, left=0.055, right=0.99, bottom=bottom_in / height_in, top=1 - top_in / height_in,
+                            wspace=0.1, hspace=gap_in / axes_in)
     ax = fig.add_subplot(grid[0, :])
     sw = wall.data.signal
     # Ceiling frames shown at the wall frame of their mid-exposure.
@@ -45,7 +54,7 @@ def plot_sync(result: SyncResult, path: Path) -> None:
         zoom = fig.add_subplot(grid[1 + i // 2, i % 2])
         _zoom(zoom, result, i)
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
+        fig.savefig(tmp, dpi=100, format="png", pil_kwargs=_FAST_PNG)
 
 
 def _zoom(ax: object, result: SyncResult, i: int) -> None:
@@ -76,7 +85,8 @@ def _zoom(ax: object, result: SyncResult, i: int) -> None:
 def plot_signals(streams: tuple[StreamSync, StreamSync], path: Path, title: str) -> None:
     """Write a PNG of both streams' signals when the sync was refused: each stream over its own time axis,
     its baseline and threshold, the pulses found (green) and the bumps rejected (red)."""
-    fig = Figure(figsize=(12, 6.4), layout="constrained")
+    fig = Figure(figsize=(12, 6.4))
+    fig.subplots_adjust(left=0.055, right=0.99, bottom=0.08, top=0.9, hspace=0.45)  # fixed: no layout engine
     for row, (name, s) in enumerate(zip(("wall", "ceiling"), streams, strict=True)):
         ax = fig.add_subplot(2, 1, 1 + row)
         sig, det = s.data.signal, s.detection
@@ -93,4 +103,4 @@ def plot_signals(streams: tuple[StreamSync, StreamSync], path: Path, title: str)
         ax.legend(loc="upper right", fontsize=8)
     fig.suptitle(title[:160] + ("..." if len(title) > 160 else ""), fontsize=9)
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
+        fig.savefig(tmp, dpi=100, format="png", pil_kwargs=_FAST_PNG)

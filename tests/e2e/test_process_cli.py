@@ -16,7 +16,10 @@ import numpy as np
 import pytest
 
 from rig.cli import main
+from rig.media.video import iter_frames, probe_video
 from rig.package.dataset import SUBSET, verify
+from rig.package.frames import quantize_frames, wall_transform
+from rig.session.manifest import load_session
 
 
 def test_verify_command_finds_a_changed_file(processed_example: tuple[Path, Path], tmp_path: Path,
@@ -71,6 +74,16 @@ def test_shorter_clips_with_stride_and_high_precision(processed_example: tuple[P
     assert hi.dtype == np.float16 and hi.shape == lo.shape == (3, 100, 128, 128)
     assert np.abs(hi.astype(np.float32) - lo).max() <= 0.5 + 1e-3 and np.any(hi != np.rint(hi))
     assert verify(out) == []
+    # The wall pass keeps the frames rounded and, for this option, before rounding as float16 in a file of their
+    # own: both equal the plain path's (each frame decoded with cv2, cropped, area-averaged), byte for byte.
+    sess = load_session(session)
+    video = sess.path(sess.takes[0].wall)
+    info = probe_video(video)
+    transform = wall_transform(sess.cameras.wall, 128, (info.width, info.height))
+    a, b = json.loads((out / "manifest.json").read_text())["clips"][0]["wall_frames"]
+    plain = np.stack([transform(f) for _, f in iter_frames(video, a, b)])  # (T, S, S, 3) float32
+    assert hi.tobytes() == np.ascontiguousarray(np.transpose(plain.astype(np.float16), (3, 0, 1, 2))).tobytes()
+    assert lo.tobytes() == np.ascontiguousarray(np.transpose(quantize_frames(plain), (3, 0, 1, 2))).tobytes()
 
 
 def test_default_policy_leaves_covered_marker_frames_out(processed_example: tuple[Path, Path], tracked_example: Path,
