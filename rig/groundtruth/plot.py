@@ -6,11 +6,19 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure  # a bare Figure renders to files without pyplot or a GUI backend
+from matplotlib.ticker import LogFormatter
 
 from nlos_core.atomic import atomic_path
 from rig.groundtruth.io import REASONS, TrackResult
 
 _FAST_PNG = {"compress_level": 1}  # zlib level 1, not 6: the same picture, ~10 % larger, encoded ~4x faster
+
+
+class _PlainLogFormatter(LogFormatter):
+    """A log axis's labels as plain numbers (0.01, 0.2, 5), on the ticks matplotlib's default labels."""
+
+    def _num_to_string(self, x: float, vmin: float, vmax: float) -> str:
+        return f"{x:g}"
 
 
 def plot_track(track: TrackResult, room_size_m: tuple[float, float], path: Path, title: str = "") -> None:
@@ -46,6 +54,10 @@ def plot_track(track: TrackResult, room_size_m: tuple[float, float], path: Path,
     a2 = fig.add_subplot(grid[1, 1], sharex=a1)
     a2.plot(frames, track.reproj_px, ".", ms=2, color="tab:orange")
     a2.set(ylabel="reprojection (px)", yscale="log")
+    # Plain-text labels (0.01, 0.1, minor ones where a decade has too few): the default's 10^x mathtext made the
+    # plot build a mathtext parser, a fifth of its CPU.
+    a2.yaxis.set_major_formatter(_PlainLogFormatter(labelOnlyBase=False))
+    a2.yaxis.set_minor_formatter(_PlainLogFormatter(labelOnlyBase=False))
     a3 = fig.add_subplot(grid[2, 1], sharex=a1)
     for code, name in enumerate(REASONS):
         if name and np.any(track.reason == code):
