@@ -1,6 +1,6 @@
 """Where `rig process` spends its time on one take from scratch: CPU seconds per part, per thread.
 
-    python benchmarks/process_profile.py SESSION [--repeats 3]
+    python benchmarks/process_profile.py SESSION [--repeats 3] [--packaging]
 
 Runs `rig process SESSION` from scratch (its work folder removed, no digest remembered) with timers round its
 parts (wrapping the functions where the pipeline looks them up; nothing else changes), and prints, per part,
@@ -9,6 +9,8 @@ time is), exclusive of the parts nested in it, and its share; then decoding both
 The decode rows are ``cap.read()`` in the decode threads (FFmpeg decodes in threads of its own, which no row
 sees: the CPU of decoding alone is printed for that); "rest" rows are a pass's own work outside the rows
 named (queues, the frames file's writes and hash, the signal rows' stacking). Medians over ``--repeats`` runs.
+With ``--packaging`` it times what process_bench.py calls packaging instead (every stage computed once first,
+then each run with the tracking and sync cached and the wall pass not) against decoding the wall alone.
 """
 
 from __future__ import annotations
