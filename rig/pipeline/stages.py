@@ -59,7 +59,7 @@ CODE = {
              "rig.sync.run"),
     "package": ("rig.pipeline.staging", "rig.package.take", "rig.package.clips", "rig.package.dataset",
                 "rig.groundtruth.clean", "rig.package.frames", "rig.package.budget", "calibration.budget",
-                "calibration.room_joint"),
+                "calibration.room_joint", "calibration.room_joint_geometry", "calibration.room_joint_covariance"),
 }
 """The modules whose source is each stage's code version."""
 
