@@ -64,6 +64,12 @@ class FloorPlacementConfig:
     single floor_board.png only.
     ``heights_m``: the board's height above the floor, cycled over the placements (a board on a table or stand of
     measured height, level: it tells the focal length from the camera's height, which floor boards cannot).
+    ``flatness_sigma_m``, ``tilt_sigma_deg``: how far the floor is from flat and level where a board lies, drawn
+    per placement into its true pose (a floor board's z off 0 by N(0, flatness_sigma_m); every board tilted
+    about room x and y by N(0, tilt_sigma_deg) each, a stand's top as levelled by eye) while its pose file says
+    level at the nominal height, as a tape measures it. 0 (the default): flat and level, as before; the joint
+    solve's priors (calibration.room_joint.JointConfig floor_sigma_m 1 mm, floor_tilt_sigma_deg 0.1 deg) are
+    what a lab's floor is assumed to be, and a benchmark of the budget sets these to match them.
     """
 
     count: int = field(default=0, metadata=check(lambda v: 0 <= v <= 50, "0..50"))
@@ -71,6 +77,8 @@ class FloorPlacementConfig:
         lambda v: len(v) >= 1 and all(0.0 <= h <= 2.0 for h in v), "one or more heights 0..2 m"))
     sigma_m: float = field(default=0.002, metadata=non_negative())
     sigma_deg: float = field(default=0.3, metadata=non_negative())
+    flatness_sigma_m: float = field(default=0.0, metadata=non_negative())
+    tilt_sigma_deg: float = field(default=0.0, metadata=non_negative())
 
 
 @dataclass(frozen=True)

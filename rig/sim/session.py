@@ -259,18 +259,34 @@ def tape_measured(T_room_from_board: RigidTransform, rng: np.random.Generator, s
     return RigidTransform(rotation_from_rpy(0.0, 0.0, yaw + dyaw), np.array([t[0] + dx, t[1] + dy, t[2] + dz]))
 
 
+def uneven_floor(T_room_from_board: RigidTransform, rng: np.random.Generator, flatness_sigma_m: float,
+                 tilt_sigma_deg: float) -> RigidTransform:
+    """A level board pose -> where it really lies on a floor that is not quite flat: tilted about room x and y
+    by N(0, tilt_sigma_deg) each (about its own origin), a board on the floor (z < 5 cm) raised by
+    N(0, flatness_sigma_m); a stand's height error is the tape's (:func:`tape_measured`)."""
+    tilt = np.radians(rng.normal(0.0, tilt_sigma_deg, 2))
+    on_floor = T_room_from_board.translation_m[2] < 0.05
+    dz = rng.normal(0.0, flatness_sigma_m) if on_floor else 0.0
+    return RigidTransform(rotation_from_rpy(float(tilt[0]), float(tilt[1]), 0.0) @ T_room_from_board.rotation,
+                          T_room_from_board.translation_m + np.array([0.0, 0.0, dz]))
+
+
 def _write_floor_placements(root: Path, scene: _Scene, board: MarkerBoard) -> None:
     """calibration/floor_placements/placementNN.png + _pose.yaml (tape-measured) and truth/floor_placements.yaml."""
     fp = scene.cfg.floor_placements
     if fp.count == 0:
         return
     rng = floor_placement_rng(scene.cfg)
+    # The floor's unevenness from a generator of its own: with it off or on, the tape's draws are the same.
+    floor_rng = np.random.default_rng(np.random.SeedSequence(scene.cfg.seed, spawn_key=(1001,)))
     poses = plan_floor_placements(scene.cfg, scene.ceiling_cam, scene.T_room_from_ceiling, board, rng)
     folder = root / "calibration" / "floor_placements"
     truth: list[dict[str, Any]] = []
-    for k, T in enumerate(poses, 1):
+    for k, T_level in enumerate(poses, 1):
         stem = f"placement{k:02d}"
-        measured = tape_measured(T, rng, fp.sigma_m, fp.sigma_deg)
+        measured = tape_measured(T_level, rng, fp.sigma_m, fp.sigma_deg)
+        T = (uneven_floor(T_level, floor_rng, fp.flatness_sigma_m, fp.tilt_sigma_deg)
+             if fp.flatness_sigma_m or fp.tilt_sigma_deg else T_level)
         save_transform(folder / f"{stem}_pose.yaml", "board_to_room", measured,
                        {"notes": f"tape-measured (simulated: sigma {fp.sigma_m * 1000:g} mm on x and y, "
                                  f"{fp.sigma_deg:g} deg on the yaw); p_room = rotation @ p_board + translation_m"})
@@ -284,7 +300,8 @@ def _write_floor_placements(root: Path, scene: _Scene, board: MarkerBoard) -> No
                       "measured_board_to_room": {"rotation": measured.rotation.tolist(),
                                                  "translation_m": measured.translation_m.tolist()}})
     write_yaml(root / "truth" / "floor_placements.yaml",
-               {"sigma_m": fp.sigma_m, "sigma_deg": fp.sigma_deg, "placements": truth},
+               {"sigma_m": fp.sigma_m, "sigma_deg": fp.sigma_deg, "flatness_sigma_m": fp.flatness_sigma_m,
+                "tilt_sigma_deg": fp.tilt_sigma_deg, "placements": truth},
                header="True floor-board placements (board_to_room) and what the pose files say (measured_...).")
 
 
