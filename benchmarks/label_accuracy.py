@@ -3,10 +3,12 @@ true calibration files and with calibrations computed from the raw calibration i
 prediction against the measured error.
 
     python benchmarks/label_accuracy.py [--out /tmp/bench_labels] [--presets example default] [--seeds 11 12 13]
-        [--clip-frames 100] [--walk-s S] [--placements 6] [--heights 0 1.7] [--reuse]
+        [--clip-frames 100] [--walk-s S] [--placements 12] [--heights 0 1.7] [--flatness-mm 1] [--tilt-deg 0.1]
+        [--kinds true computed] [--reuse]
 
 Per preset and seed: `rig simulate DIR --preset P --seed S` (the default preset with trains of 3 pulses per mark,
-`--set timing.pulses_per_mark=3`); then twice `rig process DIR --out DS --clip-frames N`:
+`--set timing.pulses_per_mark=3`; ``default-single``: the default preset as it is, one pulse per mark and the
+ceiling's short shutter); then twice `rig process DIR --out DS --clip-frames N`:
 
 - "true": with the simulator's calibration files as written (calibration/ = truth/);
 - "computed": on a copy of the session whose calibration is the lab's own: `rig calibrate intrinsics` on its
@@ -15,7 +17,9 @@ Per preset and seed: `rig simulate DIR --preset P --seed S` (the default preset 
   ``--placement IMAGE POSE.yaml`` each: ``calibration/floor_board.png`` with ``floor_board_pose.yaml`` and
   ``calibration/floor_placements/placementNN.png`` with ``placementNN_pose.yaml`` (tape-measured). When some
   stand above the floor the intrinsics are refined (``--refine-intrinsics --intrinsics-out``) and the session
-  tracks with the refined camera_info (see :func:`room_command`).
+  tracks with the refined camera_info (see :func:`room_command`). The floor under the placements is as uneven
+  as the joint solve's priors assume (``--flatness-mm``, ``--tilt-deg``: floor_placements.flatness_sigma_m,
+  tilt_sigma_deg), so that the budget's room-pose term is a statement about the floor it was measured on.
 
 Each clip's route.mat (``route_m``, ``interpolated``) is compared with truth/<take>/wall.csv at every wall
 frame: measured frames (the route rests on two measured ceiling frames) and gap-filled frames apart; the
@@ -37,7 +41,11 @@ from typing import Any
 import numpy as np
 import scipy.io
 
-PRESET_ARGS = {"example": [], "default": ["--set", "timing.pulses_per_mark=3", "--set", "charuco_frames=40"]}
+PRESET_ARGS = {"example": [], "default": ["--set", "timing.pulses_per_mark=3", "--set", "charuco_frames=40"],
+               # The default preset as it is: one pulse per mark, the ceiling's short shutter (0.35): the sync's
+               # intervals are wide, and the budget must say so.
+               "default-single": ["--set", "charuco_frames=40"]}
+SIM_PRESET = {"default-single": "default"}
 
 
 def rig(*args: str) -> subprocess.CompletedProcess[str]:
@@ -49,11 +57,16 @@ def rig(*args: str) -> subprocess.CompletedProcess[str]:
     return proc
 
 
-def placement_args(count: int, heights_m: list[float]) -> list[str]:
+def placement_args(count: int, heights_m: list[float], flatness_m: float = 0.0, tilt_deg: float = 0.0) -> list[str]:
     """-> the `rig simulate` overrides laying out ``count`` tape-measured floor-board placements at the heights
-    cycled (0: on the floor; e.g. 1.7: on a stand at head height)."""
+    cycled (0: on the floor; e.g. 1.7: on a stand at head height), on a floor ``flatness_m`` from flat and
+    ``tilt_deg`` from level (each placement's own draw)."""
     heights = "[" + ",".join(f"{h:g}" for h in heights_m) + "]"
-    return ["--set", f"floor_placements.count={count}", "--set", f"floor_placements.heights_m={heights}"]
+    out = ["--set", f"floor_placements.count={count}", "--set", f"floor_placements.heights_m={heights}"]
+    if flatness_m or tilt_deg:
+        out += ["--set", f"floor_placements.flatness_sigma_m={flatness_m:g}",
+                "--set", f"floor_placements.tilt_sigma_deg={tilt_deg:g}"]
+    return out
 
 
 def simulate(session: Path, preset: str, seed: int, walk_s: float | None, reuse: bool,
@@ -62,7 +75,8 @@ def simulate(session: Path, preset: str, seed: int, walk_s: float | None, reuse:
         return session
     extra = ["--walk-s", str(walk_s)] if walk_s else []
     extra += placements or []
-    rig("simulate", str(session), "--preset", preset, "--seed", str(seed), "--overwrite", *PRESET_ARGS[preset], *extra)
+    rig("simulate", str(session), "--preset", SIM_PRESET.get(preset, preset), "--seed", str(seed), "--overwrite",
+        *PRESET_ARGS[preset], *extra)
     return session
 
 
@@ -188,11 +202,22 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[11, 12, 13])
     ap.add_argument("--clip-frames", type=int, default=100)
     ap.add_argument("--walk-s", type=float, default=None, help="seconds between the marks (default: the preset's)")
-    ap.add_argument("--placements", type=int, default=6,
-                    help="floor-board placements the simulator lays out (floor_placements.count; default 6)")
+    ap.add_argument("--placements", type=int, default=12,
+                    help="floor-board placements the simulator lays out (floor_placements.count; default 12)")
     ap.add_argument("--heights", type=float, nargs="+", default=[0.0, 1.7],
                     help="their heights, cycled (floor_placements.heights_m; default 0 1.7: every other one on a "
                          "stand at head height, so the intrinsics are refined)")
+    # The joint solve's floor priors (calibration.room_joint.JointConfig): the simulated floor is as uneven as
+    # the solve assumes, so that the budget's room-pose term is a statement about the floor it measured.
+    from calibration.room_joint import JointConfig
+
+    prior = JointConfig()
+    ap.add_argument("--flatness-mm", type=float, default=1000 * prior.floor_sigma_m,
+                    help="the floor's unevenness under each placement, mm (floor_placements.flatness_sigma_m; "
+                         "default the joint solve's prior, 1 mm; 0: a perfectly flat floor)")
+    ap.add_argument("--tilt-deg", type=float, default=prior.floor_tilt_sigma_deg,
+                    help="each placement's tilt from level about room x and y, deg (floor_placements.tilt_sigma_deg; "
+                         "default the joint solve's prior, 0.1 deg)")
     ap.add_argument("--kinds", nargs="+", default=["true", "computed"], choices=["true", "computed"],
                     help="which calibrations to process and compare (default both)")
     ap.add_argument("--reuse", action="store_true", help="reuse sessions already simulated in --out")
@@ -202,7 +227,8 @@ def main() -> int:
     for preset in args.presets:
         for seed in args.seeds:
             session = simulate(out / f"{preset}-{seed}", preset, seed, args.walk_s, args.reuse,
-                               placement_args(args.placements, args.heights))
+                               placement_args(args.placements, args.heights, args.flatness_mm / 1000,
+                                              args.tilt_deg))
             computed, calib = (computed_copy(session, out / f"{preset}-{seed}-computed") if "computed" in args.kinds
                                else (session, {}))
             for kind, folder in (("true", session), ("computed", computed)):
