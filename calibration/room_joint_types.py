@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
 from scipy import special
@@ -15,9 +15,6 @@ from scipy import special
 from calibration.camera import CameraIntrinsics
 from calibration.room import RigidTransform
 from calibration.room_joint_geometry import INTRINSICS_NAMES
-
-if TYPE_CHECKING:
-    from calibration.room_joint_bundle import _Problem
 
 __all__ = ["DEFAULT_INTRINSICS_SIGMA", "INTRINSICS_NAMES", "MIN_PLACEMENTS_TO_REJECT", "BoardView", "JointConfig",
            "JointResult", "JointRoomError", "PointsView", "SourceReport"]
@@ -162,7 +159,9 @@ class JointResult:
     sources: tuple[SourceReport, ...]
     intrinsics_covariance: np.ndarray | None = None
     warnings: tuple[str, ...] = ()
-    _problem: _Problem | None = field(default=None, repr=False, compare=False)
+    # The solved bundle (calibration.room_joint_bundle._Problem), for the next-placement suggestion and the check
+    # image; typed loosely because that module builds this one (no import cycle).
+    _problem: Any = field(default=None, repr=False, compare=False)
     intrinsics_sensitivity: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
