@@ -113,6 +113,7 @@ def calibrate_room_joint(placements: list[Placement], intrinsics_path: Path, *, 
         head_points,
         joint_extras,
         load_floor_points,
+        setup_check_record,
     )
 
     cfg = config or JointConfig()
@@ -185,7 +186,6 @@ def calibrate_room_joint(placements: list[Placement], intrinsics_path: Path, *, 
         "sources": sources,
         **extras,
     }
-    room = RoomCalibration((W, D), T, extra)
     coverage: tuple[Coverage, ...] = ()
     setup_warnings: list[str] = []
     if walking_area is not None:
@@ -193,6 +193,8 @@ def calibrate_room_joint(placements: list[Placement], intrinsics_path: Path, *, 
         coverage, setup_warnings = _setup_check(result.cam, T, (W, D), walking_area, head_board)
         for w in setup_warnings:
             log.warning("%s", w)
+        extra["setup_check"] = setup_check_record(coverage, setup_warnings)
+    room = RoomCalibration((W, D), T, extra)
     png = _check_png(result, views, images, (W, D)) if plot and images else None
     check_path = out_path.with_name(f"{out_path.stem}_check.png") if png is not None else None
     if cfg.refine_intrinsics and intrinsics_out is not None:

@@ -52,7 +52,7 @@ def head_error_mm(sim: Path, room_yaml: Path, intrinsics: Path | None = None) ->
 
 def test_several_sources(sim_cal: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cal, out = sim_cal / "calibration", tmp_path / "room.yaml"
-    code, stdout, stderr = run(capsys, *joint_args(cal), "--out", out)
+    code, stdout, stderr = run(capsys, *joint_args(cal), "--out", out, "--head-board", cal / "head_board.yaml")
     assert code == 0, stderr
     assert "Traceback" not in stdout + stderr
     assert "joint: 4 placement(s)" in stdout and "expected head-height error" in stdout and "next" in stdout
@@ -74,6 +74,9 @@ def test_several_sources(sim_cal: Path, tmp_path: Path, capsys: pytest.CaptureFi
     assert all(r["rms_px"] < 0.5 and "deviation_from_measured_mm" in r for r in per)
     assert data["method"] == "joint" and data["expected_head_error_mm"]["rms"] > 0
     assert {"x_m", "y_m", "expected_rms_mm"} <= set(data["next_placement"])
+    check = data["setup_check"]  # the set-up check the head board asked for, as printed
+    assert check["heights"][0]["fraction_in_view"] > 0 and check["warnings"] == [
+        line.split("warning: ", 1)[1] for line in stdout.splitlines() if "warning: " in line and "walking" in line]
 
 
 def test_wrong_placement_is_rejected_and_named(sim_cal: Path, tmp_path: Path,
