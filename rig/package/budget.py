@@ -355,7 +355,8 @@ def route_variances(cmap: CalibrationMap | None, route_xy_m: np.ndarray, sigma_p
 
 
 def max_route_error_flag(budget: dict[str, Any], limit_mm: float) -> bool:
-    """Whether a clip's budget exceeds ``quality.max_route_error_mm`` (its RMS or its 95th percentile over)."""
+    """Whether a clip's budget exceeds ``quality.max_route_error_mm``: its expected RMS route error (the limit's
+    name's quantity; the 95th percentile, reported beside it, is not what is flagged)."""
     return bool(budget["rms"] > limit_mm)
 
 
