@@ -63,7 +63,10 @@ def test_a_run_killed_while_moving_clips_is_redone(processed_example: tuple[Path
 
 
 def test_shorter_clips_with_stride_and_high_precision(processed_example: tuple[Path, Path], tmp_path: Path) -> None:
-    session, _ = processed_example
+    # A copy: --high-precision redoes the wall pass (it keeps the frames before rounding too), which must not
+    # change the shared fixture's processed/ under the tests that reuse its stages.
+    session = tmp_path / "example"
+    shutil.copytree(processed_example[0], session)
     out = tmp_path / "short"
     assert main(["process", "-q", "--no-report", str(session), "--out", str(out), "--min-markers", "3",
                  "--clip-frames", "100", "--stride", "50", "--high-precision"]) == 0
