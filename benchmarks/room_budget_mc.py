@@ -25,13 +25,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from calibration import budget as cb
 from calibration.boards import load_board
 from calibration.camera import load_camera_info
 from calibration.room import RigidTransform, load_room
 from calibration.room_joint import BoardView, JointConfig, intrinsics_vector, solve_room_joint, with_intrinsics
+from nlos_core.config import read_yaml_mapping
 from rig.calibrate.room import head_points
 from rig.calibrate.room_joint import intrinsics_covariance
 from rig.sim.session import tape_measured, uneven_floor
@@ -54,7 +54,7 @@ def main() -> int:
     obj = load_board(s / "calibration" / "floor_board.yaml").corners_board_m().reshape(-1, 3)
     head = load_board(s / "calibration" / "head_board.yaml")
     hb = head.corners_board_m().reshape(-1, 3)
-    fp = yaml.safe_load((s / "truth" / "floor_placements.yaml").read_text(encoding="utf-8"))
+    fp = read_yaml_mapping(s / "truth" / "floor_placements.yaml")
     # The level poses the simulator planned (a truth file of an uneven floor holds them tilted and raised: levelled
     # again; a stand's true height is its nominal one).
     levels = []

@@ -179,7 +179,9 @@ def test_cnet_and_pnet_give_their_outputs(video: Tensor) -> None:
     assert net.model_name == "cnn" and net.model_options["backbone"] == "resnet34"
     with torch.no_grad():
         theirs = their_decoder(sd, nn.Sigmoid())(encoder(sd, "encoder", resnet34)(frames_of(video)).view(B, T, -1))
-        torch.testing.assert_close(net(ours(video)), theirs, rtol=0, atol=1e-5)
+        # 1e-4: a ResNet-34 in float32 with the x255 input scaling folded into its first convolution rounds
+        # differently by up to ~2e-5 on some CPUs' kernels; without the folding it is 0.42 off.
+        torch.testing.assert_close(net(ours(video)), theirs, rtol=0, atol=1e-4)
 
 
 def test_layouts_that_do_not_fit_are_refused_by_name() -> None:
