@@ -21,12 +21,14 @@ import argparse
 import csv
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from rig.groundtruth.io import load_track_csv
 from rig.groundtruth.track import TrackConfig, run_track
+from rig.session.manifest import load_session
 from rig.sim.config import build_config
 from rig.sim.session import simulate_session
 
@@ -39,6 +41,8 @@ def evaluate(session: Path, take: str, config: TrackConfig, out: Path, tag: str 
     raw = session / "raw" / take
     video = next(p for p in raw.iterdir() if p.stem == "ceiling" and p.suffix != ".csv")
     cal = session / "calibration"
+    if config.exposure_ms is None:  # the shutter from session.yaml, as `rig track SESSION` takes it
+        config = replace(config, exposure_ms=load_session(session).cameras.ceiling.settings.exposure_ms)
     summary = run_track(video, cal / "ceiling_camera_info.yaml", cal / "room.yaml", cal / "head_board.yaml",
                         out / f"{session.name}_{take}{tag}.csv", config=config, plot=True)
     track = load_track_csv(summary.csv_path)

@@ -100,7 +100,10 @@ def window_rays(cam: CameraIntrinsics, x0: int, y0: int, w: int, h: int) -> np.n
 
 def plane_uv(rays_xy: np.ndarray, T_cam_from_board: RigidTransform) -> np.ndarray:
     """(..., 2) normalised rays -> (..., 2) float32 m: where they meet the board plane (w = 0)."""
-    R, t = T_cam_from_board.rotation, T_cam_from_board.translation_m
+    return _plane_uv(rays_xy, T_cam_from_board.rotation, T_cam_from_board.translation_m)
+
+
+def _plane_uv(rays_xy: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     H = np.column_stack([R[:, 0], R[:, 1], t])
     out = cv2.perspectiveTransform(rays_xy.reshape(-1, 1, 2), np.linalg.inv(H))
     return out.reshape(rays_xy.shape)
@@ -141,15 +144,47 @@ def render_board_spinning(app: BoardAppearance, cam: CameraIntrinsics, T_cam_fro
     return out
 
 
+def render_board_moving(app: BoardAppearance, cam: CameraIntrinsics, T_cam_from_board: RigidTransform,
+                        rays_xy: np.ndarray, blur_px: np.ndarray, spin_rad: float, defocus_px: float, radius_px: int,
+                        instants: int) -> np.ndarray:
+    """The board's image integrated over the shutter -> (h, w) float32 reflectance in the window of ``rays_xy``.
+
+    The pose at mid-exposure is ``T_cam_from_board``; over the shutter the board origin moves by ``blur_px`` (2,) in
+    the image and the board turns by ``spin_rad`` about its normal, both at a constant rate (centred on
+    mid-exposure). The sharp board is rendered at ``instants`` middles of equal parts of the shutter and averaged
+    (so every marker gets the smear its own motion gives, curved where the board turns), then smoothed by a
+    Gaussian of ``defocus_px`` (with the pixel's own) within ``radius_px``.
+    """
+    z = float(T_cam_from_board.translation_m[2])
+    scale = app.px_per_m * z / float(cam.K[0, 0])  # texels per px
+    sigma_tex = AREA_SIGMA_PX * scale
+    # The board origin's image motion as a camera-frame translation parallel to the image (distortion neglected:
+    # the fit's own blur parameters absorb it).
+    d_m = np.array([float(blur_px[0]) * z / float(cam.K[0, 0]), float(blur_px[1]) * z / float(cam.K[1, 1]), 0.0])
+    R, t = T_cam_from_board.rotation, T_cam_from_board.translation_m
+    n = max(int(instants), 1)
+    acc = np.zeros(rays_xy.shape[:2], np.float32)
+    for s in (np.arange(n) + 0.5) / n - 0.5:
+        a = float(s) * float(spin_rad)
+        c, sn = np.cos(a), np.sin(a)
+        Rz = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+        acc += render_reflectance(app, _plane_uv(rays_xy, R @ Rz, t + float(s) * d_m), sigma_tex)
+    acc /= n
+    kernel = psf_kernel(np.zeros(2), float(np.hypot(defocus_px, PSF_BASE_SIGMA_PX)), radius_px, 1)
+    return cv2.sepFilter2D(acc, -1, kernel.sum(axis=0), kernel.sum(axis=1), borderType=cv2.BORDER_REPLICATE)
+
+
 @dataclass(frozen=True)
 class FitSettings:
     """Limits of one model fit (see :func:`fit_board_pose`)."""
 
     max_defocus_px: float = 3.0
     pad_px: int = 4
-    max_iterations: int = 8
+    max_iterations: int = 10
     step_tol: float = 0.05
     covered_residual: float = 0.2
+    integrate: bool = True
+    pose_first_iterations: int = 2
 
 
 @dataclass(frozen=True)
@@ -218,7 +253,7 @@ def _gain_basis(mask_xy: np.ndarray) -> np.ndarray:
 
 def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, app: BoardAppearance,
                    T_pred: RigidTransform, blur_pred_px: np.ndarray, defocus_pred_px: float = 0.5,
-                   settings: FitSettings | None = None, screen: bool = False) -> ModelFit:
+                   settings: FitSettings | None = None, screen: bool = False, spin_pred_rad: float = 0.0) -> ModelFit:
     """(H, W) grey image, a predicted pose and blur -> the pose fitted by photometric alignment.
 
     Only a window round the predicted board is rendered and fitted: the pixels whose rays meet the board's
@@ -241,14 +276,21 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     centres0 = corners.mean(axis=1)  # (M, 2) px
     arm = centres0 - centres0.mean(axis=0)
     spin_px = _MAX_SPIN_RAD * float(np.max(np.hypot(arm[:, 0], arm[:, 1])))  # the most a turn adds to a marker's blur
-    radius = int(np.ceil(0.5 * (1.33 * blur_len + spin_px) + 3.0 * np.hypot(max_defocus, PSF_BASE_SIGMA_PX))) + 1
-    samples = int(np.ceil(2.0 * (1.33 * blur_len + spin_px))) + 3
+    if st.integrate:
+        # The smear is rendered by instants along the motion, no more than a pixel apart at the most-moving marker;
+        # the kernel holds only the defocus.
+        radius = int(np.ceil(3.0 * np.hypot(max_defocus, PSF_BASE_SIGMA_PX))) + 1
+        samples = int(np.ceil(1.33 * blur_len + spin_px)) + 2
+    else:
+        radius = int(np.ceil(0.5 * (1.33 * blur_len + spin_px) + 3.0 * np.hypot(max_defocus, PSF_BASE_SIGMA_PX))) + 1
+        samples = int(np.ceil(2.0 * (1.33 * blur_len + spin_px))) + 3
     reach = 0.5 * blur_len + 2.0 * max(defocus_pred_px, 1.0)
     none = ModelFit(None, blur0, defocus_pred_px, np.full(len(board.ids), np.inf), np.inf, np.inf,
                     np.full((3, 3), np.inf), 0, 0, False)
     if not _inside(corners, W, H, reach):
         return none
-    pad = st.pad_px + radius + int(np.ceil(0.5 * blur_len))
+    pad = st.pad_px + radius + int(np.ceil(0.5 * blur_len)) + (int(np.ceil(0.5 * (1.33 * blur_len + spin_px)))
+                                                                if st.integrate else 0)
     lo = np.floor(corners.reshape(-1, 2).min(axis=0)).astype(int) - pad
     hi = np.ceil(corners.reshape(-1, 2).max(axis=0)).astype(int) + pad + 1
     x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
@@ -281,13 +323,18 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     def model(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """-> (residual (n,), gain and offset (4,), the rendered window (h, w))."""
         T, _, defocus = unpack(p)
-        full = render_board_spinning(app, cam, T, rays, marker_blurs(p), defocus, radius, samples, labels)
+        if st.integrate:
+            full = render_board_moving(app, cam, T, rays, blur0 + p[6:8], _ROT_UNIT_RAD * p[9], defocus, radius,
+                                       samples)
+        else:
+            full = render_board_spinning(app, cam, T, rays, marker_blurs(p), defocus, radius, samples, labels)
         img = full[rows, cols].astype(np.float64)
         A = np.column_stack([A_gain * img[:, None], np.ones(len(img))])
         coef = np.linalg.solve(A.T @ A + 1e-9 * np.eye(4), A.T @ observed)
         return observed - A @ coef, coef, full
 
-    def jacobian(p: np.ndarray, r: np.ndarray, coef: np.ndarray, full: np.ndarray) -> np.ndarray:
+    def jacobian(p: np.ndarray, r: np.ndarray, coef: np.ndarray, full: np.ndarray, pose_only: bool = False
+                 ) -> np.ndarray:
         """(n, 9) derivatives of the residual. Pose: the rendered image's gradient times each pixel's image motion
         (the blurred board moves rigidly with a small change of pose, as in Lucas-Kanade); the blur's and the
         defocus's by forward differences of the rendering."""
@@ -299,14 +346,14 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
         # The board points under these pixels, for the pose at p (the window's pixels see the same board points
         # up to the small change since the prediction: their motion is what matters).
         x_now = project_px(cam, T.apply(board_pts))
-        out = np.empty((len(r), _N_PARAMS))
+        out = np.zeros((len(r), _N_PARAMS))
         for i in range(6):
             q = p.copy()
             q[i] += _DIFF_STEP
             # The image moving by dx renders B(x - dx): the residual I - gain B changes by +gain grad(B) . dx.
             dx = project_px(cam, unpack(q)[0].apply(board_pts)) - x_now
             out[:, i] = (grad[:, 0] * dx[:, 0] + grad[:, 1] * dx[:, 1]) / _DIFF_STEP
-        for i in range(6, _N_PARAMS):
+        for i in range(6, 6 if pose_only else _N_PARAMS):
             h = _DIFF_STEP if p[i] + _DIFF_STEP <= upper[i] else -_DIFF_STEP
             q = p.copy()
             q[i] += h
@@ -334,6 +381,7 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     lower[6:8], upper[6:8] = -span, span
     p = np.zeros(_N_PARAMS)
     p[8] = float(np.clip(defocus_pred_px, 0.0, max_defocus))
+    p[9] = float(np.clip(spin_pred_rad / _ROT_UNIT_RAD, lower[9], upper[9]))
     r, coef, full = model(p)
     if screen:
         # One marker far worse than the rest at a pose the other markers were detected at: it is covered. No fit.
@@ -345,10 +393,18 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     cost = _sq(r)
     lam, evaluations = 1e-3, 1
     J = np.zeros((len(r), _N_PARAMS))
-    for _ in range(st.max_iterations):
-        J = jacobian(p, r, coef, full)
-        evaluations += _N_PARAMS - 6
+    for it in range(st.max_iterations):
+        # The first iterations move the pose alone: from a start a few pixels or degrees off, a free blur and
+        # defocus would smear the board over the misalignment instead of moving it.
+        pose_only = it < st.pose_first_iterations
+        J = jacobian(p, r, coef, full, pose_only)
+        evaluations += 0 if pose_only else _N_PARAMS - 6
         JtJ, g = J.T @ J, J.T @ r
+        if pose_only:
+            JtJ[6:, :] = 0.0
+            JtJ[:, 6:] = 0.0
+            JtJ[6:, 6:] = np.eye(_N_PARAMS - 6)
+            g[6:] = 0.0
         improved = False
         for _ in range(6):
             step = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-9), -g)
@@ -360,7 +416,7 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
                 lam = max(lam / 3.0, 1e-7)
                 break
             lam *= 4.0
-        if not improved or float(np.max(np.abs(step))) < st.step_tol:
+        if (not improved or float(np.max(np.abs(step))) < st.step_tol) and not pose_only:
             break
     T, blur, defocus = unpack(p)
     gain = float(np.mean(A_gain @ coef[:3]))
@@ -368,11 +424,14 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     n, k = len(r), _N_PARAMS
     s2 = cost / max(n - k, 1)
     JtJ = J[:, :6].T @ J[:, :6]
-    try:
-        cond = float(np.linalg.cond(JtJ))
-        cov_m2 = _T_UNIT_M ** 2 * s2 * np.linalg.inv(JtJ)[3:6, 3:6]
-    except np.linalg.LinAlgError:
+    if not JtJ.any():  # no iteration asked for (a start scored by its residual): no pose statistics
         cond, cov_m2 = np.inf, np.full((3, 3), np.inf)
+    else:
+        try:
+            cond = float(np.linalg.cond(JtJ))
+            cov_m2 = _T_UNIT_M ** 2 * s2 * np.linalg.inv(JtJ)[3:6, 3:6]
+        except np.linalg.LinAlgError:
+            cond, cov_m2 = np.inf, np.full((3, 3), np.inf)
     per_marker = marker_residuals(T, r, contrast)
     if gain <= 0:  # an inverted board is no fit
         per_marker[:] = np.inf
@@ -391,3 +450,4 @@ def _inside(corners_px: np.ndarray, width: int, height: int, reach_px: float) ->
     c = corners_px.reshape(-1, 2)
     return bool(np.all(c[:, 0] >= reach_px) and np.all(c[:, 0] <= width - 1 - reach_px)
                 and np.all(c[:, 1] >= reach_px) and np.all(c[:, 1] <= height - 1 - reach_px))
+

@@ -58,7 +58,15 @@ class RigidTransform:
 
 def is_rotation(R: np.ndarray, tol: float = 1e-6) -> bool:
     """Whether (3, 3) ``R`` is orthonormal with determinant +1 (within ``tol``)."""
-    return bool(np.allclose(R @ R.T, np.eye(3), atol=tol) and abs(np.linalg.det(R) - 1.0) < tol)
+    # np.allclose(R @ R.T, I, atol=tol) written out (its Python overhead was a tenth of the tracker's time per frame):
+    # |R R^T - I| <= tol + 1e-5 |I| elementwise, False for NaN.
+    R = np.asarray(R, dtype=np.float64)
+    eye = np.eye(3)
+    if not bool(np.all(np.abs(R @ R.T - eye) <= tol + 1e-5 * eye)):
+        return False
+    det = (R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1]) - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
+           + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0]))
+    return bool(abs(det - 1.0) < tol)
 
 
 def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:

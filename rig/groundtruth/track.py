@@ -85,7 +85,7 @@ class TrackConfig:
     model_max_residual: float = field(default=0.12, metadata=positive())
     model_max_std_mm: float = field(default=0.5, metadata=positive())
     model_max_jump_m: float = field(default=0.03, metadata=positive())
-    model_max_turn_deg: float = field(default=8.0, metadata=positive())
+    model_max_turn_deg: float = field(default=20.0, metadata=positive())
 
     def detector(self) -> DetectorConfig:
         return DetectorConfig(refinement=self.refinement, adaptive_win_step=self.adaptive_win_step,
@@ -217,19 +217,21 @@ class BoardTracker:
             return failed
         if self._appearance is None:
             self._appearance = board_appearance(self.board)
-        spin = all(k in self._measured for k, _ in recent[-2:])
-        T_pred, T_before, T_after = predict_pose(recent, self._frame, self._shutter_frames, spin)
+        rated = all(k in self._measured for k, _ in recent[-2:])
+        T_pred, T_before, T_after = predict_pose(recent, self._frame, self._shutter_frames, rated)
         blur = board_motion_px(self.board, self.cam, T_before, T_after)
+        spin = board_spin_rad(T_before, T_after)
         gap = self._frame - recent[-1][0]
         # A stale prediction starts from a softer image (a wider basin); the fit sharpens it as it converges.
         start_defocus = max(self._defocus_px, min(0.5 + 0.5 * gap, 2.0))
         fit = fit_board_pose(gray, self.cam, self.board, self._appearance, T_pred, blur, start_defocus,
-                             FitSettings(), screen=seed is not None)
-        refused = replace(failed, reason="model_fit", fit=fit)
+                             FitSettings(), screen=seed is not None, spin_pred_rad=spin)
         # A prediction that rests on seeds alone is looser: the fit is judged by the image, the gate only
         # catches a fit run away.
         on_seeds = not all(k in self._measured for k, _ in recent[-2:] if k != self._frame)
-        if fit.T_cam_from_board is None or not self._fit_ok(fit, T_pred, gap, 3.0 if on_seeds else 1.0):
+        ok = fit.T_cam_from_board is not None and self._fit_ok(fit, T_pred, gap, 3.0 if on_seeds else 1.0)
+        refused = replace(failed, reason="model_fit", fit=fit)
+        if not ok:
             if (seed is None and fit.T_cam_from_board is not None and fit.inside
                     and np.sum(fit.marker_residual <= 2.0 * self.config.model_max_residual) >= len(self.board.ids) - 1):
                 # Most of the board fits (a hand over one marker): no measurement, but where the board is for the
@@ -237,6 +239,7 @@ class BoardTracker:
                 self._history = [*self._history[-2:], (self._frame, fit.T_cam_from_board)]
             return refused
         T = fit.T_cam_from_board
+        assert T is not None
         T_room_from_board = self.room.T_room_from_cam.compose(T)
         yaw, _, _ = yaw_roll_pitch(T_room_from_board.rotation)
         self._defocus_px = float(np.clip(fit.defocus_px, 0.3, 3.0))
@@ -290,6 +293,12 @@ def board_motion_px(board: MarkerBoard, cam: CameraIntrinsics, T_open: RigidTran
     """-> (2,) px: how far the board's centre moves in the image between two poses (the shutter's blur)."""
     centre = np.array([[*board.centers_m.mean(axis=0), 0.0]])
     return (cam.project(T_close.apply(centre)) - cam.project(T_open.apply(centre)))[0]
+
+
+def board_spin_rad(T_open: RigidTransform, T_close: RigidTransform) -> float:
+    """-> rad: how far the board turns about its own normal between two poses (the shutter's turn)."""
+    w, _ = cv2.Rodrigues(T_open.rotation.T @ T_close.rotation)
+    return float(w[2, 0])
 
 
 def record(track: TrackResult, i: int, m: FrameMeasurement) -> None:
