@@ -52,6 +52,7 @@ def evaluate(session: Path, take: str, config: TrackConfig, out: Path, tag: str 
     clear = np.array([r["board_in_view"] == "1" and not r["hidden_markers"] for r in truth])
     err_mm = 1000.0 * np.linalg.norm(track.position_room_m[:, :2] - xy_true, axis=1)
     measured = track.valid
+    rule = np.asarray(track.rule)
     e = err_mm[measured]
     return {"frames": len(track.valid), "non_occluded": int(clear.sum()), "measured": int(measured.sum()),
             "measured_of_non_occluded": float(np.mean(measured[clear])),
@@ -60,6 +61,10 @@ def evaluate(session: Path, take: str, config: TrackConfig, out: Path, tag: str 
             "max_mm": float(e.max()) if len(e) else float("nan"),
             "median_mm": float(np.median(e)) if len(e) else float("nan"),
             "track_fps": summary.frames / summary.seconds,
+            **{f"{k}_rms_mm": (float(np.sqrt(np.mean(err_mm[measured & (rule == k)] ** 2)))
+                              if np.any(measured & (rule == k)) else float("nan")) for k in ("all", "model")},
+            **{f"{k}_max_mm": (float(err_mm[measured & (rule == k)].max())
+                              if np.any(measured & (rule == k)) else float("nan")) for k in ("all", "model")},
             **{f"rule_{k}": int(v) for k, v in summary.by_rule.items()}}
 
 
@@ -81,7 +86,8 @@ def grid_session(out: Path, name: str, seed: int, speed: float, defocus_px: floa
 def run_grid(args: argparse.Namespace) -> int:
     out = Path(args.out)
     lines = ["| condition | frames (non-occluded) | before: measured | after: measured | after: detected / model "
-             "| after: x-y RMS / max | occluded measured | fps before / after |", "|---|---|---|---|---|---|---|---|"]
+             "| after: x-y RMS / max | detected rows: RMS / max | model rows: RMS / max | occluded measured "
+             "| fps before / after |", "|---|---|---|---|---|---|---|---|---|---|"]
     for i, (label, speed, defocus) in enumerate(GRID):
         if args.cases and i not in args.cases:
             continue
@@ -96,6 +102,8 @@ def run_grid(args: argparse.Namespace) -> int:
                 f"| {100 * after['measured_of_non_occluded']:.1f} % "
                 f"| {after.get('rule_all', 0)} / {after.get('rule_model', 0)} "
                 f"| {after['rms_mm']:.2f} / {after['max_mm']:.2f} mm "
+                f"| {after['all_rms_mm']:.2f} / {after['all_max_mm']:.2f} mm "
+                f"| {after['model_rms_mm']:.2f} / {after['model_max_mm']:.2f} mm "
                 f"| {before['measured_while_occluded']} / {after['measured_while_occluded']} "
                 f"| {before['track_fps']:.1f} / {after['track_fps']:.1f} |")
     print("\n".join(lines))

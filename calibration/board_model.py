@@ -261,9 +261,12 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     image is modelled as ``(g0 + gx x + gy y) * render + offset``; gain and offset are solved in closed form
     at every step. The 9 parameters (pose, blur vector, defocus) are fitted by Levenberg-Marquardt on
     forward-difference derivatives. No fit is made (``inside`` False) when a marker, grown by the blur,
-    leaves the image; nor, with ``screen`` (``T_pred`` measured from this image's other markers), when one
-    marker's residual at ``T_pred`` stands far above the others' (a hand over it): then ``T_cam_from_board``
-    is None and ``marker_residual`` holds those residuals.
+    leaves the image; nor, with ``screen`` (``T_pred`` measured from this image's other markers, or predicted from
+    a frame where one marker was covered), when one marker's residual at ``T_pred`` stands far above the others'
+    (a hand over it): then ``T_cam_from_board`` is None and ``marker_residual`` holds those residuals. The blur
+    is rendered by integrating the board over the shutter (:func:`render_board_moving`) unless
+    ``settings.integrate`` is False (a line kernel per marker). The 10 parameters: pose, blur vector, defocus
+    and the board's turn over the shutter (from ``spin_pred_rad``).
     """
     st = settings or FitSettings()
     H, W = gray.shape[:2]

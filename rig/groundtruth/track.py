@@ -68,6 +68,10 @@ class TrackConfig:
         model_max_std_mm: the board origin's standard error (x-y, from the fit's normal equations) must stay
             below this.
         model_max_jump_m, model_max_turn_deg: the fitted pose must stay this close to the predicted one.
+        model_refine_blur_px: a detected frame whose markers are predicted to smear this far (px, over the shutter)
+            is also fitted by the model, from the detected pose; the fit's pose is taken (rule ``model``) when it
+            passes the gates and lies within ``model_refine_max_jump_m`` of the detection (0, the default: never;
+            a fit per blurred frame costs more CPU than the rest of the tracker on a normal take).
     """
 
     min_markers: int = field(default=0, metadata=non_negative())
@@ -86,6 +90,8 @@ class TrackConfig:
     model_max_std_mm: float = field(default=0.5, metadata=positive())
     model_max_jump_m: float = field(default=0.03, metadata=positive())
     model_max_turn_deg: float = field(default=20.0, metadata=positive())
+    model_refine_blur_px: float = field(default=0.0, metadata=non_negative())
+    model_refine_max_jump_m: float = field(default=0.01, metadata=positive())
 
     def detector(self) -> DetectorConfig:
         return DetectorConfig(refinement=self.refinement, adaptive_win_step=self.adaptive_win_step,
@@ -130,6 +136,8 @@ class BoardTracker:
         self._measured: set[int] = set()
         self._defocus_px = 0.5
         self._appearance: BoardAppearance | None = None
+        # The last frame where one marker alone did not fit (a hand over it): the next frame is screened first.
+        self._covered_frame = -2
         exposure_s = (self.config.exposure_ms / 1000.0 if self.config.exposure_ms is not None
                       else 0.5 * frame_period_s)
         self._shutter_frames = min(exposure_s / frame_period_s, 1.0)
@@ -161,11 +169,46 @@ class BoardTracker:
         empty = FrameMeasurement(found, used, None, None, np.nan, np.nan, np.nan, False, "", "", search)
         m = self._detected(found, used, prior, empty)
         if m.valid or not self.config.model_tracking:
+            if m.valid and self.config.model_tracking and m.rule == "all":
+                m = self._refine(gray, m)
             if m.valid:
                 self._remember(m.T_cam_from_board)
             return m
         seed = self._seed(found, used, prior, m)
         return self._model(gray, m, seed)
+
+    def _refine(self, gray: np.ndarray, m: FrameMeasurement) -> FrameMeasurement:
+        """A detected frame whose markers smear by ``model_refine_blur_px`` or more over the shutter (predicted from
+        the last two measured poses, the board's turn included): the model fitted from the detected pose. Under
+        such blur the detected corners err by millimetres where the fit does not; its pose replaces the detected
+        one (rule ``model``) when it passes the model's gates and lies within ``model_refine_max_jump_m`` of the
+        detection, else the detection stands."""
+        c = self.config
+        recent = [(k, T) for k, T in self._history if k in self._measured and self._frame - k <= 2]
+        if c.model_refine_blur_px <= 0 or len(recent) < 2 or m.T_cam_from_board is None:
+            return m
+        T_det = m.T_cam_from_board
+        _, T_before, T_after = predict_pose(recent, self._frame, self._shutter_frames, True)
+        blur = board_motion_px(self.board, self.cam, T_before, T_after)
+        spin = board_spin_rad(T_before, T_after)
+        corners = m.detections.corners_px.reshape(-1, 2)
+        arm_px = float(np.max(np.hypot(*(corners - corners.mean(axis=0)).T)))
+        if float(np.hypot(*blur)) + abs(spin) * arm_px < c.model_refine_blur_px:
+            return m
+        if self._appearance is None:
+            self._appearance = board_appearance(self.board)
+        fit = fit_board_pose(gray, self.cam, self.board, self._appearance, T_det, blur, self._defocus_px,
+                             FitSettings(), spin_pred_rad=spin)
+        if fit.T_cam_from_board is None or not self._fit_ok(fit, T_det, 0, 1.0):
+            return m
+        T = fit.T_cam_from_board
+        if float(np.linalg.norm(T.translation_m - T_det.translation_m)) > c.model_refine_max_jump_m:
+            return m
+        T_room_from_board = self.room.T_room_from_cam.compose(T)
+        yaw, _, _ = yaw_roll_pitch(T_room_from_board.rotation)
+        self._defocus_px = float(np.clip(fit.defocus_px, 0.3, 3.0))
+        return replace(m, T_cam_from_board=T, position_room_m=T_room_from_board.translation_m, yaw_rad=yaw,
+                       reproj_px=np.nan, ambiguity=np.nan, rule="model", fit=fit)
 
     def _seed(self, found: MarkerDetections, used: np.ndarray, prior: RigidTransform | None,
               m: FrameMeasurement) -> RigidTransform | None:
@@ -225,7 +268,8 @@ class BoardTracker:
         # A stale prediction starts from a softer image (a wider basin); the fit sharpens it as it converges.
         start_defocus = max(self._defocus_px, min(0.5 + 0.5 * gap, 2.0))
         fit = fit_board_pose(gray, self.cam, self.board, self._appearance, T_pred, blur, start_defocus,
-                             FitSettings(), screen=seed is not None, spin_pred_rad=spin)
+                             FitSettings(), screen=seed is not None or self._covered_frame == self._frame - 1,
+                             spin_pred_rad=spin)
         # A prediction that rests on seeds alone is looser: the fit is judged by the image, the gate only
         # catches a fit run away.
         on_seeds = not all(k in self._measured for k, _ in recent[-2:] if k != self._frame)
@@ -237,6 +281,12 @@ class BoardTracker:
                 # Most of the board fits (a hand over one marker): no measurement, but where the board is for the
                 # next frame's prediction.
                 self._history = [*self._history[-2:], (self._frame, fit.T_cam_from_board)]
+                self._covered_frame = self._frame
+            elif fit.T_cam_from_board is None and fit.inside and fit.evaluations == 1:
+                # Screened: at the predicted pose one marker stands far above the rest, as under the hand a frame
+                # ago. Refused after one rendering instead of a whole fit (the costliest part of tracking a normal
+                # take, where a hand stays over the board for many frames).
+                self._covered_frame = self._frame
             return refused
         T = fit.T_cam_from_board
         assert T is not None
