@@ -16,7 +16,7 @@ def cmd_track(args: argparse.Namespace) -> int:
     from rig.groundtruth.track import TrackConfig, run_track
 
     options = {"min_markers": args.min_markers, "max_reproj_px": args.max_reproj_px,
-               "exposure_ms": args.exposure_ms}
+               "exposure_ms": args.exposure_ms, "model_refine_blur_px": args.model_refine_blur_px}
     if args.no_roi:
         options["roi"] = False
     if args.no_model_tracking:
@@ -79,6 +79,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--exposure-ms", type=float,
                    help="the ceiling camera's shutter time, for the motion blur of the model fit (default: with a "
                         "session folder its session.yaml's cameras.ceiling.settings.exposure_ms, else half a frame)")
+    p.add_argument("--model-refine-blur-px", type=float,
+                   help="also fit the model on detected frames whose markers smear at least this far over the shutter "
+                        "(px), taking its pose where it fits (rule model): detected corners err by millimetres under "
+                        "strong blur; costs a fit per such frame (default 0: never)")
     p.add_argument("--allow-truncated", action="store_true",
                    help="track a video that ends before its header's frame count, instead of refusing")
     p.add_argument("--work", help="with a session folder: put the results in WORK/<session>/<take>/ instead of "

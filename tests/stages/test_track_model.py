@@ -57,6 +57,26 @@ def test_model_tracking_measures_blurred_and_defocused_frames(case: str) -> None
     assert {m.reason for m in ms if not m.valid} <= {"model_fit", "no_markers", "too_few_markers", "no_pose", "reproj"}
 
 
+def test_refining_detected_blurred_frames_by_the_model() -> None:
+    """model_refine_blur_px: a detected frame smeared that far is fitted from its detected pose and takes the fit's
+    pose (rule model) when it fits; the rows of other frames and the refusals stay as they were."""
+    scene = rendered(*CASES["running"])
+    tracker = BoardTracker(scene.board, scene.cam, scene.room,
+                           TrackConfig(exposure_ms=scene.exposure_ms, model_refine_blur_px=4.0), 1 / scene.fps)
+    ms = [tracker.measure(frame) for frame in scene.frames]
+    _, plain = tracked("running")
+    refined = [i for i, (a, b) in enumerate(zip(plain, ms, strict=True)) if a.rule == "all" and b.rule == "model"]
+    assert refined, [m.rule for m in ms]
+    for i in refined:
+        assert ms[i].fit is not None and np.isnan(ms[i].reproj_px)
+        assert ms[i].position_room_m is not None and plain[i].position_room_m is not None
+        shift_mm = 1000.0 * np.linalg.norm(ms[i].position_room_m[:2] - plain[i].position_room_m[:2])
+        err_mm = 1000.0 * np.linalg.norm(ms[i].position_room_m[:2] - scene.xy_m[i])
+        assert shift_mm <= 10.0 and err_mm <= 3.0, (i, shift_mm, err_mm)
+    valid = np.array([m.valid for m in ms])
+    assert not valid[scene.covered].any() and not valid[~scene.in_view].any()
+
+
 def test_without_model_tracking_detection_alone_loses_the_running_frames() -> None:
     scene, ms = tracked("running_defocus", model_tracking=False)
     valid = np.array([m.valid for m in ms])

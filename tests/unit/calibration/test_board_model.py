@@ -4,10 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from calibration.board_model import board_appearance, markers_px, project_px, psf_kernel, render_board, window_rays
+from calibration.board_model import (
+    board_appearance,
+    markers_px,
+    project_px,
+    psf_kernel,
+    render_board,
+    render_board_moving,
+    window_rays,
+)
 from calibration.boards import square_board
 from calibration.camera import CameraIntrinsics
-from calibration.room import RigidTransform, rotation_from_rpy
+from calibration.room import RigidTransform, is_rotation, rotation_from_rpy
 
 
 def _camera() -> CameraIntrinsics:
@@ -44,3 +52,39 @@ def test_rendering_puts_the_markers_where_the_camera_projects_them() -> None:
             assert img[y, x] < 0.2
     x, y = np.round(corners.reshape(-1, 2).mean(axis=0)).astype(int)
     assert img[y, x] > 0.95
+
+
+def test_integrated_blur_matches_the_line_kernel_for_a_slide_and_smears_the_far_side_of_a_turn() -> None:
+    """The shutter integrated over instants: still, it is the sharp rendering; sliding, it is the line kernel's smear
+    (up to the lens's distortion over the motion); turning about the board's normal, the markers far from the axis
+    smear, the axis itself does not."""
+    cam, board = _camera(), square_board("DICT_4X4_50", 0.08, 0.2)
+    app = board_appearance(board)
+    T = RigidTransform(rotation_from_rpy(0.02, -0.01, 0.3) @ np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 1.1]))
+    rays = window_rays(cam, 0, 0, 320, 240)
+    still = render_board_moving(app, cam, T, rays, np.zeros(2), 0.0, 0.5, 4, 1)
+    assert np.abs(still - render_board(app, cam, T, rays, np.zeros(2), 0.5, 4, 1)).max() < 1e-3
+    blur = np.array([6.0, -3.0])
+    slide = render_board_moving(app, cam, T, rays, blur, 0.0, 0.5, 4, 12)
+    line = render_board(app, cam, T, rays, blur, 0.5, 8, 12)
+    smear = float(np.abs(slide - still).mean())
+    assert smear > 0.003 and float(np.abs(slide - line).mean()) < 0.1 * smear
+    turn = render_board_moving(app, cam, T, rays, np.zeros(2), 0.1, 0.5, 4, 16)
+    change = np.abs(turn - still)
+    centre = np.round(cam.project(T.apply(np.zeros((1, 3))))[0]).astype(int)
+    corners = markers_px(board, cam, T).reshape(-1, 2)
+    far = np.round(corners[np.argmax(np.hypot(*(corners - centre).T))]).astype(int)
+    assert change[far[1] - 3:far[1] + 4, far[0] - 3:far[0] + 4].max() > 0.1
+    assert change[centre[1] - 3:centre[1] + 4, centre[0] - 3:centre[0] + 4].max() < 0.02
+
+
+def test_is_rotation_agrees_with_its_definition(rng: np.random.Generator) -> None:
+    """The written-out check (speed) gives np.allclose(R R^T, I, atol) and det within tol, NaN included."""
+    def definition(R: np.ndarray, tol: float = 1e-6) -> bool:
+        return bool(np.allclose(R @ R.T, np.eye(3), atol=tol) and abs(np.linalg.det(R) - 1.0) < tol)
+
+    R = rotation_from_rpy(0.3, -0.2, 1.0)
+    cases = [R, -R, np.diag([1.0, 1.0, -1.0]), np.full((3, 3), np.nan), R * (1 + 2e-6)]
+    cases += [R + rng.normal(0.0, s, (3, 3)) for s in (1e-8, 1e-7, 3e-7, 1e-6, 1e-5) for _ in range(100)]
+    got = [is_rotation(c) for c in cases]
+    assert got == [definition(c) for c in cases] and 0 < sum(got) < len(got)
