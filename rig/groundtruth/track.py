@@ -67,6 +67,8 @@ class TrackConfig:
             (a hand over it, the board's edge): the frame is not measured.
         model_max_std_mm: the board origin's standard error (x-y, from the fit's normal equations) must stay
             below this.
+        model_strict_residual, model_strict_std_mm: a fit whose worst marker residual exceeds the first must have an
+            x-y standard error within the second.
         model_max_jump_m, model_max_turn_deg: the fitted pose must stay this close to the predicted one.
         model_refine_blur_px: a detected frame whose markers are predicted to smear this far (px, over the shutter)
             is also fitted by the model, from the detected pose; the fit's pose is taken (rule ``model``) when it
@@ -88,6 +90,8 @@ class TrackConfig:
     model_max_gap: int = field(default=6, metadata=check(lambda v: v >= 1, "an integer >= 1"))
     model_max_residual: float = field(default=0.12, metadata=positive())
     model_max_std_mm: float = field(default=0.5, metadata=positive())
+    model_strict_residual: float = field(default=0.05, metadata=positive())
+    model_strict_std_mm: float = field(default=0.3, metadata=positive())
     model_max_jump_m: float = field(default=0.03, metadata=positive())
     model_max_turn_deg: float = field(default=20.0, metadata=positive())
     model_refine_blur_px: float = field(default=0.0, metadata=non_negative())
@@ -306,8 +310,14 @@ class BoardTracker:
         std_xy_mm = 1000.0 * float(np.sqrt(max(cov_room[0, 0] + cov_room[1, 1], 0.0)))
         jump_m = float(np.linalg.norm(fit.T_cam_from_board.translation_m - T_pred.translation_m))
         turn = rotation_angle_deg(fit.T_cam_from_board.rotation, T_pred.rotation)
+        # A fit that leaves a residual well above the noise (the model not quite the image: a turn or a jerk during
+        # the shutter) is trusted only where its position is tightly determined: the one running-frame fit off by
+        # 4.8 mm left 0.083 with a standard error of 0.49 mm; every fit that left more than 0.05 and was right
+        # had at most 0.3 mm (grid runs of 2026-12-22, seed 0, defocus 1.5 px and running).
+        loose = float(np.max(fit.marker_residual)) > c.model_strict_residual
         ok = (fit.inside and bool(np.all(fit.marker_residual <= c.model_max_residual))
-              and std_xy_mm <= c.model_max_std_mm and np.isfinite(fit.condition) and fit.condition < 1e10
+              and std_xy_mm <= (min(c.model_max_std_mm, c.model_strict_std_mm) if loose else c.model_max_std_mm)
+              and np.isfinite(fit.condition) and fit.condition < 1e10
               and jump_m <= c.model_max_jump_m * max(1.0, gap / 2.0) * looser
               and turn <= c.model_max_turn_deg * max(1.0, gap / 2.0) * looser)
         log.debug("frame %d model fit: residual %s, std %.3f mm, jump %.1f mm, turn %.1f deg, cond %.2g, gap %d -> %s",
