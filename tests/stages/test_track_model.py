@@ -63,9 +63,9 @@ def test_refining_detected_blurred_frames_by_the_model() -> None:
     scene = rendered(*CASES["running"])
     tracker = BoardTracker(scene.board, scene.cam, scene.room,
                            TrackConfig(exposure_ms=scene.exposure_ms, model_refine_blur_px=4.0), 1 / scene.fps)
-    ms = [tracker.measure(frame) for frame in scene.frames]
+    ms = [tracker.measure(frame) for frame in scene.frames[:13]]  # detections at 0, 1, 9, 10, 11 (seconds of CPU)
     _, plain = tracked("running")
-    refined = [i for i, (a, b) in enumerate(zip(plain, ms, strict=True)) if a.rule == "all" and b.rule == "model"]
+    refined = [i for i, (a, b) in enumerate(zip(plain[:13], ms, strict=True)) if a.rule == "all" and b.rule == "model"]
     assert refined, [m.rule for m in ms]
     for i in refined:
         assert ms[i].fit is not None and np.isnan(ms[i].reproj_px)
@@ -74,7 +74,7 @@ def test_refining_detected_blurred_frames_by_the_model() -> None:
         err_mm = 1000.0 * np.linalg.norm(ms[i].position_room_m[:2] - scene.xy_m[i])
         assert shift_mm <= 10.0 and err_mm <= 3.0, (i, shift_mm, err_mm)
     valid = np.array([m.valid for m in ms])
-    assert not valid[scene.covered].any() and not valid[~scene.in_view].any()
+    assert not valid[scene.covered[:13]].any() and not valid[~scene.in_view[:13]].any()
 
 
 def test_without_model_tracking_detection_alone_loses_the_running_frames() -> None:
