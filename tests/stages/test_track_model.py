@@ -69,9 +69,10 @@ def test_refining_detected_blurred_frames_by_the_model() -> None:
     assert refined, [m.rule for m in ms]
     for i in refined:
         assert ms[i].fit is not None and np.isnan(ms[i].reproj_px)
-        assert ms[i].position_room_m is not None and plain[i].position_room_m is not None
-        shift_mm = 1000.0 * np.linalg.norm(ms[i].position_room_m[:2] - plain[i].position_room_m[:2])
-        err_mm = 1000.0 * np.linalg.norm(ms[i].position_room_m[:2] - scene.xy_m[i])
+        p_model, p_detected = ms[i].position_room_m, plain[i].position_room_m
+        assert p_model is not None and p_detected is not None
+        shift_mm = 1000.0 * np.linalg.norm(p_model[:2] - p_detected[:2])
+        err_mm = 1000.0 * np.linalg.norm(p_model[:2] - scene.xy_m[i])
         assert shift_mm <= 10.0 and err_mm <= 3.0, (i, shift_mm, err_mm)
     valid = np.array([m.valid for m in ms])
     assert not valid[scene.covered[:13]].any() and not valid[~scene.in_view[:13]].any()
