@@ -69,6 +69,8 @@ class TrackConfig:
             below this.
         model_strict_residual, model_strict_std_mm: a fit whose worst marker residual exceeds the first must have an
             x-y standard error within the second.
+        model_max_defocus_change_px: once three fits were accepted, a fit's defocus must lie this close to the median
+            of the last five accepted (the lens does not change; a fit that smears itself wider is misaligned).
         model_max_jump_m, model_max_turn_deg: the fitted pose must stay this close to the predicted one.
         model_refine_blur_px: a detected frame whose markers are predicted to smear this far (px, over the shutter)
             is also fitted by the model, from the detected pose; the fit's pose is taken (rule ``model``) when it
@@ -92,6 +94,7 @@ class TrackConfig:
     model_max_std_mm: float = field(default=0.5, metadata=positive())
     model_strict_residual: float = field(default=0.05, metadata=positive())
     model_strict_std_mm: float = field(default=0.3, metadata=positive())
+    model_max_defocus_change_px: float = field(default=0.35, metadata=positive())
     model_max_jump_m: float = field(default=0.03, metadata=positive())
     model_max_turn_deg: float = field(default=20.0, metadata=positive())
     model_refine_blur_px: float = field(default=0.0, metadata=non_negative())
@@ -139,6 +142,8 @@ class BoardTracker:
         self._history: list[tuple[int, RigidTransform]] = []
         self._measured: set[int] = set()
         self._defocus_px = 0.5
+        # The defocus of the last accepted fits: a lens's blur does not jump from frame to frame.
+        self._defocus_seen: list[float] = []
         self._appearance: BoardAppearance | None = None
         # The last frame where one marker alone did not fit (a hand over it): the next frame is screened first.
         self._covered_frame = -2
@@ -211,6 +216,7 @@ class BoardTracker:
         T_room_from_board = self.room.T_room_from_cam.compose(T)
         yaw, _, _ = yaw_roll_pitch(T_room_from_board.rotation)
         self._defocus_px = float(np.clip(fit.defocus_px, 0.3, 3.0))
+        self._defocus_seen = [*self._defocus_seen[-4:], float(fit.defocus_px)]
         return replace(m, T_cam_from_board=T, position_room_m=T_room_from_board.translation_m, yaw_rad=yaw,
                        reproj_px=np.nan, ambiguity=np.nan, rule="model", fit=fit)
 
@@ -297,6 +303,7 @@ class BoardTracker:
         T_room_from_board = self.room.T_room_from_cam.compose(T)
         yaw, _, _ = yaw_roll_pitch(T_room_from_board.rotation)
         self._defocus_px = float(np.clip(fit.defocus_px, 0.3, 3.0))
+        self._defocus_seen = [*self._defocus_seen[-4:], float(fit.defocus_px)]
         self._remember(T)
         return replace(failed, T_cam_from_board=T, position_room_m=T_room_from_board.translation_m, yaw_rad=yaw,
                        reproj_px=np.nan, ambiguity=np.nan, valid=True, rule="model", reason="", fit=fit)
@@ -315,7 +322,11 @@ class BoardTracker:
         # 4.8 mm left 0.083 with a standard error of 0.49 mm; every fit that left more than 0.05 and was right
         # had at most 0.3 mm (grid runs of 2026-12-22, seed 0, defocus 1.5 px and running).
         loose = float(np.max(fit.marker_residual)) > c.model_strict_residual
-        ok = (fit.inside and bool(np.all(fit.marker_residual <= c.model_max_residual))
+        # A fit that grows the defocus well past the last fits' smears the board over a misalignment (running,
+        # seed 1, frame 53: 5.5 mm off at defocus 2.0 px where the lens gave 1.45).
+        defocus_ok = (len(self._defocus_seen) < 3
+                      or abs(fit.defocus_px - float(np.median(self._defocus_seen))) <= c.model_max_defocus_change_px)
+        ok = (fit.inside and defocus_ok and bool(np.all(fit.marker_residual <= c.model_max_residual))
               and std_xy_mm <= (min(c.model_max_std_mm, c.model_strict_std_mm) if loose else c.model_max_std_mm)
               and np.isfinite(fit.condition) and fit.condition < 1e10
               and jump_m <= c.model_max_jump_m * max(1.0, gap / 2.0) * looser
