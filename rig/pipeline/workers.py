@@ -4,6 +4,7 @@ if asked (``--jobs N``), with a failing or dying worker reported per session."""
 from __future__ import annotations
 
 import logging
+import signal
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
@@ -22,6 +23,12 @@ def prepare_all(todo: list[list[TakeRef]], track_config: TrackConfig, size_px: i
     else:
         results = [prepare_session(refs, track_config, size_px, progress, high_precision) for refs in todo]
     return [(o, r) for refs, outs in zip(todo, results, strict=True) for o, r in zip(outs, refs, strict=True)]
+
+
+def _worker_started() -> None:
+    """A worker ends quietly on SIGTERM: the pool terminates its idle workers with it when one of them died, and
+    a forked worker would otherwise run the parent's handler (SIGTERM as Ctrl-C) and print a traceback."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 WORKER_DIED = "worker process died (killed, e.g. by the out-of-memory killer or a signal)"
@@ -53,14 +60,14 @@ def _prepare_in_workers(todo: list[list[TakeRef]], track_config: TrackConfig, si
             except (UserError, OSError) as exc:
                 results[i] = _failed_session(todo[i], error_text(exc))
 
-    with ProcessPoolExecutor(max_workers=min(jobs, len(todo))) as pool:
+    with ProcessPoolExecutor(max_workers=min(jobs, len(todo)), initializer=_worker_started) as pool:
         run(pool, list(range(len(todo))))
     if broken:
         again, broken[:] = list(broken), []
         log.warning("a worker process died: running the %d session(s) it left unfinished again, one per worker",
                     len(again))
         for i in again:
-            with ProcessPoolExecutor(max_workers=1) as pool:
+            with ProcessPoolExecutor(max_workers=1, initializer=_worker_started) as pool:
                 run(pool, [i])
         for i in broken:
             results[i] = _failed_session(todo[i], WORKER_DIED)
