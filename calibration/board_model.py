@@ -26,7 +26,7 @@ import numpy as np
 
 from calibration.boards import MarkerBoard
 from calibration.camera import CameraIntrinsics
-from calibration.room import RigidTransform
+from calibration.room import RigidTransform, rotation_from_rpy
 
 # Parameter units of the fit (so that one unit moves the image by about a tenth of a pixel to a pixel):
 # rotation 10 mrad, translation 1 mm, blur and defocus 1 px.
@@ -165,9 +165,7 @@ def render_board_moving(app: BoardAppearance, cam: CameraIntrinsics, T_cam_from_
     n = max(int(instants), 1)
     acc = np.zeros(rays_xy.shape[:2], np.float32)
     for s in (np.arange(n) + 0.5) / n - 0.5:
-        a = float(s) * float(spin_rad)
-        c, sn = np.cos(a), np.sin(a)
-        Rz = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+        Rz = rotation_from_rpy(0.0, 0.0, float(s) * float(spin_rad))  # the turn about the board's normal so far
         acc += render_reflectance(app, _plane_uv(rays_xy, R @ Rz, t + float(s) * d_m), sigma_tex)
     acc /= n
     kernel = psf_kernel(np.zeros(2), float(np.hypot(defocus_px, PSF_BASE_SIGMA_PX)), radius_px, 1)
