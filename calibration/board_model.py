@@ -2,13 +2,15 @@
 
 Where marker detection fails (motion blur, defocus), the board's appearance is still known exactly: its
 markers from the board YAML, seen through the calibrated camera (with distortion). This module renders
-that appearance in an image window for a board pose, smeared by an analytic point-spread function (a
-straight line of the image motion over the shutter, convolved with a Gaussian for defocus and the pixel's
-area), and fits the 6-DoF pose, the blur vector, the board's turn over the shutter (each marker then has
-its own blur) and the defocus width to the image by direct photometric alignment (Levenberg-Marquardt;
-the pose's derivatives from the rendering's image gradient, the rest by forward differences), with a
-photometric gain (and its linear gradient over the window) and offset solved in closed form at every
-step (variable projection).
+that appearance in an image window for a board pose, integrated over the shutter (the sharp board at
+instants along its sliding and turning motion, averaged) and smoothed by a Gaussian for defocus and the
+pixel's area, and fits the 6-DoF pose, the blur vector, the board's turn over the shutter and the defocus
+width to the image by direct photometric alignment (Levenberg-Marquardt), with a photometric gain (and its
+linear gradient over the window) and offset solved in closed form at every step (variable projection).
+Every derivative comes from the rendering at the current parameters, as in Lucas-Kanade: the pose's from
+the image gradient times each pixel's image motion, the blur's and the turn's from the gradient of the
+instants weighted by their time in the shutter, the defocus's from the same instants under a wider
+Gaussian; so an iteration renders the board once, not once per parameter.
 
 The fit reports what its caller needs to refuse a poor result rather than guess: each marker's
 normalised residual (a hand over a marker shows there), the conditioning of the pose's normal equations
@@ -100,54 +102,65 @@ def window_rays(cam: CameraIntrinsics, x0: int, y0: int, w: int, h: int) -> np.n
 
 def plane_uv(rays_xy: np.ndarray, T_cam_from_board: RigidTransform) -> np.ndarray:
     """(..., 2) normalised rays -> (..., 2) float32 m: where they meet the board plane (w = 0)."""
-    return _plane_uv(rays_xy, T_cam_from_board.rotation, T_cam_from_board.translation_m)
-
-
-def _plane_uv(rays_xy: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    R, t = T_cam_from_board.rotation, T_cam_from_board.translation_m
     H = np.column_stack([R[:, 0], R[:, 1], t])
     out = cv2.perspectiveTransform(rays_xy.reshape(-1, 1, 2), np.linalg.inv(H))
     return out.reshape(rays_xy.shape)
 
 
-def render_reflectance(app: BoardAppearance, uv_m: np.ndarray, sigma_texels: float) -> np.ndarray:
-    """(h, w, 2) m board-plane points -> (h, w) float32 reflectance of the (area-smoothed) board there."""
+def _texel_homography(app: BoardAppearance, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(3, 3): a normalised ray (x, y, 1) -> the texel (column, row) of the map where it meets the board plane of
+    the pose (R, t): the plane's homography followed by the map's own axes (row 0 at v = v1, texel centres)."""
     u0, _, _, v1 = app.extent_m
-    map_x = ((uv_m[..., 0] - u0) * app.px_per_m - 0.5).astype(np.float32)
-    map_y = ((v1 - uv_m[..., 1]) * app.px_per_m - 0.5).astype(np.float32)
-    return cv2.remap(app.blurred(sigma_texels), map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+    s = app.px_per_m
+    to_texels = np.array([[s, 0.0, -u0 * s - 0.5], [0.0, -s, v1 * s - 0.5], [0.0, 0.0, 1.0]])
+    return to_texels @ np.linalg.inv(np.column_stack([R[:, 0], R[:, 1], t]))
+
+
+def _sample_board(app: BoardAppearance, rays_xy: np.ndarray, R: np.ndarray, t: np.ndarray, sigma_texels: float
+                  ) -> np.ndarray:
+    """(h, w, 2) normalised rays -> (h, w) float32 reflectance of the (area-smoothed) board they see at pose (R, t)."""
+    maps = cv2.perspectiveTransform(rays_xy.reshape(-1, 1, 2), _texel_homography(app, R, t)).reshape(rays_xy.shape)
+    return cv2.remap(app.blurred(sigma_texels), maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                      borderValue=1.0)
+
+
+def _texels_per_px(app: BoardAppearance, cam: CameraIntrinsics, T_cam_from_board: RigidTransform) -> float:
+    return app.px_per_m * float(T_cam_from_board.translation_m[2]) / float(cam.K[0, 0])
 
 
 def render_board(app: BoardAppearance, cam: CameraIntrinsics, T_cam_from_board: RigidTransform,
                  rays_xy: np.ndarray, blur_px: np.ndarray, defocus_px: float, radius_px: int, samples: int
                  ) -> np.ndarray:
     """The board's image in a window whose rays are ``rays_xy`` (h, w, 2) -> (h, w) float32 reflectance,
-    blurred along ``blur_px`` over the shutter and by ``defocus_px`` (Gaussian sigma)."""
-    scale = app.px_per_m * float(T_cam_from_board.translation_m[2]) / float(cam.K[0, 0])  # texels per px
-    sharp = render_reflectance(app, plane_uv(rays_xy, T_cam_from_board), AREA_SIGMA_PX * scale)
+    blurred along ``blur_px`` over the shutter (a line kernel) and by ``defocus_px`` (Gaussian sigma)."""
+    sharp = _sample_board(app, rays_xy, T_cam_from_board.rotation, T_cam_from_board.translation_m,
+                          AREA_SIGMA_PX * _texels_per_px(app, cam, T_cam_from_board))
     kernel = psf_kernel(blur_px, float(np.hypot(defocus_px, PSF_BASE_SIGMA_PX)), radius_px, samples)
     return cv2.filter2D(sharp, -1, kernel, borderType=cv2.BORDER_REPLICATE)
 
 
-def render_board_spinning(app: BoardAppearance, cam: CameraIntrinsics, T_cam_from_board: RigidTransform,
-                          rays_xy: np.ndarray, blur_px: np.ndarray, defocus_px: float, radius_px: int, samples: int,
-                          labels: np.ndarray) -> np.ndarray:
-    """As :func:`render_board` but each marker's region (``labels`` (h, w): index of the nearest marker) with its
-    own blur ``blur_px`` (M, 2): a board that turns during the shutter smears its markers differently."""
-    scale = app.px_per_m * float(T_cam_from_board.translation_m[2]) / float(cam.K[0, 0])
-    sharp = render_reflectance(app, plane_uv(rays_xy, T_cam_from_board), AREA_SIGMA_PX * scale)
-    sigma = float(np.hypot(defocus_px, PSF_BASE_SIGMA_PX))
-    out = np.empty_like(sharp)
-    for j, b in enumerate(blur_px):
-        part = cv2.filter2D(sharp, -1, psf_kernel(b, sigma, radius_px, samples), borderType=cv2.BORDER_REPLICATE)
-        out[labels == j] = part[labels == j]
-    return out
+@dataclass(frozen=True)
+class MovingRendering:
+    """The board integrated over the shutter (:func:`render_moving`), (h, w) float32 each.
+
+    Attributes:
+        image: the board's image: the instants averaged, then the defocus.
+        instants_mean: the instants averaged, before the defocus (another defocus needs no new rendering).
+        moment: the instants weighted by their time in the shutter (-1/2 ... 1/2) and averaged, then the defocus.
+            Moving every instant by its time times ``d`` changes ``image`` by ``-grad(moment) . d``: the
+            derivative of the image in the blur and the turn, from one rendering.
+    """
+
+    image: np.ndarray
+    instants_mean: np.ndarray
+    moment: np.ndarray
 
 
-def render_board_moving(app: BoardAppearance, cam: CameraIntrinsics, T_cam_from_board: RigidTransform,
-                        rays_xy: np.ndarray, blur_px: np.ndarray, spin_rad: float, defocus_px: float, radius_px: int,
-                        instants: int) -> np.ndarray:
-    """The board's image integrated over the shutter -> (h, w) float32 reflectance in the window of ``rays_xy``.
+def render_moving(app: BoardAppearance, cam: CameraIntrinsics, T_cam_from_board: RigidTransform,
+                  rays_xy: np.ndarray, blur_px: np.ndarray, spin_rad: float, defocus_px: float, radius_px: int,
+                  instants: int) -> MovingRendering:
+    """The board's image integrated over the shutter in the window of ``rays_xy`` (h, w, 2) -> (h, w) images.
 
     The pose at mid-exposure is ``T_cam_from_board``; over the shutter the board origin moves by ``blur_px`` (2,) in
     the image and the board turns by ``spin_rad`` about its normal, both at a constant rate (centred on
@@ -156,20 +169,38 @@ def render_board_moving(app: BoardAppearance, cam: CameraIntrinsics, T_cam_from_
     Gaussian of ``defocus_px`` (with the pixel's own) within ``radius_px``.
     """
     z = float(T_cam_from_board.translation_m[2])
-    scale = app.px_per_m * z / float(cam.K[0, 0])  # texels per px
-    sigma_tex = AREA_SIGMA_PX * scale
+    sigma_tex = AREA_SIGMA_PX * _texels_per_px(app, cam, T_cam_from_board)
     # The board origin's image motion as a camera-frame translation parallel to the image (distortion neglected:
     # the fit's own blur parameters absorb it).
     d_m = np.array([float(blur_px[0]) * z / float(cam.K[0, 0]), float(blur_px[1]) * z / float(cam.K[1, 1]), 0.0])
     R, t = T_cam_from_board.rotation, T_cam_from_board.translation_m
     n = max(int(instants), 1)
-    acc = np.zeros(rays_xy.shape[:2], np.float32)
+    mean = np.zeros(rays_xy.shape[:2], np.float32)
+    moment = np.zeros_like(mean)
     for s in (np.arange(n) + 0.5) / n - 0.5:
         Rz = rotation_from_rpy(0.0, 0.0, float(s) * float(spin_rad))  # the turn about the board's normal so far
-        acc += render_reflectance(app, _plane_uv(rays_xy, R @ Rz, t + float(s) * d_m), sigma_tex)
-    acc /= n
-    kernel = psf_kernel(np.zeros(2), float(np.hypot(defocus_px, PSF_BASE_SIGMA_PX)), radius_px, 1)
-    return cv2.sepFilter2D(acc, -1, kernel.sum(axis=0), kernel.sum(axis=1), borderType=cv2.BORDER_REPLICATE)
+        b = _sample_board(app, rays_xy, R @ Rz, t + float(s) * d_m, sigma_tex)
+        mean += b
+        if n > 1:
+            moment += np.float32(s) * b
+    mean /= n
+    moment /= n
+    return MovingRendering(defocused(mean, defocus_px, radius_px), mean, defocused(moment, defocus_px, radius_px))
+
+
+def render_board_moving(app: BoardAppearance, cam: CameraIntrinsics, T_cam_from_board: RigidTransform,
+                        rays_xy: np.ndarray, blur_px: np.ndarray, spin_rad: float, defocus_px: float, radius_px: int,
+                        instants: int) -> np.ndarray:
+    """The board's image integrated over the shutter -> (h, w) float32 reflectance (:func:`render_moving`)."""
+    return render_moving(app, cam, T_cam_from_board, rays_xy, blur_px, spin_rad, defocus_px, radius_px,
+                         instants).image
+
+
+def defocused(image: np.ndarray, defocus_px: float, radius_px: int) -> np.ndarray:
+    """(h, w) float32 -> the same smoothed by the lens's Gaussian of ``defocus_px`` and the pixel's own
+    (:data:`PSF_BASE_SIGMA_PX`), truncated at ``radius_px``."""
+    g = psf_kernel(np.zeros(2), float(np.hypot(defocus_px, PSF_BASE_SIGMA_PX)), radius_px, 1).sum(axis=0)
+    return cv2.sepFilter2D(image, -1, g, g, borderType=cv2.BORDER_REPLICATE)
 
 
 @dataclass(frozen=True)
@@ -181,7 +212,6 @@ class FitSettings:
     max_iterations: int = 10
     step_tol: float = 0.05
     covered_residual: float = 0.2
-    integrate: bool = True
     pose_first_iterations: int = 2
 
 
@@ -257,49 +287,37 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     Only a window round the predicted board is rendered and fitted: the pixels whose rays meet the board's
     marker area under the predicted pose (fixed during the fit), with a border as wide as the blur. The
     image is modelled as ``(g0 + gx x + gy y) * render + offset``; gain and offset are solved in closed form
-    at every step. The 9 parameters (pose, blur vector, defocus) are fitted by Levenberg-Marquardt on
-    forward-difference derivatives. No fit is made (``inside`` False) when a marker, grown by the blur,
+    at every step. The 10 parameters (pose, blur vector, defocus and the board's turn over the shutter, from
+    ``spin_pred_rad``) are fitted by Levenberg-Marquardt; the blur is rendered by integrating the board over the
+    shutter (:func:`render_moving`). No fit is made (``inside`` False) when a marker, grown by the blur,
     leaves the image; nor, with ``screen`` (``T_pred`` measured from this image's other markers, or predicted from
     a frame where one marker was covered), when one marker's residual at ``T_pred`` stands far above the others'
-    (a hand over it): then ``T_cam_from_board`` is None and ``marker_residual`` holds those residuals. The blur
-    is rendered by integrating the board over the shutter (:func:`render_board_moving`) unless
-    ``settings.integrate`` is False (a line kernel per marker). The 10 parameters: pose, blur vector, defocus
-    and the board's turn over the shutter (from ``spin_pred_rad``).
+    (a hand over it): then ``T_cam_from_board`` is None and ``marker_residual`` holds those residuals.
     """
     st = settings or FitSettings()
     H, W = gray.shape[:2]
     blur0 = np.asarray(blur_pred_px, np.float64).reshape(2)
     blur_len = float(np.hypot(*blur0))
     max_defocus = float(min(st.max_defocus_px, max(2.0 * defocus_pred_px, 2.0)))
-    # The kernel's reach is fixed for the fit (a smooth cost): room for the blur to grow by a third and for the
-    # widest defocus allowed.
     corners = markers_px(board, cam, T_pred)
     centres0 = corners.mean(axis=1)  # (M, 2) px
     arm = centres0 - centres0.mean(axis=0)
     spin_px = _MAX_SPIN_RAD * float(np.max(np.hypot(arm[:, 0], arm[:, 1])))  # the most a turn adds to a marker's blur
-    if st.integrate:
-        # The smear is rendered by instants along the motion, no more than a pixel apart at the most-moving marker;
-        # the kernel holds only the defocus.
-        radius = int(np.ceil(3.0 * np.hypot(max_defocus, PSF_BASE_SIGMA_PX))) + 1
-        samples = int(np.ceil(1.33 * blur_len + spin_px)) + 2
-    else:
-        radius = int(np.ceil(0.5 * (1.33 * blur_len + spin_px) + 3.0 * np.hypot(max_defocus, PSF_BASE_SIGMA_PX))) + 1
-        samples = int(np.ceil(2.0 * (1.33 * blur_len + spin_px))) + 3
+    # The kernel's reach and the instants are fixed for the fit (a smooth cost): room for the widest defocus
+    # allowed, and instants no more than a pixel apart at the most-moving marker with the blur grown by a third.
+    radius = int(np.ceil(3.0 * np.hypot(max_defocus, PSF_BASE_SIGMA_PX))) + 1
+    samples = int(np.ceil(1.33 * blur_len + spin_px)) + 2
     reach = 0.5 * blur_len + 2.0 * max(defocus_pred_px, 1.0)
     none = ModelFit(None, blur0, defocus_pred_px, np.full(len(board.ids), np.inf), np.inf, np.inf,
                     np.full((3, 3), np.inf), 0, 0, False)
     if not _inside(corners, W, H, reach):
         return none
-    pad = st.pad_px + radius + int(np.ceil(0.5 * blur_len)) + (int(np.ceil(0.5 * (1.33 * blur_len + spin_px)))
-                                                                if st.integrate else 0)
+    pad = st.pad_px + radius + int(np.ceil(0.5 * blur_len)) + int(np.ceil(0.5 * (1.33 * blur_len + spin_px)))
     lo = np.floor(corners.reshape(-1, 2).min(axis=0)).astype(int) - pad
     hi = np.ceil(corners.reshape(-1, 2).max(axis=0)).astype(int) + pad + 1
     x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
     x1, y1 = min(int(hi[0]), W), min(int(hi[1]), H)
     rays = window_rays(cam, x0, y0, x1 - x0, y1 - y0)
-    gy_, gx_ = np.mgrid[y0:y1, x0:x1]
-    d2 = (gx_[None] - centres0[:, 0, None, None]) ** 2 + (gy_[None] - centres0[:, 1, None, None]) ** 2
-    labels = np.argmin(d2, axis=0)  # each pixel's nearest marker, for its own blur
     u0, u1, v0, v1 = board.extent_m(0.0)
     uv_pred = plane_uv(rays, T_pred)
     on_board = (uv_pred[..., 0] >= u0) & (uv_pred[..., 0] <= u1) & (uv_pred[..., 1] >= v0) & (uv_pred[..., 1] <= v1)
@@ -314,51 +332,62 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     def unpack(p: np.ndarray) -> tuple[RigidTransform, np.ndarray, float]:
         return _pose(r_pred + _ROT_UNIT_RAD * p[:3], t_pred + _T_UNIT_M * p[3:6]), blur0 + p[6:8], float(p[8])
 
-    def marker_blurs(p: np.ndarray) -> np.ndarray:
-        """(M, 2) px: each marker's blur, the board's plus its turn (p[9], in 10 mrad over the shutter)."""
-        spin = _ROT_UNIT_RAD * p[9]
-        return (blur0 + p[6:8])[None, :] + spin * np.column_stack([-arm[:, 1], arm[:, 0]])
-
+    # The board points under the window's pixels (at the predicted pose; their motion with the parameters is what
+    # the derivatives need, and that changes little since the prediction).
     board_pts = np.column_stack([uv_pred[rows, cols].astype(np.float64), np.zeros(len(rows))])
 
-    def model(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """-> (residual (n,), gain and offset (4,), the rendered window (h, w))."""
-        T, _, defocus = unpack(p)
-        if st.integrate:
-            full = render_board_moving(app, cam, T, rays, blur0 + p[6:8], _ROT_UNIT_RAD * p[9], defocus, radius,
-                                       samples)
-        else:
-            full = render_board_spinning(app, cam, T, rays, marker_blurs(p), defocus, radius, samples, labels)
-        img = full[rows, cols].astype(np.float64)
+    def photometric(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(h, w) rendering -> (residual (n,), gain and offset (4,)) with the gain and offset fitted to it."""
+        img = image[rows, cols].astype(np.float64)
         A = np.column_stack([A_gain * img[:, None], np.ones(len(img))])
         coef = np.linalg.solve(A.T @ A + 1e-9 * np.eye(4), A.T @ observed)
-        return observed - A @ coef, coef, full
+        return observed - A @ coef, coef
 
-    def jacobian(p: np.ndarray, r: np.ndarray, coef: np.ndarray, full: np.ndarray, pose_only: bool = False
+    def model(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, MovingRendering]:
+        """-> (residual (n,), gain and offset (4,), the rendering)."""
+        T, blur, defocus = unpack(p)
+        rendering = render_moving(app, cam, T, rays, blur, _ROT_UNIT_RAD * p[9], defocus, radius, samples)
+        return *photometric(rendering.image), rendering
+
+    def image_motion(grad: np.ndarray, X: np.ndarray, x_now: np.ndarray, X_moved: np.ndarray) -> np.ndarray:
+        """(n,) the derivative of the residual for board points moving from ``X`` to ``X_moved`` (camera frame) per
+        ``_DIFF_STEP``: the image moving by dx renders B(x - dx), so the residual I - gain B changes by
+        +gain grad(B) . dx (``grad`` holds gain grad(B) at the pixels, (n, 2))."""
+        dx = project_px(cam, X_moved) - x_now
+        return (grad[:, 0] * dx[:, 0] + grad[:, 1] * dx[:, 1]) / _DIFF_STEP
+
+    def gradient(image: np.ndarray, gain: np.ndarray) -> np.ndarray:
+        """(h, w) -> (n, 2) gain times the image's x and y derivatives at the fitted pixels."""
+        return image_gradient(image)[rows, cols].astype(np.float64) * gain[:, None]
+
+    def jacobian(p: np.ndarray, r: np.ndarray, coef: np.ndarray, rendering: MovingRendering, pose_only: bool = False
                  ) -> np.ndarray:
-        """(n, 9) derivatives of the residual. Pose: the rendered image's gradient times each pixel's image motion
-        (the blurred board moves rigidly with a small change of pose, as in Lucas-Kanade); the blur's and the
-        defocus's by forward differences of the rendering."""
-        T, _, _ = unpack(p)
-        grads = np.gradient(full.astype(np.float64))
-        gy, gx = np.asarray(grads[0]), np.asarray(grads[1])
+        """(n, 10) derivatives of the residual, all from the rendering at ``p`` (Lucas-Kanade: the blurred board moves
+        rigidly with a small change of pose). Pose: the rendering's image gradient times each pixel's image motion.
+        Blur and turn: each instant moves by its time in the shutter times the motion, so the moment image's gradient
+        takes the rendering's place. Defocus: the same instants under a wider Gaussian (a forward difference)."""
+        T, _, defocus = unpack(p)
         gain: np.ndarray = A_gain @ coef[:3]
-        grad = np.column_stack([gx[rows, cols], gy[rows, cols]]) * gain[:, None]
-        # The board points under these pixels, for the pose at p (the window's pixels see the same board points
-        # up to the small change since the prediction: their motion is what matters).
-        x_now = project_px(cam, T.apply(board_pts))
+        grad = gradient(rendering.image, gain)
+        X = T.apply(board_pts)
+        x_now = project_px(cam, X)
         out = np.zeros((len(r), _N_PARAMS))
         for i in range(6):
             q = p.copy()
             q[i] += _DIFF_STEP
-            # The image moving by dx renders B(x - dx): the residual I - gain B changes by +gain grad(B) . dx.
-            dx = project_px(cam, unpack(q)[0].apply(board_pts)) - x_now
-            out[:, i] = (grad[:, 0] * dx[:, 0] + grad[:, 1] * dx[:, 1]) / _DIFF_STEP
-        for i in range(6, 6 if pose_only else _N_PARAMS):
-            h = _DIFF_STEP if p[i] + _DIFF_STEP <= upper[i] else -_DIFF_STEP
-            q = p.copy()
-            q[i] += h
-            out[:, i] = (model(q)[0] - r) / h
+            out[:, i] = image_motion(grad, X, x_now, unpack(q)[0].apply(board_pts))
+        if pose_only:
+            return out
+        grad_moment = gradient(rendering.moment, gain)
+        z = float(T.translation_m[2])
+        for k in range(2):  # the blur moves the board origin by a camera-frame translation parallel to the image
+            dX = np.zeros(3)
+            dX[k] = _DIFF_STEP * z / float(cam.K[k, k])
+            out[:, 6 + k] = image_motion(grad_moment, X, x_now, X + dX)
+        R_turn = T.rotation @ rotation_from_rpy(0.0, 0.0, _ROT_UNIT_RAD * _DIFF_STEP)
+        out[:, 9] = image_motion(grad_moment, X, x_now, board_pts @ R_turn.T + T.translation_m)
+        h = _DIFF_STEP if p[8] + _DIFF_STEP <= upper[8] else -_DIFF_STEP
+        out[:, 8] = (photometric(defocused(rendering.instants_mean, defocus + h, radius))[0] - r) / h
         return out
 
     h = board.half_m
@@ -383,7 +412,7 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     p = np.zeros(_N_PARAMS)
     p[8] = float(np.clip(defocus_pred_px, 0.0, max_defocus))
     p[9] = float(np.clip(spin_pred_rad / _ROT_UNIT_RAD, lower[9], upper[9]))
-    r, coef, full = model(p)
+    r, coef, rendering = model(p)
     if screen:
         # One marker far worse than the rest at a pose the other markers were detected at: it is covered. No fit.
         res0 = marker_residuals(T_pred, r, max(abs(float(np.mean(A_gain @ coef[:3]))), 1e-6))
@@ -398,26 +427,29 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
         # The first iterations move the pose alone: from a start a few pixels or degrees off, a free blur and
         # defocus would smear the board over the misalignment instead of moving it.
         pose_only = it < st.pose_first_iterations
-        J = jacobian(p, r, coef, full, pose_only)
-        evaluations += 0 if pose_only else _N_PARAMS - 6
+        J = jacobian(p, r, coef, rendering, pose_only)
         JtJ, g = J.T @ J, J.T @ r
         if pose_only:
             JtJ[6:, :] = 0.0
             JtJ[:, 6:] = 0.0
             JtJ[6:, 6:] = np.eye(_N_PARAMS - 6)
             g[6:] = 0.0
-        improved = False
+        improved, taken = False, 0.0
         for _ in range(6):
             step = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-9), -g)
             q = np.clip(p + step, lower, upper)
+            if not pose_only and float(np.max(np.abs(q - p))) < st.step_tol:
+                break  # converged: a step this small is not worth a rendering (nor, refused, five more)
             rq, cq, fq = model(q)
             evaluations += 1
             if _sq(rq) < cost:
-                p, r, coef, full, cost, improved = q, rq, cq, fq, _sq(rq), True
+                # The step as taken: a parameter held at its bound (the defocus at 0) asks for more every time.
+                taken = float(np.max(np.abs(q - p)))
+                p, r, coef, rendering, cost, improved = q, rq, cq, fq, _sq(rq), True
                 lam = max(lam / 3.0, 1e-7)
                 break
             lam *= 4.0
-        if (not improved or float(np.max(np.abs(step))) < st.step_tol) and not pose_only:
+        if (not improved or taken < st.step_tol) and not pose_only:
             break
     T, blur, defocus = unpack(p)
     gain = float(np.mean(A_gain @ coef[:3]))
@@ -439,6 +471,19 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     all_in = _inside(markers_px(board, cam, T), W, H, 0.5 * float(np.hypot(*blur)) + 2.0 * defocus)
     return ModelFit(T, blur, defocus, per_marker, float(np.sqrt(cost / n)) / contrast, cond, cov_m2, n,
                     evaluations, all_in)
+
+
+#: A fourth-order central difference: the two-point one (np.gradient's) reads the slope of edges as sharp as the
+#: rendering's (a Gaussian of 0.57 px) 15-30 % low, and the fit's steps then over- and undershoot in turn.
+_DERIVATIVE = np.array([1.0, -8.0, 0.0, 8.0, -1.0], np.float32) / 12.0
+_SMOOTH = np.array([0.0, 0.0, 1.0, 0.0, 0.0], np.float32)
+
+
+def image_gradient(image: np.ndarray) -> np.ndarray:
+    """(h, w) float32 -> (h, w, 2) float32: its x and y derivatives (per px)."""
+    gx = cv2.sepFilter2D(image, cv2.CV_32F, _DERIVATIVE, _SMOOTH, borderType=cv2.BORDER_REPLICATE)
+    gy = cv2.sepFilter2D(image, cv2.CV_32F, _SMOOTH, _DERIVATIVE, borderType=cv2.BORDER_REPLICATE)
+    return np.dstack([gx, gy])
 
 
 def _sq(v: np.ndarray) -> float:
