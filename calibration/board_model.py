@@ -100,6 +100,30 @@ def window_rays(cam: CameraIntrinsics, x0: int, y0: int, w: int, h: int) -> np.n
     return rays.reshape(h, w, 2).astype(np.float32)
 
 
+class PixelRays:
+    """A camera's pixel rays (:func:`window_rays`), computed once per tile of the image as windows ask for them:
+    a take's fits mostly fall where the last ones did, and undistorting a window's pixels costs as much as a
+    third of a fit."""
+
+    def __init__(self, cam: CameraIntrinsics, tile_px: int = 64) -> None:
+        self.cam, self.tile = cam, int(tile_px)
+        w, h = cam.size
+        self._rays = np.zeros((h, w, 2), np.float32)
+        self._done = np.zeros((-(-h // self.tile), -(-w // self.tile)), bool)
+
+    def window(self, x0: int, y0: int, w: int, h: int) -> np.ndarray:
+        """Pixel window (x0, y0, w, h) inside the image -> (h, w, 2) float32 rays (the same as :func:`window_rays`)."""
+        t = self.tile
+        W, H = self.cam.size
+        for ty in range(y0 // t, (y0 + h - 1) // t + 1):
+            for tx in range(x0 // t, (x0 + w - 1) // t + 1):
+                if not self._done[ty, tx]:
+                    tw, th = min(t, W - tx * t), min(t, H - ty * t)
+                    self._rays[ty * t:ty * t + th, tx * t:tx * t + tw] = window_rays(self.cam, tx * t, ty * t, tw, th)
+                    self._done[ty, tx] = True
+        return self._rays[y0:y0 + h, x0:x0 + w]
+
+
 def plane_uv(rays_xy: np.ndarray, T_cam_from_board: RigidTransform) -> np.ndarray:
     """(..., 2) normalised rays -> (..., 2) float32 m: where they meet the board plane (w = 0)."""
     R, t = T_cam_from_board.rotation, T_cam_from_board.translation_m
@@ -281,7 +305,8 @@ def _gain_basis(mask_xy: np.ndarray) -> np.ndarray:
 
 def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, app: BoardAppearance,
                    T_pred: RigidTransform, blur_pred_px: np.ndarray, defocus_pred_px: float = 0.5,
-                   settings: FitSettings | None = None, screen: bool = False, spin_pred_rad: float = 0.0) -> ModelFit:
+                   settings: FitSettings | None = None, screen: bool = False, spin_pred_rad: float = 0.0,
+                   pixel_rays: PixelRays | None = None) -> ModelFit:
     """(H, W) grey image, a predicted pose and blur -> the pose fitted by photometric alignment.
 
     Only a window round the predicted board is rendered and fitted: the pixels whose rays meet the board's
@@ -293,6 +318,7 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     leaves the image; nor, with ``screen`` (``T_pred`` measured from this image's other markers, or predicted from
     a frame where one marker was covered), when one marker's residual at ``T_pred`` stands far above the others'
     (a hand over it): then ``T_cam_from_board`` is None and ``marker_residual`` holds those residuals.
+    ``pixel_rays``: the camera's rays, kept from fit to fit (computed for the window when not given).
     """
     st = settings or FitSettings()
     H, W = gray.shape[:2]
@@ -317,7 +343,8 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     hi = np.ceil(corners.reshape(-1, 2).max(axis=0)).astype(int) + pad + 1
     x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
     x1, y1 = min(int(hi[0]), W), min(int(hi[1]), H)
-    rays = window_rays(cam, x0, y0, x1 - x0, y1 - y0)
+    rays = (pixel_rays.window(x0, y0, x1 - x0, y1 - y0) if pixel_rays is not None
+            else window_rays(cam, x0, y0, x1 - x0, y1 - y0))
     u0, u1, v0, v1 = board.extent_m(0.0)
     uv_pred = plane_uv(rays, T_pred)
     on_board = (uv_pred[..., 0] >= u0) & (uv_pred[..., 0] <= u1) & (uv_pred[..., 1] >= v0) & (uv_pred[..., 1] <= v1)

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from calibration.board_model import BoardAppearance, FitSettings, ModelFit, board_appearance, fit_board_pose
+from calibration.board_model import BoardAppearance, FitSettings, ModelFit, PixelRays, board_appearance, fit_board_pose
 from calibration.boards import MarkerBoard, load_board
 from calibration.camera import CameraIntrinsics, load_camera_info
 from calibration.detect import DetectorConfig, MarkerDetections, MarkerDetector
@@ -144,12 +144,23 @@ class BoardTracker:
         self._defocus_px = 0.5
         # The defocus of the last accepted fits: a lens's blur does not jump from frame to frame.
         self._defocus_seen: list[float] = []
-        self._appearance: BoardAppearance | None = None
+        self._appearance: BoardAppearance | None = None  # the model's inputs, made at the first fit
+        self._rays: PixelRays | None = None
         # The last frame where one marker alone did not fit (a hand over it): the next frame is screened first.
         self._covered_frame = -2
         exposure_s = (self.config.exposure_ms / 1000.0 if self.config.exposure_ms is not None
                       else 0.5 * frame_period_s)
         self._shutter_frames = min(exposure_s / frame_period_s, 1.0)
+
+    def _board_appearance(self) -> BoardAppearance:
+        if self._appearance is None:
+            self._appearance = board_appearance(self.board)
+        return self._appearance
+
+    def _pixel_rays(self) -> PixelRays:
+        if self._rays is None:
+            self._rays = PixelRays(self.cam)
+        return self._rays
 
     def _prior(self) -> RigidTransform | None:
         if self._last is None or self._frame - self._last[0] > self.config.prior_frames:
@@ -204,10 +215,8 @@ class BoardTracker:
         arm_px = float(np.max(np.hypot(*(corners - corners.mean(axis=0)).T)))
         if float(np.hypot(*blur)) + abs(spin) * arm_px < c.model_refine_blur_px:
             return m
-        if self._appearance is None:
-            self._appearance = board_appearance(self.board)
-        fit = fit_board_pose(gray, self.cam, self.board, self._appearance, T_det, blur, self._defocus_px,
-                             FitSettings(), spin_pred_rad=spin)
+        fit = fit_board_pose(gray, self.cam, self.board, self._board_appearance(), T_det, blur, self._defocus_px,
+                             FitSettings(), spin_pred_rad=spin, pixel_rays=self._pixel_rays())
         if fit.T_cam_from_board is None or not self._fit_ok(fit, T_det, 0, 1.0):
             return m
         T = fit.T_cam_from_board
@@ -268,8 +277,6 @@ class BoardTracker:
             self._history = [*self._history[-2:], (self._frame, seed)]
         if not recent or self._frame - recent[-1][0] > self.config.model_max_gap:
             return failed
-        if self._appearance is None:
-            self._appearance = board_appearance(self.board)
         rated = all(k in self._measured for k, _ in recent[-2:])
         T_pred, T_before, T_after = predict_pose(recent, self._frame, self._shutter_frames, rated)
         blur = board_motion_px(self.board, self.cam, T_before, T_after)
@@ -277,9 +284,9 @@ class BoardTracker:
         gap = self._frame - recent[-1][0]
         # A stale prediction starts from a softer image (a wider basin); the fit sharpens it as it converges.
         start_defocus = max(self._defocus_px, min(0.5 + 0.5 * gap, 2.0))
-        fit = fit_board_pose(gray, self.cam, self.board, self._appearance, T_pred, blur, start_defocus,
+        fit = fit_board_pose(gray, self.cam, self.board, self._board_appearance(), T_pred, blur, start_defocus,
                              FitSettings(), screen=seed is not None or self._covered_frame == self._frame - 1,
-                             spin_pred_rad=spin)
+                             spin_pred_rad=spin, pixel_rays=self._pixel_rays())
         # A prediction that rests on seeds alone is looser: the fit is judged by the image, the gate only
         # catches a fit run away.
         on_seeds = not all(k in self._measured for k, _ in recent[-2:] if k != self._frame)

@@ -5,12 +5,15 @@ from __future__ import annotations
 import numpy as np
 
 from calibration.board_model import (
+    PixelRays,
     board_appearance,
+    image_gradient,
     markers_px,
     project_px,
     psf_kernel,
     render_board,
     render_board_moving,
+    render_moving,
     window_rays,
 )
 from calibration.boards import square_board
@@ -88,3 +91,40 @@ def test_is_rotation_agrees_with_its_definition(rng: np.random.Generator) -> Non
     cases += [R + rng.normal(0.0, s, (3, 3)) for s in (1e-8, 1e-7, 3e-7, 1e-6, 1e-5) for _ in range(100)]
     got = [is_rotation(c) for c in cases]
     assert got == [definition(c) for c in cases] and 0 < sum(got) < len(got)
+
+
+def test_pixel_rays_kept_by_tile_are_the_window_rays() -> None:
+    cam = _camera()
+    rays = PixelRays(cam, tile_px=64)
+    for x0, y0, w, h in ((0, 0, 40, 30), (50, 20, 100, 90), (250, 200, 70, 40), (0, 0, 320, 240), (63, 63, 2, 2)):
+        assert np.array_equal(rays.window(x0, y0, w, h), window_rays(cam, x0, y0, w, h)), (x0, y0, w, h)
+
+
+def test_image_derivative_reads_sharp_slopes() -> None:
+    """The fourth-order difference on a ramp is exact and on a sinusoid of 5 px within 10 % (the two-point one
+    reads it 24 % low)."""
+    ys, xs = np.mgrid[0:40, 0:50].astype(np.float32)
+    g = image_gradient(0.3 * xs - 0.2 * ys)
+    assert np.allclose(g[5:-5, 5:-5, 0], 0.3, atol=1e-5) and np.allclose(g[5:-5, 5:-5, 1], -0.2, atol=1e-5)
+    w = 2 * np.pi / 5
+    g = image_gradient(np.sin(w * xs).astype(np.float32))[5:-5, 5:-5, 0]
+    assert abs(float(np.abs(g).max()) / w - 1.0) < 0.1
+
+
+def test_moment_image_gives_the_rendering_derivative_in_the_blur() -> None:
+    """Sliding every instant by its time in the shutter: the rendering changes by minus the moment image's gradient
+    along the change of blur (what the fit uses instead of rendering once more per blur parameter)."""
+    cam, board = _camera(), square_board("DICT_4X4_50", 0.08, 0.2)
+    app = board_appearance(board)
+    T = RigidTransform(rotation_from_rpy(0.02, -0.01, 0.3) @ np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 1.1]))
+    rays = window_rays(cam, 0, 0, 320, 240)
+    blur, step = np.array([6.0, -3.0]), 0.1
+    base = render_moving(app, cam, T, rays, blur, 0.05, 0.5, 4, 16)
+    for k in range(2):
+        moved = render_moving(app, cam, T, rays, blur + step * np.eye(2)[k], 0.05, 0.5, 4, 16).image
+        numeric = ((moved - base.image) / step).ravel()
+        predicted = -image_gradient(base.moment)[..., k].ravel()
+        on = np.abs(numeric) > 1e-3
+        assert on.sum() > 500
+        scale = float(predicted[on] @ numeric[on] / (predicted[on] @ predicted[on]))
+        assert abs(scale - 1.0) < 0.1 and float(np.corrcoef(predicted[on], numeric[on])[0, 1]) > 0.95, (k, scale)
