@@ -30,6 +30,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from calibration.board_model import BoardAppearance, FitSettings, ModelFit, PixelRays, board_appearance, fit_board_pose
@@ -496,8 +497,9 @@ def run_track(video: Path, intrinsics_path: Path, room_path: Path, board_path: P
     expected, fps = check_inputs(video, cam, intrinsics_path)
     tracker = BoardTracker(board, cam, room, config, frame_period_s=1.0 / fps)
     t0 = time.perf_counter()
-    track = track_frames(decoded_frames(video, buffer=16), tracker, expected, progress=progress, desc=video.name,
-                         also=also)
+    with threadpool_limits(limits=1, user_api="blas"):  # beside the decode's threads (as in rig.pipeline.takes)
+        track = track_frames(decoded_frames(video, buffer=16), tracker, expected, progress=progress,
+                             desc=video.name, also=also)
     seconds = time.perf_counter() - t0
     if len(track) == 0:
         raise MediaError(f"{video}: no frame could be decoded")

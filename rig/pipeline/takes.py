@@ -12,6 +12,8 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from threadpoolctl import threadpool_limits
+
 from nlos_core.errors import ConfigError, MediaError, UserError, os_error_text
 from rig.groundtruth.track import TrackConfig
 from rig.media.video import decodes_stopped_on_error
@@ -104,6 +106,17 @@ def prepare_take(ref: TakeRef, *, track_config: TrackConfig, size_px: int, progr
 
     ``size_px`` and ``high_precision`` are the packaging's (:class:`~rig.package.take.PackageConfig`): the wall
     pass keeps the frames as its clips store them."""
+    # The passes run side by side in threads of their own while FFmpeg decodes in its own; OpenBLAS's pool on top
+    # of them (numpy's, scipy's and OpenCV's copies) spins on the model fit's tall products and takes its core
+    # from the decode (benchmarks/README.md, issue 18). One BLAS thread each, for this take only.
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _prepare_take(ref, track_config, size_px, progress, stages, plot, max_drift_ppm, raise_errors,
+                             allow_truncated, high_precision)
+
+
+def _prepare_take(ref: TakeRef, track_config: TrackConfig, size_px: int, progress: bool, stages: Sequence[str],
+                  plot: bool, max_drift_ppm: float, raise_errors: bool, allow_truncated: bool, high_precision: bool
+                  ) -> TakeOutcome:
     out = TakeOutcome(str(ref.layout.session), ref.take.name, paths=ref.paths)
     context = f"{ref.label}: "
     builders: dict[str, Callable[[], Stage]] = {

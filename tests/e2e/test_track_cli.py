@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from threadpoolctl import threadpool_info
 
 from rig.cli import main
 from rig.groundtruth.io import load_track_csv, read_track_h5
@@ -20,8 +21,21 @@ from tests.conftest import load_truth, track_args
 def test_fewer_markers_accepted_on_request_and_labelled(example_session: Path, tmp_path: Path) -> None:
     cal = example_session / "calibration"
     out = tmp_path / "partial.csv"
+
+    def blas_threads() -> set[int]:
+        return {int(i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"}
+
+    before, during = blas_threads(), set[int]()
+
+    def look(frame: np.ndarray) -> None:
+        if not during:
+            during.update(blas_threads())
+
     summary = run_track(example_session / "raw" / "take01" / "ceiling.avi", cal / "ceiling_camera_info.yaml",
-                        cal / "room.yaml", cal / "head_board.yaml", out, config=TrackConfig(min_markers=3), plot=False)
+                        cal / "room.yaml", cal / "head_board.yaml", out, config=TrackConfig(min_markers=3), plot=False,
+                        also=look)
+    # BLAS keeps to one thread beside the decode's while tracking (benchmarks/README.md), and is given back after.
+    assert during == {1} and blas_threads() == before
     truth, track = load_truth(example_session), load_track_csv(out)
     partial = track.rule == "partial"
     assert summary.by_rule["partial"] == partial.sum() > 0
