@@ -2,12 +2,13 @@
 
     python benchmarks/track_accuracy.py [--out /tmp/bench_track] [--width 1920 --height 1080] [--walk-s 12]
         [--seeds 0 1 2] [--lossy] [--reuse]
-    python benchmarks/track_accuracy.py --grid [--seeds 0] [--walk-s 4] ...
+    python benchmarks/track_accuracy.py --grid [--seeds 0] [--walk-s 4] [--cases 1 4] [--free-walker] ...
 
 ``--grid``: the hard cases of issue 19 (subject speed and defocus; 0.08 m markers, a quarter-frame
 shutter, noise 2 grey levels, motion blur integrated over the shutter), each tracked with detection
 alone (``--no-model-tracking``: before) and with model-based tracking (after); prints a table with the
-share of frames per method.
+share of frames per method. The brisk and running rows' walker is bounded to a person's acceleration
+(``PHYSICAL_ACCEL_M_S2``); ``--free-walker`` runs them with the supplement's walker (the earlier rows).
 
 Simulates one session per seed (ceiling camera at the given size, motion blur and noise on, the
 default 4 x 3 m room), tracks its ceiling video with the default policy (all four markers) and
@@ -29,12 +30,18 @@ import numpy as np
 from rig.groundtruth.io import load_track_csv
 from rig.groundtruth.track import TrackConfig, run_track
 from rig.session.manifest import load_session
-from rig.sim.config import build_config
+from rig.sim.config import SimConfig, build_config
 from rig.sim.session import simulate_session
 
-#: (name, subject speed factor, defocus sigma px) of the grid.
-GRID = (("normal walk, sharp", 1.0, 0.0), ("brisk walk 1.6x", 1.6, 0.0), ("defocus sigma 0.8 px", 1.0, 0.8),
-        ("defocus sigma 1.5 px", 1.0, 1.5), ("running 2.3x + defocus 1.5 px", 2.3, 1.5))
+#: The brisk and running walkers' acceleration bound (``walker.max_accel_m_s2``, m/s^2: a firm jogger's turn,
+#: see WalkerConfig). The supplement's walker at 1.6x and 2.3x turns and reverses within a frame (heading rates
+#: to 2600 deg/s, accelerations over 100 m/s^2), which no runner does; ``--free-walker`` gives those rows again.
+PHYSICAL_ACCEL_M_S2 = 4.0
+
+#: (name, subject speed factor, defocus sigma px, the walker's acceleration bound m/s^2 or None) of the grid.
+GRID = (("normal walk, sharp", 1.0, 0.0, None), ("brisk walk 1.6x", 1.6, 0.0, PHYSICAL_ACCEL_M_S2),
+        ("defocus sigma 0.8 px", 1.0, 0.8, None), ("defocus sigma 1.5 px", 1.0, 1.5, None),
+        ("running 2.3x + defocus 1.5 px", 2.3, 1.5, PHYSICAL_ACCEL_M_S2))
 
 
 def evaluate(session: Path, take: str, config: TrackConfig, out: Path, tag: str = "") -> dict[str, float]:
@@ -68,18 +75,27 @@ def evaluate(session: Path, take: str, config: TrackConfig, out: Path, tag: str 
             **{f"rule_{k}": int(v) for k, v in summary.by_rule.items()}}
 
 
-def grid_session(out: Path, name: str, seed: int, speed: float, defocus_px: float, args: argparse.Namespace
-                 ) -> Path:
-    """Simulate (or reuse) one grid case's session."""
-    session = out / f"{name}_seed{seed}"
-    if args.reuse and (session / "session.yaml").is_file():
-        return session
+def grid_config(seed: int, speed: float, defocus_px: float, accel_m_s2: float | None, args: argparse.Namespace
+                ) -> SimConfig:
+    """One grid case's simulator settings (``accel_m_s2``: the walker's bound, None: the supplement's walker)."""
     ceiling = {"width_px": args.width, "height_px": args.height, "shutter": 0.25, "noise_sigma": 2.0,
                "defocus_sigma_px": defocus_px, "blur_instants": args.blur_instants}
-    cfg = build_config("default", overrides={
+    walker: dict[str, float] = {"speed_factor": speed}
+    if accel_m_s2 is not None:  # unset otherwise, so that the free rows' sessions are the earlier ones
+        walker["max_accel_m_s2"] = accel_m_s2
+    return build_config("default", overrides={
         "seed": seed, "charuco_frames": 0, "ceiling": ceiling, "timing": {"walk_s": args.walk_s},
-        "walker": {"speed_factor": speed}, "head_board": {"marker_length_m": 0.08, "spacing_m": 0.2}})
-    simulate_session(session, cfg, overwrite=True, progress=True)
+        "walker": walker, "head_board": {"marker_length_m": 0.08, "spacing_m": 0.2}})
+
+
+def grid_session(out: Path, name: str, seed: int, speed: float, defocus_px: float, accel_m_s2: float | None,
+                 args: argparse.Namespace) -> Path:
+    """Simulate (or reuse) one grid case's session (a bounded walker's in ``{name}_a{bound}_seed{seed}``)."""
+    bound = "" if accel_m_s2 is None else f"_a{accel_m_s2:g}"
+    session = out / f"{name}{bound}_seed{seed}"
+    if args.reuse and (session / "session.yaml").is_file():
+        return session
+    simulate_session(session, grid_config(seed, speed, defocus_px, accel_m_s2, args), overwrite=True, progress=True)
     return session
 
 
@@ -88,11 +104,15 @@ def run_grid(args: argparse.Namespace) -> int:
     lines = ["| condition | frames (non-occluded) | before: measured | after: measured | after: detected / model "
              "| after: x-y RMS / max | detected rows: RMS / max | model rows: RMS / max | occluded measured "
              "| fps before / after |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for i, (label, speed, defocus) in enumerate(GRID):
+    for i, (label, speed, defocus, accel) in enumerate(GRID):
         if args.cases and i not in args.cases:
             continue
+        if args.free_walker:
+            accel = None
+        if accel is not None:
+            label = f"{label}, walker <= {accel:g} m/s^2"
         for seed in args.seeds:
-            session = grid_session(out, f"grid{i}", seed, speed, defocus, args)
+            session = grid_session(out, f"grid{i}", seed, speed, defocus, accel, args)
             before = evaluate(session, "take01", TrackConfig(model_tracking=False), out, "_before")
             after = evaluate(session, "take01", TrackConfig(), out, "_after")
             print(json.dumps({"case": label, "seed": seed, "before": before, "after": after}), flush=True)
@@ -122,6 +142,8 @@ def main() -> int:
     ap.add_argument("--grid", action="store_true", help="issue 19's speed and defocus grid, before and after")
     ap.add_argument("--blur-instants", type=int, default=6, help="--grid: instants the simulator's blur integrates")
     ap.add_argument("--cases", type=int, nargs="*", help="--grid: only these cases (0-based indices)")
+    ap.add_argument("--free-walker", action="store_true",
+                    help="--grid: the supplement's walker in every row (no acceleration bound: the earlier rows)")
     args = ap.parse_args()
     if args.grid:
         return run_grid(args)

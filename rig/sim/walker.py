@@ -8,6 +8,7 @@ cubic spline so that cameras at any rate can sample the same continuous motion.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -40,6 +41,17 @@ class WalkerConfig:
     board_yaw_offset_rad: float = 0.0
     # The subject's pace: every step this many times the supplement's length (1.6: a brisk walk, 2.3: running).
     speed_factor: float = field(default=1.0, metadata=check(lambda v: 0 < v <= 5, "a factor in (0, 5]"))
+    # A person's bound on the walk's horizontal acceleration, m/s^2 (null: the supplement's walker, unbounded).
+    # When set, each step turns by at most a * dt / speed (lateral acceleration <= a), the pace follows the
+    # drawn step lengths changing by at most a * dt per step (acceleration along the path <= a), and the walker
+    # looks ahead far enough to brake and turn before a wall of the margin box or a keep-clear strip. Without
+    # it the heading jitter (turning_rate per step, whatever the pace) and the one-step reflection at the walls
+    # give a 2.3x "runner" heading rates up to 2600 deg/s and accelerations over 100 m/s^2, which nobody runs.
+    # What people do: a walker's comfortable turn is about 1-2 m/s^2; a sprinter on a 400 m track's bend
+    # (about 9 m/s on a 36.5 m radius) 2.2 m/s^2; sharp cuts in field sports reach 5-10 m/s^2, about the
+    # shoe's grip (0.5-1 g). The benchmarks' brisk and running walkers use 4 m/s^2: a firm jogger's turn
+    # (at 2 m/s a 1 m radius, 115 deg/s), within the grip with room to spare.
+    max_accel_m_s2: float | None = field(default=None, metadata=positive("a number > 0 (m/s^2) or null"))
 
     def __post_init__(self) -> None:
         if self.step_max_m < self.step_min_m:
@@ -70,12 +82,16 @@ class KeepClear:
 
 
 def walk_2d(rng: np.random.Generator, room_size_m: tuple[float, float], n_steps: int,
-            cfg: WalkerConfig, keep_clear: tuple[KeepClear, ...] = ()) -> np.ndarray:
+            cfg: WalkerConfig, keep_clear: tuple[KeepClear, ...] = (), trace: list[str] | None = None
+            ) -> np.ndarray:
     """-> (n_steps, 2) float m: positions of the walker in the room's floor plane, one per step.
 
     While a ``keep_clear`` strip is active the walker turns away from it as from a wall (and walks straight out
     of it if it stands inside); the random draws are the same with or without, so the walk only differs where
-    it would have entered a strip.
+    it would have entered a strip. With ``cfg.max_accel_m_s2`` the walk is a person's (``_walk_bounded``).
+    ``trace``: filled with one word per step saying what set its direction (``jitter``, ``clear``: a keep-clear
+    strip, ``wall``: the margin box; with the bound also ``brake``: turning towards either while braking,
+    ``stop``: the last resort, a step cut short at the margin box).
     """
     W, D = room_size_m
     m = cfg.margin_m
@@ -85,15 +101,188 @@ def walk_2d(rng: np.random.Generator, room_size_m: tuple[float, float], n_steps:
     p = lo + rng.random(2) * (hi - lo)
     angle = rng.uniform(0, 2 * np.pi)
     v = np.array([np.cos(angle), np.sin(angle)])
+    if cfg.max_accel_m_s2 is not None:
+        return _walk_bounded(rng, p, v, lo, hi, n_steps, cfg, cfg.max_accel_m_s2, keep_clear, trace)
     out = np.empty((n_steps, 2))
     for i in range(n_steps):
         out[i] = p
         v = v + cfg.turning_rate * rng.normal(size=2)
+        free = v
         v = _steer_clear(p, v, [k for k in keep_clear if k.i0 <= i <= k.i1], cfg.step_max_m * cfg.speed_factor)
+        cleared = v
         v = _steer_inside(p, v, lo, hi, cfg.step_max_m * cfg.speed_factor)
+        if trace is not None:
+            trace.append("wall" if abs(_signed_angle(cleared, v)) > 1e-9 or np.linalg.norm(v) < 1e-6
+                         else "clear" if abs(_signed_angle(free, cleared)) > 1e-9 else "jitter")
         v = v / np.linalg.norm(v)
         p = p + v * rng.uniform(cfg.step_min_m, cfg.step_max_m) * cfg.speed_factor
     return out
+
+
+#: The bounded walker's fastest turn, rad/s: a person turns round in about a second. It sets the pace the walker
+#: brakes to when it must turn away from a wall or strip (``a`` / this: 1.27 m/s at 4 m/s^2).
+TURN_MAX_RAD_S = np.pi
+#: How far (m) inside the margin box the bounded walker's escape turns keep, for the steps' discreteness.
+ESCAPE_SLACK_M = 0.01
+#: The time (s) the bounded walker takes to build up its full acceleration from none, sideways or along the
+#: path: about a running stride. (Without it a clipped jitter of random sign would reverse the turn every
+#: step, which no body does, and the spline through such a zigzag triples its acceleration.)
+RAMP_S = 0.25
+
+
+@dataclass
+class _State:
+    """The bounded walker after a step: position (2,) m, heading rad, pace m/s, lateral and along-path
+    acceleration m/s^2 (lateral > 0: turning left)."""
+
+    p: np.ndarray
+    heading: float
+    speed: float
+    lat: float
+    lon: float
+
+
+def _advance(s: _State, lat: float, lon: float, dt: float, floor_m_s: float) -> _State:
+    """One step of ``dt`` s with the accelerations ``lat``, ``lon`` m/s^2, the pace kept >= ``floor_m_s``."""
+    speed = s.speed + lon * dt
+    if speed < floor_m_s:  # braking ends at the floor
+        speed, lon = floor_m_s, 0.0
+    heading = s.heading + lat * dt / speed
+    return _State(s.p + speed * dt * np.array([math.cos(heading), math.sin(heading)]), heading, speed, lat, lon)
+
+
+def _toward(x: float, target: float, limit: float) -> float:
+    """-> ``x`` moved towards ``target`` by at most ``limit`` (``target`` itself, exactly, once within reach)."""
+    return target if abs(target - x) <= limit else x + math.copysign(limit, target - x)
+
+
+def _walk_bounded(rng: np.random.Generator, p: np.ndarray, v: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                  n_steps: int, cfg: WalkerConfig, accel_m_s2: float, keep_clear: tuple[KeepClear, ...],
+                  trace: list[str] | None) -> np.ndarray:
+    """``walk_2d`` with a person's acceleration bound: -> (n_steps, 2) m.
+
+    The draws are the supplement's, in its order (the jitter, then the step length), so the walk differs from
+    the unbounded one only through the bound. A free step's lateral acceleration moves towards what the
+    jitter's turn would take, its along-path acceleration towards what the drawn step length would take,
+    each within ``a`` and changing by at most ``a / RAMP_S`` per second. The step is taken only if the walker
+    can still escape afterwards: brake to ``a / TURN_MAX_RAD_S`` (or keep its pace) while turning to one side
+    at the full ``a``, the accelerations ramped the same way, then circle at that pace, all inside the margin
+    box and out of the keep-clear strips. Otherwise the walker takes the first step of the gentlest escape
+    from where it is; that escape's rest is an escape from the next step, so the walker never runs out of
+    escapes once it has one (the supplement's steering, which reflects the direction within a step, is not
+    used). Strips count from a full escape's duration before they start, so that the walker is out of a strip
+    when it starts.
+    """
+    dt = 1.0 / cfg.step_hz
+    a = accel_m_s2
+    jerk = a / RAMP_S * dt  # the most an acceleration changes in a step, m/s^2
+    v_full = cfg.step_max_m * cfg.speed_factor / dt
+    levels = (a / TURN_MAX_RAD_S,)
+    # An escape from the full pace: the ramps, braking to the slowest level, then a circle at the fastest pace.
+    ahead = int(np.ceil(4 * RAMP_S / dt + v_full / (a * dt) + 2 * np.pi * v_full / (a * dt)))
+    box = (lo + ESCAPE_SLACK_M, hi - ESCAPE_SLACK_M)
+    state = _State(p, float(np.arctan2(v[1], v[0])), 0.5 * (cfg.step_min_m + cfg.step_max_m) * cfg.speed_factor / dt,
+                   0.0, 0.0)
+    out = np.empty((n_steps, 2))
+    for i in range(n_steps):
+        out[i] = state.p
+        u = np.array([math.cos(state.heading), math.sin(state.heading)])
+        w = u + cfg.turning_rate * rng.normal(size=2)
+        drawn = rng.uniform(cfg.step_min_m, cfg.step_max_m) * cfg.speed_factor / dt  # the drawn pace, m/s
+        strips = [k for k in keep_clear if k.i0 - ahead <= i <= k.i1]
+        lat = _toward(state.lat, min(max(_signed_angle(u, w) * state.speed / dt, -a), a), jerk)
+        lon = _toward(state.lon, min(max((drawn - state.speed) / dt, -a), a), jerk)
+        nxt = _advance(state, lat, lon, dt, 0.05 * v_full)
+        word = "jitter"
+        floor = 0.05 * v_full  # the slowest pace (a walker stopped at the margin starts again from it)
+        if _escape(nxt, a, jerk, dt, levels, floor, box, strips) is None:
+            escape = _escape(state, a, jerk, dt, levels, floor, box, strips)
+            if escape is None:  # none (a start at a wall, inside a strip): brake, turning the nearest way in
+                inside = [k.away(state.p) for k in strips if k.away(state.p)[0] < k.radius_m]
+                goal = _signed_angle(u, inside[0][1] if inside else (lo + hi) / 2 - state.p)
+                lon = _toward(state.lon, min(max((levels[-1] - state.speed) / dt, -a), a), jerk)
+                nxt = _advance(state, _toward(state.lat, math.copysign(a, goal), jerk), lon, dt, 0.05 * v_full)
+                word = "stop"
+            else:
+                nxt = _escape_step(state, *escape, a, jerk, dt, floor)
+                word = "clear" if strips else "wall"
+        room = _room_ahead(state.p, nxt.p - state.p, lo, hi)
+        if room < 1.0:  # the last resort: never past the margin (the walker stops at it)
+            nxt = _State(state.p + room * (nxt.p - state.p), nxt.heading, max(room * nxt.speed, 0.05 * v_full),
+                         0.0, 0.0)
+            word = "stop"
+        if trace is not None:
+            trace.append(word)
+        state = nxt
+    return out
+
+
+def _escape_step(s: _State, side: float, level: float | None, a: float, jerk: float, dt: float,
+                 floor_m_s: float) -> _State:
+    """The first step of the escape (``side``, ``level``) from ``s``: turn to ``side`` at ``a`` and brake to
+    ``level`` m/s (None: neither brake nor speed up), the accelerations ramped by ``jerk`` per step."""
+    braking = level is not None and s.speed > level
+    return _advance(s, _toward(s.lat, side * a, jerk), _toward(s.lon, -a if braking else 0.0, jerk), dt,
+                    level if braking and level is not None else floor_m_s)
+
+
+def _escape(s: _State, a: float, jerk: float, dt: float, levels: tuple[float, ...], floor_m_s: float,
+            box: tuple[np.ndarray, np.ndarray], strips: list[KeepClear]) -> tuple[float, float | None] | None:
+    """-> (side +1 left / -1 right, pace m/s or None: the pace kept) of the gentlest escape from ``s`` that stays
+    in ``box`` and out of ``strips``, or None when there is none.
+
+    An escape (``_escape_step`` each step): the lateral acceleration ramps to ``a`` to one side, the along-path
+    one to braking until the pace is down to the level (or to none), then a full circle at that pace is walked.
+    The same escape from its next step is its rest, so an escape's first step keeps an escape.
+    """
+    level: float | None
+    for level in (None, *[v for v in levels if v < s.speed]):
+        for side in (1.0, -1.0):
+            points = []
+            t = s
+            for _ in range(1000):
+                if (abs(t.lat - side * a) < 1e-9 and t.lon == 0.0
+                        and (level is None or t.speed <= level + 1e-9)):
+                    break
+                t = _escape_step(t, side, level, a, jerk, dt, floor_m_s)
+                points.append(t.p)
+            xy = np.array(points).reshape(-1, 2)
+            # The circle's steps are a regular polygon's sides: its corners lie on a circle of this radius.
+            turn = a * dt / t.speed
+            radius = t.speed * dt / (2 * math.sin(turn / 2)) if turn < np.pi / 2 else 2 * t.speed * dt
+            toward = t.heading + side * (np.pi / 2 + turn / 2) if turn < np.pi / 2 else t.heading
+            centre = t.p + (radius if turn < np.pi / 2 else 0.0) * np.array([math.cos(toward), math.sin(toward)])
+            if (np.any(xy < box[0]) or np.any(xy > box[1]) or np.any(centre - radius < box[0])
+                    or np.any(centre + radius > box[1])):
+                continue
+            if any(np.any(_distance_to_segment(xy, k.a_m, k.b_m) < k.radius_m)
+                   or _distance_to_segment(centre[None], k.a_m, k.b_m)[0] < k.radius_m + radius for k in strips):
+                continue
+            return side, level
+    return None
+
+
+def _distance_to_segment(xy: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 2) m, segment ``a`` -> ``b`` (2,) m -> (N,) m: each point's distance from the segment."""
+    d = b - a
+    s = np.clip((xy - a) @ d / max(float(d @ d), 1e-12), 0.0, 1.0)
+    return np.asarray(np.linalg.norm(xy - (a + s[:, None] * d), axis=1))
+
+
+def _signed_angle(u: np.ndarray, w: np.ndarray) -> float:
+    """-> the angle rad in (-pi, pi] that turns the direction ``u`` (2,) to ``w`` (2,), counter-clockwise > 0."""
+    return float(np.arctan2(u[0] * w[1] - u[1] * w[0], u @ w))
+
+
+def _room_ahead(p: np.ndarray, u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+    """-> m the walker at ``p`` (2,) can go along the unit ``u`` (2,) before it leaves the box ``lo``-``hi``."""
+    room = np.inf
+    for axis in range(2):
+        if u[axis] > 1e-12:
+            room = min(room, (hi[axis] - p[axis]) / u[axis])
+        elif u[axis] < -1e-12:
+            room = min(room, (lo[axis] - p[axis]) / u[axis])
+    return max(float(room), 0.0)
 
 
 def _steer_clear(p: np.ndarray, v: np.ndarray, strips: list[KeepClear], step_m: float) -> np.ndarray:
