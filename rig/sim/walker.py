@@ -90,8 +90,8 @@ def walk_2d(rng: np.random.Generator, room_size_m: tuple[float, float], n_steps:
     of it if it stands inside); the random draws are the same with or without, so the walk only differs where
     it would have entered a strip. With ``cfg.max_accel_m_s2`` the walk is a person's (``_walk_bounded``).
     ``trace``: filled with one word per step saying what set its direction (``jitter``, ``clear``: a keep-clear
-    strip, ``wall``: the margin box; with the bound also ``brake``: turning towards either while braking,
-    ``stop``: the last resort, a step cut short at the margin box).
+    strip, ``wall``: the margin box; with the bound also ``stop``: no escape was left, the walker brakes and
+    turns the nearest way in, or a step cut short at the margin box, the last resort).
     """
     W, D = room_size_m
     m = cfg.margin_m
@@ -170,19 +170,20 @@ def _walk_bounded(rng: np.random.Generator, p: np.ndarray, v: np.ndarray, lo: np
     box and out of the keep-clear strips. Otherwise the walker takes the first step of the gentlest escape
     from where it is; that escape's rest is an escape from the next step, so the walker never runs out of
     escapes once it has one (the supplement's steering, which reflects the direction within a step, is not
-    used). Strips count from a full escape's duration before they start, so that the walker is out of a strip
-    when it starts.
+    used). Strips count from the time it takes to brake and turn away (about 2.5 s) before they start, so
+    that the walker is out of a strip when it starts.
     """
     dt = 1.0 / cfg.step_hz
     a = accel_m_s2
     jerk = a / RAMP_S * dt  # the most an acceleration changes in a step, m/s^2
     v_full = cfg.step_max_m * cfg.speed_factor / dt
     levels = (a / TURN_MAX_RAD_S,)
-    # An escape from the full pace: the ramps, braking to the slowest level, then a circle at the fastest pace.
-    ahead = int(np.ceil(4 * RAMP_S / dt + v_full / (a * dt) + 2 * np.pi * v_full / (a * dt)))
+    # Steps to get out of a strip's way from the full pace: the ramps, braking, half a turn at the braking pace.
+    ahead = int(np.ceil((4 * RAMP_S + v_full / a + np.pi / TURN_MAX_RAD_S) / dt))
     box = (lo + ESCAPE_SLACK_M, hi - ESCAPE_SLACK_M)
     state = _State(p, float(np.arctan2(v[1], v[0])), 0.5 * (cfg.step_min_m + cfg.step_max_m) * cfg.speed_factor / dt,
                    0.0, 0.0)
+    floor = 0.05 * v_full  # the slowest pace (a walker stopped at the margin starts again from it)
     out = np.empty((n_steps, 2))
     for i in range(n_steps):
         out[i] = state.p
@@ -192,24 +193,22 @@ def _walk_bounded(rng: np.random.Generator, p: np.ndarray, v: np.ndarray, lo: np
         strips = [k for k in keep_clear if k.i0 - ahead <= i <= k.i1]
         lat = _toward(state.lat, min(max(_signed_angle(u, w) * state.speed / dt, -a), a), jerk)
         lon = _toward(state.lon, min(max((drawn - state.speed) / dt, -a), a), jerk)
-        nxt = _advance(state, lat, lon, dt, 0.05 * v_full)
+        nxt = _advance(state, lat, lon, dt, floor)
         word = "jitter"
-        floor = 0.05 * v_full  # the slowest pace (a walker stopped at the margin starts again from it)
         if _escape(nxt, a, jerk, dt, levels, floor, box, strips) is None:
             escape = _escape(state, a, jerk, dt, levels, floor, box, strips)
             if escape is None:  # none (a start at a wall, inside a strip): brake, turning the nearest way in
                 inside = [k.away(state.p) for k in strips if k.away(state.p)[0] < k.radius_m]
                 goal = _signed_angle(u, inside[0][1] if inside else (lo + hi) / 2 - state.p)
                 lon = _toward(state.lon, min(max((levels[-1] - state.speed) / dt, -a), a), jerk)
-                nxt = _advance(state, _toward(state.lat, math.copysign(a, goal), jerk), lon, dt, 0.05 * v_full)
+                nxt = _advance(state, _toward(state.lat, math.copysign(a, goal), jerk), lon, dt, floor)
                 word = "stop"
             else:
                 nxt = _escape_step(state, *escape, a, jerk, dt, floor)
                 word = "clear" if strips else "wall"
         room = _room_ahead(state.p, nxt.p - state.p, lo, hi)
         if room < 1.0:  # the last resort: never past the margin (the walker stops at it)
-            nxt = _State(state.p + room * (nxt.p - state.p), nxt.heading, max(room * nxt.speed, 0.05 * v_full),
-                         0.0, 0.0)
+            nxt = _State(state.p + room * (nxt.p - state.p), nxt.heading, max(room * nxt.speed, floor), 0.0, 0.0)
             word = "stop"
         if trace is not None:
             trace.append(word)
@@ -238,7 +237,7 @@ def _escape(s: _State, a: float, jerk: float, dt: float, levels: tuple[float, ..
     level: float | None
     for level in (None, *[v for v in levels if v < s.speed]):
         for side in (1.0, -1.0):
-            points = []
+            points = [s.p]  # where the escape starts, too: the step that led there is checked here
             t = s
             for _ in range(1000):
                 if (abs(t.lat - side * a) < 1e-9 and t.lon == 0.0
@@ -275,7 +274,7 @@ def _signed_angle(u: np.ndarray, w: np.ndarray) -> float:
 
 
 def _room_ahead(p: np.ndarray, u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
-    """-> m the walker at ``p`` (2,) can go along the unit ``u`` (2,) before it leaves the box ``lo``-``hi``."""
+    """-> how many times ``u`` (2,) m the walker at ``p`` (2,) m can go before it leaves the box ``lo``-``hi``."""
     room = np.inf
     for axis in range(2):
         if u[axis] > 1e-12:
