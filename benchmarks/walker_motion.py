@@ -33,6 +33,10 @@ def pct(x: np.ndarray) -> list[float]:
     return [float(v) for v in np.percentile(x, [50, 95, 99, 100])]
 
 
+def _pair(x: list[float]) -> str:
+    return " / ".join(f"{v:.1f}" for v in x) if x else "-"
+
+
 def measure(seed: int, speed: float, accel: float | None, args: argparse.Namespace) -> dict[str, Any]:
     cfg = grid_config(seed, speed, 0.0, accel, args)
     traces: list[list[str]] = []
@@ -42,11 +46,11 @@ def measure(seed: int, speed: float, accel: float | None, args: argparse.Namespa
         traces.append([])
         return original(*a, **k, trace=traces[-1])
 
-    walker.walk_2d = traced  # type: ignore[assignment]  # note which rule set each step's direction
+    walker.walk_2d = traced  # note which rule set each step's direction
     try:
         plan = plan_take(cfg, scene_geometry(cfg), take_rngs(cfg)[2][0])
     finally:
-        walker.walk_2d = original  # type: ignore[assignment]
+        walker.walk_2d = original
     motion, words = plan.motion, np.array(traces[-1])
     t = np.arange(motion.t0_s, motion.t1_s - 0.5, 1.0 / FPS)
     rate_deg = np.abs(np.degrees(np.diff(np.unwrap(motion.yaw_rad(t)))))  # per frame
@@ -77,8 +81,10 @@ def measure(seed: int, speed: float, accel: float | None, args: argparse.Namespa
             "steps": {w: int(np.sum(words == w)) for w in np.unique(words)},
             "steered_share_frames": float(steered.mean()), "steered_share_top5": float(steered[top].mean()),
             "fastest_frame_steered": bool(steered[int(np.argmax(rate_deg))]),
-            "jitter_only_top5_deg_per_frame_max": float(rate_deg[top & ~steered].max())
-            if np.any(top & ~steered) else float("nan")}
+            "jitter_frames_deg_per_frame_99_max": pct(rate_deg[~steered])[2:] if np.any(~steered) else [],
+            "steered_frames_deg_per_frame_99_max": pct(rate_deg[steered])[2:] if np.any(steered) else [],
+            "jitter_frames_accel_m_s2_99_max": pct(acc_f[:-1][~steered])[2:] if np.any(~steered) else [],
+            "steered_frames_accel_m_s2_99_max": pct(acc_f[:-1][steered])[2:] if np.any(steered) else []}
 
 
 def main() -> int:
@@ -92,8 +98,9 @@ def main() -> int:
     args = ap.parse_args()
     args.blur_instants = 6
     lines = ["| pace | bound m/s^2 | seed | median pace m/s | heading deg/frame 50/95/99/max | deg/s 95/99/max "
-             "| accel m/s^2 50/95/99/max (frames) | lateral / along 99 / max | max at steps | top-5 % from steering |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| accel m/s^2 50/95/99/max (frames) | lateral / along 99 / max | max at steps | top-5 % from steering "
+             "| deg/frame 99 / max: jitter-only frames; steered | m/s^2 99 / max: jitter-only; steered |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for speed in args.speeds:
         for a in args.accel:
             accel = None if a == "none" else float(a)
@@ -107,7 +114,11 @@ def main() -> int:
                     f"| {r['lateral_m_s2_frames'][2]:.1f} / {r['lateral_m_s2_frames'][3]:.1f}, "
                     f"{r['along_m_s2_frames'][2]:.1f} / {r['along_m_s2_frames'][3]:.1f} "
                     f"| {r['accel_m_s2_steps_max']:.1f} | {100 * r['steered_share_top5']:.0f} % "
-                    f"(all frames {100 * r['steered_share_frames']:.0f} %) |")
+                    f"(all frames {100 * r['steered_share_frames']:.0f} %) "
+                    f"| {_pair(r['jitter_frames_deg_per_frame_99_max'])}; "
+                    f"{_pair(r['steered_frames_deg_per_frame_99_max'])} "
+                    f"| {_pair(r['jitter_frames_accel_m_s2_99_max'])}; "
+                    f"{_pair(r['steered_frames_accel_m_s2_99_max'])} |")
     print("\n".join(lines))
     return 0
 

@@ -41,16 +41,17 @@ class WalkerConfig:
     board_yaw_offset_rad: float = 0.0
     # The subject's pace: every step this many times the supplement's length (1.6: a brisk walk, 2.3: running).
     speed_factor: float = field(default=1.0, metadata=check(lambda v: 0 < v <= 5, "a factor in (0, 5]"))
-    # A person's bound on the walk's horizontal acceleration, m/s^2 (null: the supplement's walker, unbounded).
-    # When set, each step turns by at most a * dt / speed (lateral acceleration <= a), the pace follows the
-    # drawn step lengths changing by at most a * dt per step (acceleration along the path <= a), and the walker
-    # looks ahead far enough to brake and turn before a wall of the margin box or a keep-clear strip. Without
-    # it the heading jitter (turning_rate per step, whatever the pace) and the one-step reflection at the walls
-    # give a 2.3x "runner" heading rates up to 2600 deg/s and accelerations over 100 m/s^2, which nobody runs.
+    # A person's bound on the walk's horizontal acceleration, m/s^2 (null: the supplement's walker, unchanged).
+    # When set, the lateral (turning) and the along-path acceleration each stay within it, built up over
+    # RAMP_S; the walker turns at most TURN_MAX_RAD_S and brakes and turns early enough to stay inside the
+    # margin box and out of keep-clear strips (_walk_bounded). Without it the heading jitter (turning_rate per
+    # step, whatever the pace) and the one-step reflection at the walls give a 2.3x "runner" up to 170 degrees
+    # of turn within a frame and over 100 m/s^2, which nobody runs (benchmarks/walker_motion.py).
     # What people do: a walker's comfortable turn is about 1-2 m/s^2; a sprinter on a 400 m track's bend
     # (about 9 m/s on a 36.5 m radius) 2.2 m/s^2; sharp cuts in field sports reach 5-10 m/s^2, about the
-    # shoe's grip (0.5-1 g). The benchmarks' brisk and running walkers use 4 m/s^2: a firm jogger's turn
-    # (at 2 m/s a 1 m radius, 115 deg/s), within the grip with room to spare.
+    # shoe's grip (0.5-1 g). The benchmarks' brisk and running walkers use 4 m/s^2: a firm jogger's turn (at
+    # 2 m/s a 1 m radius, 115 deg/s), within the grip with room to spare. Left then: at most about 7 degrees of
+    # heading per 30 fps frame (210 deg/s, when braked to turn away from a wall) and 6 m/s^2 in all.
     max_accel_m_s2: float | None = field(default=None, metadata=positive("a number > 0 (m/s^2) or null"))
 
     def __post_init__(self) -> None:
@@ -197,18 +198,21 @@ def _walk_bounded(rng: np.random.Generator, p: np.ndarray, v: np.ndarray, lo: np
         word = "jitter"
         if _escape(nxt, a, jerk, dt, levels, floor, box, strips) is None:
             escape = _escape(state, a, jerk, dt, levels, floor, box, strips)
-            if escape is None:  # none (a start at a wall, inside a strip): brake, turning the nearest way in
+            if escape is None:  # none (at a start): out of a strip at the braking pace, else brake hard
+                # turning towards the middle: slow, the walker soon has an escape again (a tight circle).
                 inside = [k.away(state.p) for k in strips if k.away(state.p)[0] < k.radius_m]
                 goal = _signed_angle(u, inside[0][1] if inside else (lo + hi) / 2 - state.p)
-                lon = _toward(state.lon, min(max((levels[-1] - state.speed) / dt, -a), a), jerk)
-                nxt = _advance(state, _toward(state.lat, math.copysign(a, goal), jerk), lon, dt, floor)
+                target = (levels[-1] - state.speed) / dt if inside else -a
+                nxt = _advance(state, _toward(state.lat, math.copysign(a, goal), jerk),
+                               _toward(state.lon, min(max(target, -a), a), jerk), dt, floor)
                 word = "stop"
             else:
                 nxt = _escape_step(state, *escape, a, jerk, dt, floor)
                 word = "clear" if strips else "wall"
         room = _room_ahead(state.p, nxt.p - state.p, lo, hi)
-        if room < 1.0:  # the last resort: never past the margin (the walker stops at it)
-            nxt = _State(state.p + room * (nxt.p - state.p), nxt.heading, max(room * nxt.speed, floor), 0.0, 0.0)
+        if room < 1.0:  # the last resort: never past the margin (the walker stops at it; clipped for rounding)
+            nxt = _State(np.clip(state.p + room * (nxt.p - state.p), lo, hi), nxt.heading, max(room * nxt.speed, floor),
+                         0.0, 0.0)
             word = "stop"
         if trace is not None:
             trace.append(word)
@@ -237,22 +241,36 @@ def _escape(s: _State, a: float, jerk: float, dt: float, levels: tuple[float, ..
     level: float | None
     for level in (None, *[v for v in levels if v < s.speed]):
         for side in (1.0, -1.0):
-            points = [s.p]  # where the escape starts, too: the step that led there is checked here
-            t = s
+            # _escape_step in plain floats (the same arithmetic, faster), leaving the box ends the escape early.
+            lat, lon, speed, heading = s.lat, s.lon, s.speed, s.heading
+            x, y = float(s.p[0]), float(s.p[1])
+            xs, ys = [x], [y]  # where the escape starts, too: the step that led there is checked here
+            inside = box[0][0] <= x <= box[1][0] and box[0][1] <= y <= box[1][1]
             for _ in range(1000):
-                if (abs(t.lat - side * a) < 1e-9 and t.lon == 0.0
-                        and (level is None or t.speed <= level + 1e-9)):
+                if not inside or (abs(lat - side * a) < 1e-9 and lon == 0.0
+                                  and (level is None or speed <= level + 1e-9)):
                     break
-                t = _escape_step(t, side, level, a, jerk, dt, floor_m_s)
-                points.append(t.p)
-            xy = np.array(points).reshape(-1, 2)
+                braking = level is not None and speed > level
+                lat, lon = _toward(lat, side * a, jerk), _toward(lon, -a if braking else 0.0, jerk)
+                floor = level if braking and level is not None else floor_m_s
+                speed = speed + lon * dt
+                if speed < floor:
+                    speed, lon = floor, 0.0
+                heading = heading + lat * dt / speed
+                x, y = x + speed * dt * math.cos(heading), y + speed * dt * math.sin(heading)
+                xs.append(x)
+                ys.append(y)
+                inside = box[0][0] <= x <= box[1][0] and box[0][1] <= y <= box[1][1]
+            if not inside:
+                continue
+            xy = np.column_stack([xs, ys])
+            t = _State(np.array([x, y]), heading, speed, lat, lon)
             # The circle's steps are a regular polygon's sides: its corners lie on a circle of this radius.
             turn = a * dt / t.speed
             radius = t.speed * dt / (2 * math.sin(turn / 2)) if turn < np.pi / 2 else 2 * t.speed * dt
             toward = t.heading + side * (np.pi / 2 + turn / 2) if turn < np.pi / 2 else t.heading
             centre = t.p + (radius if turn < np.pi / 2 else 0.0) * np.array([math.cos(toward), math.sin(toward)])
-            if (np.any(xy < box[0]) or np.any(xy > box[1]) or np.any(centre - radius < box[0])
-                    or np.any(centre + radius > box[1])):
+            if np.any(centre - radius < box[0]) or np.any(centre + radius > box[1]):
                 continue
             if any(np.any(_distance_to_segment(xy, k.a_m, k.b_m) < k.radius_m)
                    or _distance_to_segment(centre[None], k.a_m, k.b_m)[0] < k.radius_m + radius for k in strips):

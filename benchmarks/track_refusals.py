@@ -1,0 +1,132 @@
+"""Why `rig track` leaves frames of a simulated take unmeasured: each refused model fit's gates, against the truth.
+
+    python benchmarks/track_refusals.py SESSION [--take take01] [--out /tmp/track_refusals]
+
+Tracks the take as benchmarks/track_accuracy.py does (the default policy, the shutter from session.yaml) and
+records every model fit the tracker judges: its residuals, x-y standard error, jump and turn from the
+prediction, defocus, the frames since the last pose, and which of TrackConfig's gates it failed (the gates'
+arithmetic repeated here, to name them; the tracker's own verdict is recorded too and must agree). Each
+refused fit's x-y error against the simulator's truth says whether the gate refused a right fit or caught a
+wrong one. Frames that got no fit at all (no pose for more than ``model_max_gap`` frames: a cascade after
+refusals) are counted apart. The truth's heading change at each frame (deg/frame) shows the walker's turn there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from collections import Counter
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.board_model import ModelFit
+from calibration.room import RigidTransform
+from rig.groundtruth import track as track_mod
+from rig.groundtruth.io import load_track_csv
+from rig.groundtruth.track import TrackConfig, rotation_angle_deg, run_track
+from rig.session.manifest import load_session
+
+
+def gates(tracker: track_mod.BoardTracker, fit: ModelFit, T_pred: RigidTransform, gap: int, looser: float
+          ) -> dict[str, Any]:
+    """The values BoardTracker._fit_ok judges, and the names of the gates this fit fails."""
+    c = tracker.config
+    assert fit.T_cam_from_board is not None
+    R = tracker.room.T_room_from_cam.rotation
+    cov = R @ fit.position_cov_m2 @ R.T
+    std_mm = 1000.0 * float(np.sqrt(max(cov[0, 0] + cov[1, 1], 0.0)))
+    jump_m = float(np.linalg.norm(fit.T_cam_from_board.translation_m - T_pred.translation_m))
+    turn_deg = rotation_angle_deg(fit.T_cam_from_board.rotation, T_pred.rotation)
+    loose = float(np.max(fit.marker_residual)) > c.model_strict_residual
+    seen = list(tracker._defocus_seen)
+    failed = []
+    if not fit.inside:
+        failed.append("inside")
+    if len(seen) >= 3 and abs(fit.defocus_px - float(np.median(seen))) > c.model_max_defocus_change_px:
+        failed.append("defocus_change")
+    if not np.all(fit.marker_residual <= c.model_max_residual):
+        failed.append("residual")
+    if std_mm > (min(c.model_max_std_mm, c.model_strict_std_mm) if loose else c.model_max_std_mm):
+        failed.append("strict_std" if loose and std_mm <= c.model_max_std_mm else "std")
+    if not (np.isfinite(fit.condition) and fit.condition < 1e10):
+        failed.append("condition")
+    if jump_m > c.model_max_jump_m * max(1.0, gap / 2.0) * looser:
+        failed.append("jump")
+    if turn_deg > c.model_max_turn_deg * max(1.0, gap / 2.0) * looser:
+        failed.append("turn")
+    T_room = tracker.room.T_room_from_cam.compose(fit.T_cam_from_board)
+    return {"residual_max": float(np.max(fit.marker_residual)), "std_mm": std_mm, "jump_mm": 1000 * jump_m,
+            "turn_deg": turn_deg, "defocus_px": float(fit.defocus_px),
+            "defocus_median_px": float(np.median(seen)) if seen else float("nan"), "gap": gap, "looser": looser,
+            "xy_m": T_room.translation_m[:2].tolist(), "failed": failed}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("session", type=Path)
+    ap.add_argument("--take", default="take01")
+    ap.add_argument("--out", type=Path, default=Path("/tmp/track_refusals"))
+    args = ap.parse_args()
+    session, out = args.session, args.out
+    out.mkdir(parents=True, exist_ok=True)
+    judged: dict[int, dict[str, Any]] = {}
+    original = track_mod.BoardTracker._fit_ok
+
+    def recording(self: track_mod.BoardTracker, fit: ModelFit, T_pred: RigidTransform, gap: int, looser: float
+                  ) -> bool:
+        info = gates(self, fit, T_pred, gap, looser)
+        ok = original(self, fit, T_pred, gap, looser)
+        info["ok"] = bool(ok)
+        judged[self._frame] = info  # the last judgement of the frame (a refinement's comes first)
+        return ok
+
+    track_mod.BoardTracker._fit_ok = recording  # type: ignore[method-assign]
+    try:
+        raw = session / "raw" / args.take
+        video = next(p for p in raw.iterdir() if p.stem == "ceiling" and p.suffix != ".csv")
+        cal = session / "calibration"
+        config = replace(TrackConfig(), exposure_ms=load_session(session).cameras.ceiling.settings.exposure_ms)
+        summary = run_track(video, cal / "ceiling_camera_info.yaml", cal / "room.yaml", cal / "head_board.yaml",
+                            out / f"{session.name}_{args.take}.csv", config=config)
+    finally:
+        track_mod.BoardTracker._fit_ok = original  # type: ignore[method-assign]
+    track = load_track_csv(summary.csv_path)
+    with (session / "truth" / args.take / "ceiling.csv").open(newline="") as fh:
+        truth = list(csv.DictReader(fh))
+    xy_true = np.array([[float(r["x_m"]), float(r["y_m"])] for r in truth])
+    clear = np.array([r["board_in_view"] == "1" and not r["hidden_markers"] for r in truth])
+    turn_true = np.r_[0.0, np.abs(np.degrees(np.diff(np.unwrap([float(r["yaw_rad"]) for r in truth]))))]
+    rows: list[dict[str, Any]] = []
+    causes: Counter[str] = Counter()
+    right_refused = wrong_caught = 0
+    unfitted = 0
+    for i in np.flatnonzero(clear & ~track.valid):
+        info = judged.get(int(i))
+        if info is None or info["ok"]:
+            unfitted += 1  # no fit judged (a cascade: no pose for too long), or judged fine and then not taken
+            causes["no fit (gap)" if info is None else "other"] += 1
+            rows.append({"frame": int(i), "fit": None, "turn_true_deg": float(turn_true[i])})
+            continue
+        err_mm = 1000.0 * float(np.linalg.norm(np.array(info["xy_m"]) - xy_true[i]))
+        causes[",".join(info["failed"]) or "?"] += 1
+        right_refused += err_mm <= 3.0
+        wrong_caught += err_mm > 3.0
+        rows.append({"frame": int(i), "err_mm": err_mm, "turn_true_deg": float(turn_true[i]), **info})
+    agree = all(bool(v["failed"]) != v["ok"] for v in judged.values())
+    print(json.dumps({"session": str(session), "non_occluded": int(clear.sum()),
+                      "measured": int(np.sum(track.valid & clear)), "refused_or_unfitted": len(rows),
+                      "causes": dict(causes), "refused_fits_within_3mm": right_refused,
+                      "refused_fits_over_3mm": wrong_caught, "unfitted": unfitted,
+                      "gate_names_agree_with_tracker": agree}))
+    for r in rows:
+        print(json.dumps(r))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
