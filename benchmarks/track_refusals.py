@@ -7,8 +7,9 @@ records every model fit the tracker judges: its residuals, x-y standard error, j
 prediction, defocus, the frames since the last pose, and which of TrackConfig's gates it failed (the gates'
 arithmetic repeated here, to name them; the tracker's own verdict is recorded too and must agree). Each
 refused fit's x-y error against the simulator's truth says whether the gate refused a right fit or caught a
-wrong one. Frames that got no fit at all (no pose for more than ``model_max_gap`` frames: a cascade after
-refusals) are counted apart. The truth's heading change at each frame (deg/frame) shows the walker's turn there.
+wrong one. Frames without a judged fit (no pose for more than ``model_max_gap`` frames, a cascade after
+refusals; or a fit that made no pose: screened, the board not wholly inside) are counted apart. The truth's
+heading change at each frame (deg/frame) shows the walker's turn there.
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ def main() -> int:
     ap.add_argument("session", type=Path)
     ap.add_argument("--take", default="take01")
     ap.add_argument("--out", type=Path, default=Path("/tmp/track_refusals"))
+    ap.add_argument("--accepted", action="store_true", help="also print the accepted fits (after the refused ones)")
     args = ap.parse_args()
     session, out = args.session, args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -109,7 +111,7 @@ def main() -> int:
         info = judged.get(int(i))
         if info is None or info["ok"]:
             unfitted += 1  # no fit judged (a cascade: no pose for too long), or judged fine and then not taken
-            causes["no fit (gap)" if info is None else "other"] += 1
+            causes["no fit judged (gap, or the fit made no pose)" if info is None else "other"] += 1
             rows.append({"frame": int(i), "fit": None, "turn_true_deg": float(turn_true[i])})
             continue
         err_mm = 1000.0 * float(np.linalg.norm(np.array(info["xy_m"]) - xy_true[i]))
@@ -125,6 +127,11 @@ def main() -> int:
                       "gate_names_agree_with_tracker": agree}))
     for r in rows:
         print(json.dumps(r))
+    if args.accepted:
+        for i, info in sorted(judged.items()):
+            if info["ok"]:
+                err_mm = 1000.0 * float(np.linalg.norm(np.array(info["xy_m"]) - xy_true[i]))
+                print(json.dumps({"frame": i, "accepted": True, "err_mm": err_mm, **info}))
     return 0
 
 

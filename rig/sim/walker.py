@@ -43,15 +43,17 @@ class WalkerConfig:
     speed_factor: float = field(default=1.0, metadata=check(lambda v: 0 < v <= 5, "a factor in (0, 5]"))
     # A person's bound on the walk's horizontal acceleration, m/s^2 (null: the supplement's walker, unchanged).
     # When set, the lateral (turning) and the along-path acceleration each stay within it, built up over
-    # RAMP_S; the walker turns at most TURN_MAX_RAD_S and brakes and turns early enough to stay inside the
-    # margin box and out of keep-clear strips (_walk_bounded). Without it the heading jitter (turning_rate per
+    # RAMP_S; to turn away from a wall or a keep-clear strip the walker brakes (to the pace where the bound
+    # turns it at TURN_MAX_RAD_S) and turns early enough to stay inside the margin box and out of the strips
+    # (_walk_bounded). Without it the heading jitter (turning_rate per
     # step, whatever the pace) and the one-step reflection at the walls give a 2.3x "runner" up to 170 degrees
     # of turn within a frame and over 100 m/s^2, which nobody runs (benchmarks/walker_motion.py).
     # What people do: a walker's comfortable turn is about 1-2 m/s^2; a sprinter on a 400 m track's bend
     # (about 9 m/s on a 36.5 m radius) 2.2 m/s^2; sharp cuts in field sports reach 5-10 m/s^2, about the
     # shoe's grip (0.5-1 g). The benchmarks' brisk and running walkers use 4 m/s^2: a firm jogger's turn (at
-    # 2 m/s a 1 m radius, 115 deg/s), within the grip with room to spare. Left then: at most about 7 degrees of
-    # heading per 30 fps frame (210 deg/s, when braked to turn away from a wall) and 6 m/s^2 in all.
+    # 2 m/s a 1 m radius, 115 deg/s), within the grip with room to spare. Left then, at 1.6x and 2.3x: at most
+    # about 7 degrees of heading per 30 fps frame (217 deg/s, braked to turn away from a wall) and 6 m/s^2 in
+    # all; at 1x (0.87 m/s, where the bound allows 260 deg/s) 9.5 degrees per frame.
     max_accel_m_s2: float | None = field(default=None, metadata=positive("a number > 0 (m/s^2) or null"))
 
     def __post_init__(self) -> None:
@@ -120,8 +122,9 @@ def walk_2d(rng: np.random.Generator, room_size_m: tuple[float, float], n_steps:
     return out
 
 
-#: The bounded walker's fastest turn, rad/s: a person turns round in about a second. It sets the pace the walker
-#: brakes to when it must turn away from a wall or strip (``a`` / this: 1.27 m/s at 4 m/s^2).
+#: The bounded walker's turn while it brakes to turn away from a wall or strip, rad/s: a person turns round in
+#: about a second. It sets the pace the walker brakes to (``a`` / this: 1.27 m/s at 4 m/s^2); a walker already
+#: slower turns by the bound alone (``a`` / pace).
 TURN_MAX_RAD_S = np.pi
 #: How far (m) inside the margin box the bounded walker's escape turns keep, for the steps' discreteness.
 ESCAPE_SLACK_M = 0.01
