@@ -128,10 +128,10 @@ def main() -> int:
     for r in rows:
         print(json.dumps(r))
     if args.accepted:
-        for i, info in sorted(judged.items()):
+        for k, info in sorted(judged.items()):
             if info["ok"]:
-                err_mm = 1000.0 * float(np.linalg.norm(np.array(info["xy_m"]) - xy_true[i]))
-                print(json.dumps({"frame": i, "accepted": True, "err_mm": err_mm, **info}))
+                err_mm = 1000.0 * float(np.linalg.norm(np.array(info["xy_m"]) - xy_true[k]))
+                print(json.dumps({"frame": k, "accepted": True, "err_mm": err_mm, **info}))
     return 0
 
 
