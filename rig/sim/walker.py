@@ -93,8 +93,9 @@ def walk_2d(rng: np.random.Generator, room_size_m: tuple[float, float], n_steps:
     of it if it stands inside); the random draws are the same with or without, so the walk only differs where
     it would have entered a strip. With ``cfg.max_accel_m_s2`` the walk is a person's (``_walk_bounded``).
     ``trace``: filled with one word per step saying what set its direction (``jitter``, ``clear``: a keep-clear
-    strip, ``wall``: the margin box; with the bound also ``stop``: no escape was left, the walker brakes and
-    turns the nearest way in, or a step cut short at the margin box, the last resort).
+    strip, ``wall``: the margin box; with the bound: an escape step while a strip is in force or not, and
+    ``stop``: no escape was left, the walker brakes and turns out of the strip or towards the middle, or a step
+    cut short at the margin box, the last resort).
     """
     W, D = room_size_m
     m = cfg.margin_m
@@ -165,8 +166,8 @@ def _walk_bounded(rng: np.random.Generator, p: np.ndarray, v: np.ndarray, lo: np
                   trace: list[str] | None) -> np.ndarray:
     """``walk_2d`` with a person's acceleration bound: -> (n_steps, 2) m.
 
-    The draws are the supplement's, in its order (the jitter, then the step length), so the walk differs from
-    the unbounded one only through the bound. A free step's lateral acceleration moves towards what the
+    The draws are the supplement's, in its order (the jitter, then the step length; whatever a take draws after
+    the walk is unchanged), only their use differs. A free step's lateral acceleration moves towards what the
     jitter's turn would take, its along-path acceleration towards what the drawn step length would take,
     each within ``a`` and changing by at most ``a / RAMP_S`` per second. The step is taken only if the walker
     can still escape afterwards: brake to ``a / TURN_MAX_RAD_S`` (or keep its pace) while turning to one side
