@@ -70,8 +70,9 @@ class TrackConfig:
             below this.
         model_strict_residual, model_strict_std_mm: a fit whose worst marker residual exceeds the first must have an
             x-y standard error within the second.
-        model_max_defocus_change_px: once three fits were accepted, a fit's defocus must lie this close to the median
-            of the last five accepted (the lens does not change; a fit that smears itself wider is misaligned).
+        model_max_defocus_change_px: once three close fits (worst marker residual within ``model_strict_residual``)
+            were accepted, a fit's defocus must lie this close to the median of the last five of them (the lens
+            does not change; a fit that smears itself wider is misaligned).
         model_max_jump_m, model_max_turn_deg: the fitted pose must stay this close to the predicted one.
         model_refine_blur_px: a detected frame whose markers are predicted to smear this far (px, over the shutter)
             is also fitted by the model, from the detected pose; the fit's pose is taken (rule ``model``) when it
@@ -179,9 +180,13 @@ class BoardTracker:
             return (wide if len(wide) > len(found) else found), "full"
         return self.detector.detect(gray), "full"
 
-    def measure(self, image: np.ndarray) -> FrameMeasurement:
-        """(H, W) gray or (H, W, 3) BGR uint8 frame -> this frame's measurement (frames in video order)."""
-        self._frame += 1
+    def measure(self, image: np.ndarray, sensor_frame: int | None = None) -> FrameMeasurement:
+        """(H, W) gray or (H, W, 3) BGR uint8 frame -> this frame's measurement (frames in video order).
+
+        ``sensor_frame``: the camera's own number of this frame (the take's timestamps file), so that the motion
+        predicted from the last poses spans the frames the camera dropped in between; None: the next frame.
+        """
+        self._frame = self._frame + 1 if sensor_frame is None else max(int(sensor_frame), self._frame + 1)
         gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         prior = self._prior()
         found, search = self._detect(gray, prior)
@@ -226,7 +231,11 @@ class BoardTracker:
         T_room_from_board = self.room.T_room_from_cam.compose(T)
         yaw, _, _ = yaw_roll_pitch(T_room_from_board.rotation)
         self._defocus_px = float(np.clip(fit.defocus_px, 0.3, 3.0))
-        self._defocus_seen = [*self._defocus_seen[-4:], float(fit.defocus_px)]
+        if float(np.max(fit.marker_residual)) <= self.config.model_strict_residual:
+            # The lens's blur for the defocus gate from close fits only: two loose ones at a run's start (partial
+            # detections, residual 0.056-0.058) put it at 1.82 px where the lens gave 1.5, and the gate then refused
+            # the right fits that followed (1.42-1.45 px), learning only from those it let through.
+            self._defocus_seen = [*self._defocus_seen[-4:], float(fit.defocus_px)]
         return replace(m, T_cam_from_board=T, position_room_m=T_room_from_board.translation_m, yaw_rad=yaw,
                        reproj_px=np.nan, ambiguity=np.nan, rule="model", fit=fit)
 
@@ -311,7 +320,11 @@ class BoardTracker:
         T_room_from_board = self.room.T_room_from_cam.compose(T)
         yaw, _, _ = yaw_roll_pitch(T_room_from_board.rotation)
         self._defocus_px = float(np.clip(fit.defocus_px, 0.3, 3.0))
-        self._defocus_seen = [*self._defocus_seen[-4:], float(fit.defocus_px)]
+        if float(np.max(fit.marker_residual)) <= self.config.model_strict_residual:
+            # The lens's blur for the defocus gate from close fits only: two loose ones at a run's start (partial
+            # detections, residual 0.056-0.058) put it at 1.82 px where the lens gave 1.5, and the gate then refused
+            # the right fits that followed (1.42-1.45 px), learning only from those it let through.
+            self._defocus_seen = [*self._defocus_seen[-4:], float(fit.defocus_px)]
         self._remember(T)
         return replace(failed, T_cam_from_board=T, position_room_m=T_room_from_board.translation_m, yaw_rad=yaw,
                        reproj_px=np.nan, ambiguity=np.nan, valid=True, rule="model", reason="", fit=fit)
@@ -406,10 +419,12 @@ def record(track: TrackResult, i: int, m: FrameMeasurement) -> None:
 
 
 def track_frames(frames: Iterator[np.ndarray], tracker: BoardTracker, n_frames: int, *, progress: bool = False,
-                 desc: str = "track", also: Callable[[np.ndarray], None] | None = None) -> TrackResult:
+                 desc: str = "track", also: Callable[[np.ndarray], None] | None = None,
+                 sensor_frames: np.ndarray | None = None) -> TrackResult:
     """Measure every frame of an iterator -> results for the frames it held (at most ``n_frames`` expected).
 
     ``also(frame)`` is called with every decoded frame: other work on the same video shares this decode.
+    ``sensor_frames`` (F,) int: the camera's frame numbers of the video's frames (see :meth:`BoardTracker.measure`).
     """
     track = TrackResult.empty(n_frames, tracker.board.ids)
     i = 0
@@ -417,7 +432,8 @@ def track_frames(frames: Iterator[np.ndarray], tracker: BoardTracker, n_frames: 
         for frame in frames:
             if i >= len(track):  # the header under-counted: grow
                 track = _grow(track, len(track) + 256)
-            record(track, i, tracker.measure(frame))
+            sensor = int(sensor_frames[i]) if sensor_frames is not None and i < len(sensor_frames) else None
+            record(track, i, tracker.measure(frame, sensor))
             if also is not None:
                 also(frame)
             i += 1
@@ -482,12 +498,14 @@ def check_inputs(video: Path, cam: CameraIntrinsics, intrinsics_path: Path) -> t
 
 def run_track(video: Path, intrinsics_path: Path, room_path: Path, board_path: Path, out_csv: Path, *,
               config: TrackConfig | None = None, progress: bool = False, plot: bool = True,
-              allow_truncated: bool = False, also: Callable[[np.ndarray], None] | None = None) -> TrackSummary:
+              allow_truncated: bool = False, also: Callable[[np.ndarray], None] | None = None,
+              sensor_frames: np.ndarray | None = None) -> TrackSummary:
     """Track the head board through ``video`` and write the track CSV, its HDF5 detail file and a plot.
 
     A video that ends before the frame count its header gives is truncated: an error (nothing is
     written) unless ``allow_truncated``, when the frames it holds are tracked and the shortfall is
-    recorded in the detail file. ``also(frame)`` sees every decoded frame (see :func:`track_frames`).
+    recorded in the detail file. ``also(frame)`` sees every decoded frame and ``sensor_frames`` gives the
+    camera's frame numbers (see :func:`track_frames`).
     """
     config = config or TrackConfig()
     video, out_csv = Path(video), Path(out_csv)
@@ -499,7 +517,7 @@ def run_track(video: Path, intrinsics_path: Path, room_path: Path, board_path: P
     t0 = time.perf_counter()
     with threadpool_limits(limits=1, user_api="blas"):  # beside the decode's threads (as in rig.pipeline.takes)
         track = track_frames(decoded_frames(video, buffer=16), tracker, expected, progress=progress,
-                             desc=video.name, also=also)
+                             desc=video.name, also=also, sensor_frames=sensor_frames)
     seconds = time.perf_counter() - t0
     if len(track) == 0:
         raise MediaError(f"{video}: no frame could be decoded")

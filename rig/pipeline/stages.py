@@ -37,6 +37,7 @@ from nlos_core.digest import remember_digest, source_digest
 from nlos_core.errors import ConfigError, MediaError
 from nlos_core.provenance import digests, record_path, why_stale, write_record
 from rig.groundtruth.track import TrackConfig, run_track
+from rig.media.timestamps import load_timestamps
 from rig.package.frames import quantize_frames, wall_transform
 from rig.session.layout import TakePaths
 from rig.session.manifest import FPS_TOLERANCE, Session, Take, fps_agrees
@@ -151,6 +152,8 @@ def ceiling_stage(sess: Session, take: Take, paths: TakePaths, config: TrackConf
     video = sess.path(take.ceiling)
     inputs = {"ceiling_video": video, "intrinsics": sess.path(cal.ceiling_intrinsics), "room": sess.path(cal.room),
               "head_board": sess.path(sess.boards.head)}
+    if take.ceiling_timestamps is not None:  # the camera's frame numbers: the tracker's motion spans dropped frames
+        inputs["ceiling_timestamps"] = sess.path(take.ceiling_timestamps)
     src = _signal_source(sess, take, "ceiling")
     if config.exposure_ms is None and sess.cameras.ceiling.settings.exposure_ms is not None:
         # The shutter time the model-based tracking blurs its board by: the session's (part of the settings digest).
@@ -162,8 +165,10 @@ def ceiling_stage(sess: Session, take: Take, paths: TakePaths, config: TrackConf
         info = probe_video(video)
         check_roi(src, info.width, info.height)
         reducer = SignalReducer(src)
+        sensor = load_timestamps(inputs["ceiling_timestamps"]).sensor_frame if "ceiling_timestamps" in inputs else None
         run_track(video, inputs["intrinsics"], inputs["room"], inputs["head_board"], paths.track_csv, config=config,
-                  progress=progress, plot=plot, allow_truncated=allow_truncated, also=reducer.add)
+                  progress=progress, plot=plot, allow_truncated=allow_truncated, also=reducer.add,
+                  sensor_frames=sensor)
         save_signal(paths.ceiling_signal, reducer.rows(), info.fps, (info.width, info.height))
 
     settings = {"tracking": to_plain(config), "allow_truncated": allow_truncated, "signal": _signal_settings(src)}

@@ -80,7 +80,7 @@ def test_swapped_videos_with_old_mtimes_are_recomputed(processed: tuple[Path, Pa
         os.utime(old, ns=(st.st_atime_ns, st.st_mtime_ns))
     with caplog.at_level("WARNING"):
         assert main(["process", str(session), "--out", str(dataset), *CLIP]) == 0
-    assert "take01: ceiling: recomputing (input changed: ceiling_video" in caplog.text
+    assert "take01: ceiling: recomputing (input changed: ceiling_timestamps, ceiling_video)" in caplog.text
     assert "take01: wall: recomputing (input changed: wall_video)" in caplog.text
     p1, p2 = session / "processed" / "take01", session / "processed" / "take02"
     assert (p1 / "track.csv").read_bytes() == (p2 / "track.csv").read_bytes()

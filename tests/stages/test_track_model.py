@@ -78,6 +78,24 @@ def test_refining_detected_blurred_frames_by_the_model() -> None:
     assert not valid[scene.covered[:13]].any() and not valid[~scene.in_view[:13]].any()
 
 
+def test_dropped_frames_are_spanned_by_the_camera_frame_numbers() -> None:
+    """Two frames the camera dropped (5 and 6 of the running, defocused scene): told the camera's frame numbers,
+    the tracker predicts three frames of motion and measures the next frames; counting decoded frames it predicts
+    one and loses them (refused, not guessed)."""
+    scene = rendered(*CASES["running_defocus"])
+    kept = [0, 1, 2, 3, 4, 7, 8, 9]
+    rows = {}
+    for numbered in (True, False):
+        tracker = BoardTracker(scene.board, scene.cam, scene.room, TrackConfig(exposure_ms=scene.exposure_ms),
+                               1 / scene.fps)
+        rows[numbered] = {i: tracker.measure(scene.frames[i], i if numbered else None) for i in kept}
+    for i in (7, 8):
+        m = rows[True][i]
+        assert m.valid and m.position_room_m is not None, (i, m.reason)
+        assert 1000.0 * np.linalg.norm(m.position_room_m[:2] - scene.xy_m[i]) <= 1.0
+    assert not rows[False][7].valid and rows[False][7].reason == "model_fit"
+
+
 def test_without_model_tracking_detection_alone_loses_the_running_frames() -> None:
     scene, ms = tracked("running_defocus", model_tracking=False)
     valid = np.array([m.valid for m in ms])
