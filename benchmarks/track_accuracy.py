@@ -29,6 +29,7 @@ import numpy as np
 
 from rig.groundtruth.io import load_track_csv
 from rig.groundtruth.track import TrackConfig, run_track
+from rig.media.timestamps import load_timestamps
 from rig.session.manifest import load_session
 from rig.sim.config import SimConfig, build_config
 from rig.sim.session import simulate_session
@@ -50,8 +51,11 @@ def evaluate(session: Path, take: str, config: TrackConfig, out: Path, tag: str 
     cal = session / "calibration"
     if config.exposure_ms is None:  # the shutter from session.yaml, as `rig track SESSION` takes it
         config = replace(config, exposure_ms=load_session(session).cameras.ceiling.settings.exposure_ms)
+    # The camera's frame numbers, as `rig track SESSION` takes them from the session (dropped frames spanned).
+    stamps = raw / "ceiling_timestamps.csv"
+    sensor = load_timestamps(stamps).sensor_frame if stamps.exists() else None
     summary = run_track(video, cal / "ceiling_camera_info.yaml", cal / "room.yaml", cal / "head_board.yaml",
-                        out / f"{session.name}_{take}{tag}.csv", config=config, plot=True)
+                        out / f"{session.name}_{take}{tag}.csv", config=config, plot=True, sensor_frames=sensor)
     track = load_track_csv(summary.csv_path)
     with (session / "truth" / take / "ceiling.csv").open(newline="") as fh:
         truth = list(csv.DictReader(fh))

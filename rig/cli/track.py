@@ -14,6 +14,7 @@ def cmd_track(args: argparse.Namespace) -> int:
     from nlos_core.config import load_dataclass
     from nlos_core.errors import ConfigError
     from rig.groundtruth.track import TrackConfig, run_track
+    from rig.media.timestamps import load_timestamps
 
     options = {"min_markers": args.min_markers, "max_reproj_px": args.max_reproj_px,
                "exposure_ms": args.exposure_ms, "model_refine_blur_px": args.model_refine_blur_px}
@@ -26,7 +27,7 @@ def cmd_track(args: argparse.Namespace) -> int:
               "allow_truncated": args.allow_truncated}
     source = Path(args.video)
     if source.is_dir():
-        given = [name for name in ("intrinsics", "room", "board", "out") if getattr(args, name)]
+        given = [name for name in ("intrinsics", "room", "board", "out", "timestamps") if getattr(args, name)]
         if given:
             raise ConfigError("rig track", f"--{given[0]}", f"{source} is a session folder: its session.yaml names "
                                                             "the intrinsics, room and head board (drop the option)")
@@ -34,7 +35,9 @@ def cmd_track(args: argparse.Namespace) -> int:
     needed = [name for name in ("intrinsics", "room", "board", "out") if not getattr(args, name)]
     if needed:
         raise ConfigError("rig track", f"--{needed[0]}", f"required when tracking one video ({source})")
-    summary = run_track(source, Path(args.intrinsics), Path(args.room), Path(args.board), Path(args.out), **common)
+    sensor = load_timestamps(Path(args.timestamps)).sensor_frame if args.timestamps else None
+    summary = run_track(source, Path(args.intrinsics), Path(args.room), Path(args.board), Path(args.out),
+                        sensor_frames=sensor, **common)
     print(summary.format())
     return 0
 
@@ -83,6 +86,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="also fit the model on detected frames whose markers smear at least this far over the shutter "
                         "(px), taking its pose where it fits (rule model): detected corners err by millimetres under "
                         "strong blur; costs a fit per such frame (default 0: never)")
+    p.add_argument("--timestamps",
+                   help="with one video: its timestamps CSV (the recorder's VIDEO-STEM_timestamps.csv), whose camera "
+                        "frame numbers let the model's motion span dropped frames (a session folder names its own)")
     p.add_argument("--allow-truncated", action="store_true",
                    help="track a video that ends before its header's frame count, instead of refusing")
     p.add_argument("--work", help="with a session folder: put the results in WORK/<session>/<take>/ instead of "

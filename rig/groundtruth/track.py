@@ -144,6 +144,8 @@ class BoardTracker:
         self._history: list[tuple[int, RigidTransform]] = []
         self._measured: set[int] = set()
         self._defocus_px = 0.5
+        # The frame and blur (px over the shutter) of the last accepted model fit.
+        self._fit_blur: tuple[int, np.ndarray] | None = None
         # The defocus of the last accepted fits: a lens's blur does not jump from frame to frame.
         self._defocus_seen: list[float] = []
         self._appearance: BoardAppearance | None = None  # the model's inputs, made at the first fit
@@ -289,18 +291,29 @@ class BoardTracker:
             return failed
         rated = all(k in self._measured for k, _ in recent[-2:])
         T_pred, T_before, T_after = predict_pose(recent, self._frame, self._shutter_frames, rated)
-        blur = board_motion_px(self.board, self.cam, T_before, T_after)
-        spin = board_spin_rad(T_before, T_after)
         gap = self._frame - recent[-1][0]
+        starts = [(T_pred, board_motion_px(self.board, self.cam, T_before, T_after), board_spin_rad(T_before, T_after))]
+        if (len(recent) == 1 and gap > 0 and self._fit_blur is not None and self._fit_blur[0] == recent[-1][0]
+                and float(np.hypot(*self._fit_blur[1])) >= 1.0):
+            # One pose and no motion to go on (a run's start): standing still it misses a running board by a frame's
+            # motion, ~70 mm. But that pose's fit saw the board smeared, and the smear is its image motion over the
+            # shutter, up to the sign (a smear looks the same either way): both ways are tried.
+            starts = [self._moved(T_pred, sign * self._fit_blur[1], gap) for sign in (1.0, -1.0)]
         # A stale prediction starts from a softer image (a wider basin); the fit sharpens it as it converges.
         start_defocus = max(self._defocus_px, min(0.5 + 0.5 * gap, 2.0))
-        fit = fit_board_pose(gray, self.cam, self.board, self._board_appearance(), T_pred, blur, start_defocus,
-                             FitSettings(), screen=seed is not None or self._covered_frame == self._frame - 1,
-                             spin_pred_rad=spin, pixel_rays=self._pixel_rays())
         # A prediction that rests on seeds alone is looser: the fit is judged by the image, the gate only
         # catches a fit run away.
         on_seeds = not all(k in self._measured for k, _ in recent[-2:] if k != self._frame)
-        ok = fit.T_cam_from_board is not None and self._fit_ok(fit, T_pred, gap, 3.0 if on_seeds else 1.0)
+        fit, ok = None, False
+        for T_start, blur, spin in starts:
+            tried = fit_board_pose(gray, self.cam, self.board, self._board_appearance(), T_start, blur, start_defocus,
+                                   FitSettings(), screen=seed is not None or self._covered_frame == self._frame - 1,
+                                   spin_pred_rad=spin, pixel_rays=self._pixel_rays())
+            passed = tried.T_cam_from_board is not None and self._fit_ok(tried, T_start, gap,
+                                                                         3.0 if on_seeds else 1.0)
+            if fit is None or (passed and (not ok or tried.residual < fit.residual)):
+                fit, ok = tried, passed
+        assert fit is not None
         refused = replace(failed, reason="model_fit", fit=fit)
         if not ok:
             if (seed is None and fit.T_cam_from_board is not None and fit.inside
@@ -325,9 +338,19 @@ class BoardTracker:
             # detections, residual 0.056-0.058) put it at 1.82 px where the lens gave 1.5, and the gate then refused
             # the right fits that followed (1.42-1.45 px), learning only from those it let through.
             self._defocus_seen = [*self._defocus_seen[-4:], float(fit.defocus_px)]
+        self._fit_blur = (self._frame, fit.blur_px)
         self._remember(T)
         return replace(failed, T_cam_from_board=T, position_room_m=T_room_from_board.translation_m, yaw_rad=yaw,
                        reproj_px=np.nan, ambiguity=np.nan, valid=True, rule="model", reason="", fit=fit)
+
+    def _moved(self, T: RigidTransform, blur_px: np.ndarray, frames: int
+               ) -> tuple[RigidTransform, np.ndarray, float]:
+        """A pose moved on by ``frames`` at the speed a blur of ``blur_px`` (2,) over the shutter gives -> (pose, its
+        blur, no turn): the fit's start where one pose alone is known."""
+        z = float(T.translation_m[2])
+        per_shutter_m = np.array([blur_px[0] * z / self.cam.K[0, 0], blur_px[1] * z / self.cam.K[1, 1], 0.0])
+        step_m = per_shutter_m * frames / max(self._shutter_frames, 1e-3)
+        return RigidTransform(T.rotation, T.translation_m + step_m), np.asarray(blur_px, float), 0.0
 
     def _fit_ok(self, fit: ModelFit, T_pred: RigidTransform, gap: int, looser: float) -> bool:
         """All markers inside the image and each fitted; a well-conditioned pose close to the prediction."""

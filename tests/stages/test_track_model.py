@@ -113,6 +113,7 @@ def test_rig_track_options_reach_the_tracker(tmp_path: Path, capsys: pytest.Capt
     from calibration.room import save_room
     from rig.cli import main
     from rig.groundtruth.io import load_track_csv, read_track_h5
+    from rig.media.timestamps import FrameTimestamps, save_timestamps
     from rig.media.video import VideoWriter
 
     scene = rendered(*CASES["running"])
@@ -137,11 +138,23 @@ def test_rig_track_options_reach_the_tracker(tmp_path: Path, capsys: pytest.Capt
     assert all(r["method"] == "" for r in rows if r["valid"] == "0")
     assert main([*args, "--out", str(tmp_path / "b.csv"), "--no-model-tracking"]) == 0
     assert "model" not in set(load_track_csv(tmp_path / "b.csv").rule)
+    # The camera's frame numbers: sensor frames 2-13 (none dropped) track as the video's own count does.
+    n = np.arange(12)
+    stamps = tmp_path / "ceiling_timestamps.csv"
+    save_timestamps(stamps, FrameTimestamps(n, n + 2, 1000 * n, 1000 * n + 10))
+    assert main([*args, "--out", str(tmp_path / "t.csv"), "--exposure-ms", f"{scene.exposure_ms:.3f}",
+                 "--timestamps", str(stamps)]) == 0
+    assert (tmp_path / "t.csv").read_bytes() == (tmp_path / "a.csv").read_bytes()
+    capsys.readouterr()
+    assert main([*args, "--out", str(tmp_path / "u.csv"), "--timestamps", str(tmp_path / "none.csv")]) == 2
+    captured = capsys.readouterr()
+    assert "none.csv" in captured.err and "Traceback" not in captured.err + captured.out
     assert main([*args, "--out", str(tmp_path / "c.csv"), "--exposure-ms", "-3"]) == 2
     captured = capsys.readouterr()
     assert "exposure_ms" in captured.err and "Traceback" not in captured.err + captured.out
     assert not (tmp_path / "c.csv").exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*before, "a.csv", "a.h5", "b.csv", "b.h5"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*before, "a.csv", "a.h5", "b.csv", "b.h5",
+                                                                 "ceiling_timestamps.csv", "t.csv", "t.h5"])
 
 
 def test_tracking_settings_in_the_ceiling_stage_digest(example_session: Path) -> None:
