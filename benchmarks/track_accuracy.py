@@ -7,8 +7,9 @@
 ``--grid``: the hard cases of issue 19 (subject speed and defocus; 0.08 m markers, a quarter-frame
 shutter, noise 2 grey levels, motion blur integrated over the shutter), each tracked with detection
 alone (``--no-model-tracking``: before) and with model-based tracking (after); prints a table with the
-share of frames per method. The brisk and running rows' walker is bounded to a person's acceleration
-(``PHYSICAL_ACCEL_M_S2``); ``--free-walker`` runs them with the supplement's walker (the earlier rows).
+share of frames per method. Every row's walker is bounded to a person's acceleration
+(``PHYSICAL_ACCEL_M_S2``; the brisk and running rows first, all rows since 2026-12-22 07:00); ``--free-walker``
+runs them with the supplement's walker (the earlier rows).
 
 Simulates one session per seed (ceiling camera at the given size, motion blur and noise on, the
 default 4 x 3 m room), tracks its ceiling video with the default policy (all four markers) and
@@ -40,8 +41,10 @@ from rig.sim.session import simulate_session
 PHYSICAL_ACCEL_M_S2 = 4.0
 
 #: (name, subject speed factor, defocus sigma px, the walker's acceleration bound m/s^2 or None) of the grid.
-GRID = (("normal walk, sharp", 1.0, 0.0, None), ("brisk walk 1.6x", 1.6, 0.0, PHYSICAL_ACCEL_M_S2),
-        ("defocus sigma 0.8 px", 1.0, 0.8, None), ("defocus sigma 1.5 px", 1.0, 1.5, None),
+GRID = (("normal walk, sharp", 1.0, 0.0, PHYSICAL_ACCEL_M_S2),
+        ("brisk walk 1.6x", 1.6, 0.0, PHYSICAL_ACCEL_M_S2),
+        ("defocus sigma 0.8 px", 1.0, 0.8, PHYSICAL_ACCEL_M_S2),
+        ("defocus sigma 1.5 px", 1.0, 1.5, PHYSICAL_ACCEL_M_S2),
         ("running 2.3x + defocus 1.5 px", 2.3, 1.5, PHYSICAL_ACCEL_M_S2))
 
 

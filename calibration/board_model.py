@@ -121,7 +121,7 @@ class PixelRays:
                     tw, th = min(t, W - tx * t), min(t, H - ty * t)
                     self._rays[ty * t:ty * t + th, tx * t:tx * t + tw] = window_rays(self.cam, tx * t, ty * t, tw, th)
                     self._done[ty, tx] = True
-        return self._rays[y0:y0 + h, x0:x0 + w]
+        return np.ascontiguousarray(self._rays[y0:y0 + h, x0:x0 + w])  # a copy: each rendering reshapes it
 
 
 def plane_uv(rays_xy: np.ndarray, T_cam_from_board: RigidTransform) -> np.ndarray:

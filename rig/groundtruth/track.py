@@ -232,12 +232,7 @@ class BoardTracker:
             return m
         T_room_from_board = self.room.T_room_from_cam.compose(T)
         yaw, _, _ = yaw_roll_pitch(T_room_from_board.rotation)
-        self._defocus_px = float(np.clip(fit.defocus_px, 0.3, 3.0))
-        if float(np.max(fit.marker_residual)) <= self.config.model_strict_residual:
-            # The lens's blur for the defocus gate from close fits only: two loose ones at a run's start (partial
-            # detections, residual 0.056-0.058) put it at 1.82 px where the lens gave 1.5, and the gate then refused
-            # the right fits that followed (1.42-1.45 px), learning only from those it let through.
-            self._defocus_seen = [*self._defocus_seen[-4:], float(fit.defocus_px)]
+        self._learn_defocus(fit)
         return replace(m, T_cam_from_board=T, position_room_m=T_room_from_board.translation_m, yaw_rad=yaw,
                        reproj_px=np.nan, ambiguity=np.nan, rule="model", fit=fit)
 
@@ -332,16 +327,20 @@ class BoardTracker:
         assert T is not None
         T_room_from_board = self.room.T_room_from_cam.compose(T)
         yaw, _, _ = yaw_roll_pitch(T_room_from_board.rotation)
-        self._defocus_px = float(np.clip(fit.defocus_px, 0.3, 3.0))
-        if float(np.max(fit.marker_residual)) <= self.config.model_strict_residual:
-            # The lens's blur for the defocus gate from close fits only: two loose ones at a run's start (partial
-            # detections, residual 0.056-0.058) put it at 1.82 px where the lens gave 1.5, and the gate then refused
-            # the right fits that followed (1.42-1.45 px), learning only from those it let through.
-            self._defocus_seen = [*self._defocus_seen[-4:], float(fit.defocus_px)]
+        self._learn_defocus(fit)
         self._fit_blur = (self._frame, fit.blur_px)
         self._remember(T)
         return replace(failed, T_cam_from_board=T, position_room_m=T_room_from_board.translation_m, yaw_rad=yaw,
                        reproj_px=np.nan, ambiguity=np.nan, valid=True, rule="model", reason="", fit=fit)
+
+    def _learn_defocus(self, fit: ModelFit) -> None:
+        """An accepted fit's defocus: the next fit's start, and (from close fits only) the defocus gate's reference."""
+        self._defocus_px = float(np.clip(fit.defocus_px, 0.3, 3.0))
+        if float(np.max(fit.marker_residual)) <= self.config.model_strict_residual:
+            # Two loose fits at a run's start (partial detections, residual 0.056-0.058) had put the reference at
+            # 1.82 px where the lens gave 1.5, and the gate then refused the right fits that followed (1.42-1.45 px),
+            # learning only from those it let through.
+            self._defocus_seen = [*self._defocus_seen[-4:], float(fit.defocus_px)]
 
     def _moved(self, T: RigidTransform, blur_px: np.ndarray, frames: int
                ) -> tuple[RigidTransform, np.ndarray, float]:
