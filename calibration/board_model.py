@@ -237,6 +237,10 @@ class FitSettings:
     step_tol: float = 0.05
     covered_residual: float = 0.2
     pose_first_iterations: int = 2
+    # After the first iteration that moves everything, a marker still this far off (normalised residual), and twice
+    # as far as the others' median, is under a hand: the fit stops there rather than polish a pose its caller
+    # refuses (0.35 against 0.10-0.17 on the frames a hand covers; a converging fit is at 0.01-0.05 by then).
+    give_up_residual: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -478,6 +482,11 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
             lam *= 4.0
         if (not improved or taken < st.step_tol) and not pose_only:
             break
+        if it == st.pose_first_iterations:
+            res = marker_residuals(unpack(p)[0], r, max(abs(float(np.mean(A_gain @ coef[:3]))), 1e-6))
+            rest = np.sort(res)[:-1]
+            if res.max() > st.give_up_residual and res.max() > 2.0 * float(np.median(rest)):
+                break
     T, blur, defocus = unpack(p)
     gain = float(np.mean(A_gain @ coef[:3]))
     contrast = max(abs(gain), 1e-6)

@@ -78,6 +78,16 @@ def test_refining_detected_blurred_frames_by_the_model() -> None:
     assert not valid[scene.covered[:13]].any() and not valid[~scene.in_view[:13]].any()
 
 
+def test_a_fit_over_a_covered_marker_stops_early() -> None:
+    """Under the hand one marker stays far off after the first full iteration: the fit stops there (a few
+    renderings, not a converged fit's 6-15) and the frame is refused as before."""
+    scene, ms = tracked("running")
+    covered = [ms[i] for i in np.flatnonzero(scene.covered)]
+    stopped = [m for m in covered if m.fit is not None and 1 < m.fit.evaluations <= 5]
+    assert stopped and not any(m.valid for m in covered), [(m.fit and m.fit.evaluations, m.reason) for m in covered]
+    assert all(np.max(m.fit.marker_residual) > 0.3 for m in stopped if m.fit is not None)
+
+
 def test_dropped_frames_are_spanned_by_the_camera_frame_numbers() -> None:
     """Two frames the camera dropped (5 and 6 of the running, defocused scene): told the camera's frame numbers,
     the tracker predicts three frames of motion and measures the next frames; counting decoded frames it predicts
