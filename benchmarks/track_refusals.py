@@ -19,7 +19,7 @@ import csv
 import json
 import sys
 from collections import Counter
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,42 +29,20 @@ from calibration.board_model import ModelFit
 from calibration.room import RigidTransform
 from rig.groundtruth import track as track_mod
 from rig.groundtruth.io import load_track_csv
-from rig.groundtruth.track import TrackConfig, rotation_angle_deg, run_track
+from rig.groundtruth.track import TrackConfig, run_track
+from rig.media.timestamps import load_timestamps
 from rig.session.manifest import load_session
 
 
 def gates(tracker: track_mod.BoardTracker, fit: ModelFit, T_pred: RigidTransform, gap: int, looser: float
           ) -> dict[str, Any]:
-    """The values BoardTracker._fit_ok judges, and the names of the gates this fit fails."""
-    c = tracker.config
+    """The values BoardTracker judges a fit by (``judge_fit``), the names of the gates it fails, and where it put the
+    board."""
     assert fit.T_cam_from_board is not None
-    R = tracker.room.T_room_from_cam.rotation
-    cov = R @ fit.position_cov_m2 @ R.T
-    std_mm = 1000.0 * float(np.sqrt(max(cov[0, 0] + cov[1, 1], 0.0)))
-    jump_m = float(np.linalg.norm(fit.T_cam_from_board.translation_m - T_pred.translation_m))
-    turn_deg = rotation_angle_deg(fit.T_cam_from_board.rotation, T_pred.rotation)
-    loose = float(np.max(fit.marker_residual)) > c.model_strict_residual
-    seen = list(tracker._defocus_seen)
-    failed = []
-    if not fit.inside:
-        failed.append("inside")
-    if len(seen) >= 3 and abs(fit.defocus_px - float(np.median(seen))) > c.model_max_defocus_change_px:
-        failed.append("defocus_change")
-    if not np.all(fit.marker_residual <= c.model_max_residual):
-        failed.append("residual")
-    if std_mm > (min(c.model_max_std_mm, c.model_strict_std_mm) if loose else c.model_max_std_mm):
-        failed.append("strict_std" if loose and std_mm <= c.model_max_std_mm else "std")
-    if not (np.isfinite(fit.condition) and fit.condition < 1e10):
-        failed.append("condition")
-    if jump_m > c.model_max_jump_m * max(1.0, gap / 2.0) * looser:
-        failed.append("jump")
-    if turn_deg > c.model_max_turn_deg * max(1.0, gap / 2.0) * looser:
-        failed.append("turn")
+    judged = asdict(tracker.judge_fit(fit, T_pred, gap, looser))
     T_room = tracker.room.T_room_from_cam.compose(fit.T_cam_from_board)
-    return {"residual_max": float(np.max(fit.marker_residual)), "std_mm": std_mm, "jump_mm": 1000 * jump_m,
-            "turn_deg": turn_deg, "defocus_px": float(fit.defocus_px),
-            "defocus_median_px": float(np.median(seen)) if seen else float("nan"), "gap": gap, "looser": looser,
-            "xy_m": T_room.translation_m[:2].tolist(), "failed": failed}
+    return {**judged, "failed": list(judged["failed"]), "gap": gap, "looser": looser,
+            "xy_m": T_room.translation_m[:2].tolist()}
 
 
 def main() -> int:
@@ -93,8 +71,10 @@ def main() -> int:
         video = next(p for p in raw.iterdir() if p.stem == "ceiling" and p.suffix != ".csv")
         cal = session / "calibration"
         config = replace(TrackConfig(), exposure_ms=load_session(session).cameras.ceiling.settings.exposure_ms)
+        stamps = raw / "ceiling_timestamps.csv"  # the camera's frame numbers, as `rig track SESSION` reads them
+        sensor = load_timestamps(stamps).sensor_frame if stamps.exists() else None
         summary = run_track(video, cal / "ceiling_camera_info.yaml", cal / "room.yaml", cal / "head_board.yaml",
-                            out / f"{session.name}_{args.take}.csv", config=config)
+                            out / f"{session.name}_{args.take}.csv", config=config, sensor_frames=sensor)
     finally:
         track_mod.BoardTracker._fit_ok = original  # type: ignore[method-assign]
     track = load_track_csv(summary.csv_path)

@@ -353,6 +353,15 @@ class BoardTracker:
 
     def _fit_ok(self, fit: ModelFit, T_pred: RigidTransform, gap: int, looser: float) -> bool:
         """All markers inside the image and each fitted; a well-conditioned pose close to the prediction."""
+        j = self.judge_fit(fit, T_pred, gap, looser)
+        log.debug("frame %d model fit: residual %s, std %.3f mm, jump %.1f mm, turn %.1f deg, cond %.2g, gap %d -> %s",
+                  self._frame, np.round(fit.marker_residual, 3), j.std_mm, j.jump_mm, j.turn_deg, fit.condition, gap,
+                  ",".join(j.failed) or "ok")
+        return not j.failed
+
+    def judge_fit(self, fit: ModelFit, T_pred: RigidTransform, gap: int, looser: float) -> FitJudgement:
+        """A model fit (with a pose) against the gates, ``gap`` frames after the last pose, ``looser`` times the jump
+        and turn allowed -> what the gates saw and the names of those it fails."""
         c = self.config
         assert fit.T_cam_from_board is not None
         R_room_from_cam = self.room.T_room_from_cam.rotation
@@ -364,20 +373,37 @@ class BoardTracker:
         # the shutter) is trusted only where its position is tightly determined: the one running-frame fit off by
         # 4.8 mm left 0.083 with a standard error of 0.49 mm; every fit that left more than 0.05 and was right
         # had at most 0.3 mm (grid runs of 2026-12-22, seed 0, defocus 1.5 px and running).
-        loose = float(np.max(fit.marker_residual)) > c.model_strict_residual
+        worst = float(np.max(fit.marker_residual))
+        loose = worst > c.model_strict_residual
         # A fit that grows the defocus well past the last fits' smears the board over a misalignment (running,
         # seed 1, frame 53: 5.5 mm off at defocus 2.0 px where the lens gave 1.45).
-        defocus_ok = (len(self._defocus_seen) < 3
-                      or abs(fit.defocus_px - float(np.median(self._defocus_seen))) <= c.model_max_defocus_change_px)
-        ok = (fit.inside and defocus_ok and bool(np.all(fit.marker_residual <= c.model_max_residual))
-              and std_xy_mm <= (min(c.model_max_std_mm, c.model_strict_std_mm) if loose else c.model_max_std_mm)
-              and np.isfinite(fit.condition) and fit.condition < 1e10
-              and jump_m <= c.model_max_jump_m * max(1.0, gap / 2.0) * looser
-              and turn <= c.model_max_turn_deg * max(1.0, gap / 2.0) * looser)
-        log.debug("frame %d model fit: residual %s, std %.3f mm, jump %.1f mm, turn %.1f deg, cond %.2g, gap %d -> %s",
-                  self._frame, np.round(fit.marker_residual, 3), std_xy_mm, 1000 * jump_m, turn, fit.condition, gap,
-                  ok)
-        return ok
+        seen = float(np.median(self._defocus_seen)) if self._defocus_seen else float("nan")
+        reach = max(1.0, gap / 2.0) * looser
+        failed = [name for name, bad in (
+            ("inside", not fit.inside),
+            ("defocus_change", len(self._defocus_seen) >= 3
+             and abs(fit.defocus_px - seen) > c.model_max_defocus_change_px),
+            ("residual", not bool(np.all(fit.marker_residual <= c.model_max_residual))),
+            ("std", std_xy_mm > c.model_max_std_mm),
+            ("strict_std", loose and c.model_strict_std_mm < std_xy_mm <= c.model_max_std_mm),
+            ("condition", not (np.isfinite(fit.condition) and fit.condition < 1e10)),
+            ("jump", jump_m > c.model_max_jump_m * reach),
+            ("turn", turn > c.model_max_turn_deg * reach)) if bad]
+        return FitJudgement(worst, std_xy_mm, 1000.0 * jump_m, turn, float(fit.defocus_px), seen, tuple(failed))
+
+
+@dataclass(frozen=True)
+class FitJudgement:
+    """What :meth:`BoardTracker.judge_fit` saw in one model fit (mm, degrees, px) and the gates it failed (none:
+    accepted)."""
+
+    residual_max: float
+    std_mm: float
+    jump_mm: float
+    turn_deg: float
+    defocus_px: float
+    defocus_median_px: float
+    failed: tuple[str, ...]
 
 
 def predict_pose(history: list[tuple[int, RigidTransform]], frame: int, shutter_frames: float, spin: bool = True
