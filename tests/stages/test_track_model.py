@@ -88,6 +88,29 @@ def test_a_fit_over_a_covered_marker_stops_early() -> None:
     assert all(np.max(m.fit.marker_residual) > 0.3 for m in stopped if m.fit is not None)
 
 
+def test_one_smeared_pose_starts_the_next_fit_where_the_board_went() -> None:
+    """A run's start: one pose known (a fit's, at full speed), nothing detected. Standing still the next fit starts a
+    frame's motion away and is refused; moved on by the speed its own fit's smear gives (either sign tried), it is
+    measured. The tracker is put into that state directly (its history and last fit), since the rendered scene
+    always offers a partial detection at its run's start."""
+    scene, ms = tracked("running_defocus")
+    for k in (3, 4, 5, 25, 26, 27):
+        m = ms[k]
+        assert m.rule == "model" and m.fit is not None and m.T_cam_from_board is not None
+        assert float(np.hypot(*m.fit.blur_px)) > 5.0  # running: 6-11 px of smear
+        for from_smear in (True, False):
+            tracker = BoardTracker(scene.board, scene.cam, scene.room, TrackConfig(exposure_ms=scene.exposure_ms),
+                                   1 / scene.fps)
+            tracker._frame, tracker._history, tracker._measured = k, [(k, m.T_cam_from_board)], {k}
+            tracker._fit_blur = (k, m.fit.blur_px) if from_smear else None
+            nxt = tracker.measure(scene.frames[k + 1], k + 1)
+            if from_smear:
+                assert nxt.valid and nxt.position_room_m is not None, (k, nxt.reason)
+                assert 1000.0 * np.linalg.norm(nxt.position_room_m[:2] - scene.xy_m[k + 1]) <= 1.0
+            else:
+                assert not nxt.valid and nxt.reason == "model_fit", k
+
+
 def test_dropped_frames_are_spanned_by_the_camera_frame_numbers() -> None:
     """Two frames the camera dropped (5 and 6 of the running, defocused scene): told the camera's frame numbers,
     the tracker predicts three frames of motion and measures the next frames; counting decoded frames it predicts
