@@ -1,11 +1,19 @@
-"""What several benchmarks share: the bare-decoding baseline and the 1080p session they time."""
+"""What several benchmarks share: the bare-decoding baseline, the 1080p session they time, and tracking a simulated
+take against its truth."""
 
 from __future__ import annotations
 
+import csv
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import cv2
+import numpy as np
 
+from rig.groundtruth.track import TrackConfig, TrackSummary, run_track
+from rig.media.timestamps import load_timestamps
+from rig.session.manifest import load_session
 from rig.sim.config import build_config
 from rig.sim.session import simulate_session
 
@@ -27,3 +35,27 @@ def ensure_1080p_session(session: Path) -> Path:
                                                  "ceiling": {"width_px": 1920, "height_px": 1080}})
         simulate_session(session, cfg, overwrite=True, progress=True)
     return session
+
+
+def track_take(session: Path, take: str, config: TrackConfig, out_csv: Path) -> TrackSummary:
+    """Track one take's ceiling video as `rig track SESSION` sets it up: the shutter from session.yaml where
+    ``config`` leaves it unset, the camera's frame numbers from the take's timestamps (dropped frames spanned)."""
+    raw = session / "raw" / take
+    video = next(p for p in raw.iterdir() if p.stem == "ceiling" and p.suffix != ".csv")
+    cal = session / "calibration"
+    if config.exposure_ms is None:
+        config = replace(config, exposure_ms=load_session(session).cameras.ceiling.settings.exposure_ms)
+    stamps = raw / "ceiling_timestamps.csv"
+    sensor = load_timestamps(stamps).sensor_frame if stamps.exists() else None
+    return run_track(video, cal / "ceiling_camera_info.yaml", cal / "room.yaml", cal / "head_board.yaml", out_csv,
+                     config=config, plot=True, sensor_frames=sensor)
+
+
+def take_truth(session: Path, take: str) -> tuple[list[dict[str, Any]], np.ndarray, np.ndarray]:
+    """A simulated take's ceiling truth -> (its rows, (N, 2) m true board origin, (N,) bool whole board in view and
+    no marker covered)."""
+    with (session / "truth" / take / "ceiling.csv").open(newline="") as fh:
+        truth = list(csv.DictReader(fh))
+    xy_true = np.array([[float(r["x_m"]), float(r["y_m"])] for r in truth])
+    clear = np.array([r["board_in_view"] == "1" and not r["hidden_markers"] for r in truth])
+    return truth, xy_true, clear

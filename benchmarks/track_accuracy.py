@@ -20,18 +20,15 @@ compares each measured frame's board origin with the simulator's true position a
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from bench_common import take_truth, track_take
 
 from rig.groundtruth.io import load_track_csv
-from rig.groundtruth.track import TrackConfig, run_track
-from rig.media.timestamps import load_timestamps
-from rig.session.manifest import load_session
+from rig.groundtruth.track import TrackConfig
 from rig.sim.config import SimConfig, build_config
 from rig.sim.session import simulate_session
 
@@ -41,7 +38,7 @@ from rig.sim.session import simulate_session
 PHYSICAL_ACCEL_M_S2 = 4.0
 
 #: (name, subject speed factor, defocus sigma px, the walker's acceleration bound m/s^2 or None) of the grid.
-GRID = (("normal walk, sharp", 1.0, 0.0, PHYSICAL_ACCEL_M_S2),
+GRID: tuple[tuple[str, float, float, float | None], ...] = (("normal walk, sharp", 1.0, 0.0, PHYSICAL_ACCEL_M_S2),
         ("brisk walk 1.6x", 1.6, 0.0, PHYSICAL_ACCEL_M_S2),
         ("defocus sigma 0.8 px", 1.0, 0.8, PHYSICAL_ACCEL_M_S2),
         ("defocus sigma 1.5 px", 1.0, 1.5, PHYSICAL_ACCEL_M_S2),
@@ -49,21 +46,9 @@ GRID = (("normal walk, sharp", 1.0, 0.0, PHYSICAL_ACCEL_M_S2),
 
 
 def evaluate(session: Path, take: str, config: TrackConfig, out: Path, tag: str = "") -> dict[str, float]:
-    raw = session / "raw" / take
-    video = next(p for p in raw.iterdir() if p.stem == "ceiling" and p.suffix != ".csv")
-    cal = session / "calibration"
-    if config.exposure_ms is None:  # the shutter from session.yaml, as `rig track SESSION` takes it
-        config = replace(config, exposure_ms=load_session(session).cameras.ceiling.settings.exposure_ms)
-    # The camera's frame numbers, as `rig track SESSION` takes them from the session (dropped frames spanned).
-    stamps = raw / "ceiling_timestamps.csv"
-    sensor = load_timestamps(stamps).sensor_frame if stamps.exists() else None
-    summary = run_track(video, cal / "ceiling_camera_info.yaml", cal / "room.yaml", cal / "head_board.yaml",
-                        out / f"{session.name}_{take}{tag}.csv", config=config, plot=True, sensor_frames=sensor)
+    summary = track_take(session, take, config, out / f"{session.name}_{take}{tag}.csv")
     track = load_track_csv(summary.csv_path)
-    with (session / "truth" / take / "ceiling.csv").open(newline="") as fh:
-        truth = list(csv.DictReader(fh))
-    xy_true = np.array([[float(r["x_m"]), float(r["y_m"])] for r in truth])
-    clear = np.array([r["board_in_view"] == "1" and not r["hidden_markers"] for r in truth])
+    _, xy_true, clear = take_truth(session, take)
     err_mm = 1000.0 * np.linalg.norm(track.position_room_m[:, :2] - xy_true, axis=1)
     measured = track.valid
     rule = np.asarray(track.rule)

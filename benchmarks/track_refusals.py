@@ -15,23 +15,21 @@ heading change at each frame (deg/frame) shows the walker's turn there.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from collections import Counter
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_common import take_truth, track_take
 
 from calibration.board_model import ModelFit
 from calibration.room import RigidTransform
 from rig.groundtruth import track as track_mod
 from rig.groundtruth.io import load_track_csv
-from rig.groundtruth.track import TrackConfig, run_track
-from rig.media.timestamps import load_timestamps
-from rig.session.manifest import load_session
+from rig.groundtruth.track import TrackConfig
 
 
 def gates(tracker: track_mod.BoardTracker, fit: ModelFit, T_pred: RigidTransform, gap: int, looser: float
@@ -67,21 +65,11 @@ def main() -> int:
 
     track_mod.BoardTracker._fit_ok = recording  # type: ignore[method-assign]
     try:
-        raw = session / "raw" / args.take
-        video = next(p for p in raw.iterdir() if p.stem == "ceiling" and p.suffix != ".csv")
-        cal = session / "calibration"
-        config = replace(TrackConfig(), exposure_ms=load_session(session).cameras.ceiling.settings.exposure_ms)
-        stamps = raw / "ceiling_timestamps.csv"  # the camera's frame numbers, as `rig track SESSION` reads them
-        sensor = load_timestamps(stamps).sensor_frame if stamps.exists() else None
-        summary = run_track(video, cal / "ceiling_camera_info.yaml", cal / "room.yaml", cal / "head_board.yaml",
-                            out / f"{session.name}_{args.take}.csv", config=config, sensor_frames=sensor)
+        summary = track_take(session, args.take, TrackConfig(), out / f"{session.name}_{args.take}.csv")
     finally:
         track_mod.BoardTracker._fit_ok = original  # type: ignore[method-assign]
     track = load_track_csv(summary.csv_path)
-    with (session / "truth" / args.take / "ceiling.csv").open(newline="") as fh:
-        truth = list(csv.DictReader(fh))
-    xy_true = np.array([[float(r["x_m"]), float(r["y_m"])] for r in truth])
-    clear = np.array([r["board_in_view"] == "1" and not r["hidden_markers"] for r in truth])
+    truth, xy_true, clear = take_truth(session, args.take)
     turn_true = np.r_[0.0, np.abs(np.degrees(np.diff(np.unwrap([float(r["yaw_rad"]) for r in truth]))))]
     rows: list[dict[str, Any]] = []
     causes: Counter[str] = Counter()
