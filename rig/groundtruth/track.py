@@ -30,7 +30,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from calibration.board_model import BoardAppearance, FitSettings, ModelFit, PixelRays, board_appearance, fit_board_pose
@@ -42,7 +41,7 @@ from calibration.room import RigidTransform, RoomCalibration, load_room, rotatio
 from nlos_core.config import check, non_negative, positive, to_plain
 from nlos_core.errors import ConfigError, MediaError
 from rig.groundtruth.io import REASONS, RULES, SEARCHES, TrackResult, csv_text, partial_path, write_track_h5
-from rig.media.video import decoded_frames, probe_video
+from rig.media.video import compute_threads_beside_decode, decoded_frames, probe_video
 
 log = logging.getLogger(__name__)
 
@@ -563,7 +562,7 @@ def run_track(video: Path, intrinsics_path: Path, room_path: Path, board_path: P
     expected, fps = check_inputs(video, cam, intrinsics_path)
     tracker = BoardTracker(board, cam, room, config, frame_period_s=1.0 / fps)
     t0 = time.perf_counter()
-    with threadpool_limits(limits=1, user_api="blas"):  # beside the decode's threads (as in rig.pipeline.takes)
+    with compute_threads_beside_decode():  # as in rig.pipeline.takes
         track = track_frames(decoded_frames(video, buffer=16), tracker, expected, progress=progress,
                              desc=video.name, also=also, sensor_frames=sensor_frames)
     seconds = time.perf_counter() - t0

@@ -23,6 +23,7 @@ from types import TracebackType
 
 import cv2
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from nlos_core.atomic import commit_partial, discard_partial, partial_path
 from nlos_core.errors import MediaError, UserError
@@ -354,6 +355,45 @@ def _short_gil_switch() -> Iterator[None]:
             _switch_users -= 1
             if _switch_users == 0 and sys.getswitchinterval() == min(_switch_saved, DECODE_SWITCH_INTERVAL_S):
                 sys.setswitchinterval(_switch_saved)  # unless someone else (the recorder) set another since
+
+
+#: Threads per compute pool (OpenBLAS's, OpenCV's) while a take's passes decode. FFmpeg's decoder threads already
+#: keep ~1.9 of two cores busy; both pools spin waiting for work between their short jobs (an ArUco detection, a
+#: 960x720 remap, the model fit's tall products) and take that time from the decode: OpenCV's own pool doubled the
+#: tracker's CPU for the same wall time (2.6 -> 4.4 CPU s on the benchmark take), `rig process` from scratch 20.5
+#: -> 23.5 CPU s (benchmarks/README.md, issue 18). Results do not depend on it (OpenCV's and OpenBLAS's kernels
+#: split the work the same way whatever the count; tested: the same track file either way).
+COMPUTE_THREADS_BESIDE_DECODE = 1
+
+_pools_lock = threading.Lock()
+_pools_users = 0
+_pools_saved: tuple[int, threadpool_limits | None] = (-1, None)
+
+
+@contextlib.contextmanager
+def compute_threads_beside_decode() -> Iterator[None]:
+    """Keep OpenBLAS and OpenCV to :data:`COMPUTE_THREADS_BESIDE_DECODE` thread(s) in this block, restored after.
+
+    Counted, so that passes, ``--jobs`` workers' and Dask workers' takes running side by side in one process share
+    one setting (both libraries' counts are per process)."""
+    global _pools_users, _pools_saved
+    with _pools_lock:
+        if _pools_users == 0:
+            blas = threadpool_limits(limits=COMPUTE_THREADS_BESIDE_DECODE, user_api="blas")
+            _pools_saved = (cv2.getNumThreads(), blas)
+            cv2.setNumThreads(COMPUTE_THREADS_BESIDE_DECODE)
+        _pools_users += 1
+    try:
+        yield
+    finally:
+        with _pools_lock:
+            _pools_users -= 1
+            if _pools_users == 0:
+                cv_threads, blas_limits = _pools_saved
+                cv2.setNumThreads(cv_threads)
+                if blas_limits is not None:
+                    blas_limits.restore_original_limits()
+                _pools_saved = (-1, None)
 
 
 class DecodeStoppedError(Exception):

@@ -12,11 +12,9 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from threadpoolctl import threadpool_limits
-
 from nlos_core.errors import ConfigError, MediaError, UserError, os_error_text
 from rig.groundtruth.track import TrackConfig
-from rig.media.video import decodes_stopped_on_error
+from rig.media.video import compute_threads_beside_decode, decodes_stopped_on_error
 from rig.package.take import PackageConfig
 from rig.pipeline.stages import (
     Stage,
@@ -106,10 +104,9 @@ def prepare_take(ref: TakeRef, *, track_config: TrackConfig, size_px: int, progr
 
     ``size_px`` and ``high_precision`` are the packaging's (:class:`~rig.package.take.PackageConfig`): the wall
     pass keeps the frames as its clips store them."""
-    # The passes run side by side in threads of their own while FFmpeg decodes in its own; OpenBLAS's pool on top
-    # of them (numpy's, scipy's and OpenCV's copies) spins on the model fit's tall products and takes its core
-    # from the decode (benchmarks/README.md, issue 18). One BLAS thread each, for this take only.
-    with threadpool_limits(limits=1, user_api="blas"):
+    # The passes run side by side in threads of their own while FFmpeg decodes in its own: the compute pools keep to
+    # one thread each for this take (see rig.media.video.compute_threads_beside_decode).
+    with compute_threads_beside_decode():
         return _prepare_take(ref, track_config, size_px, progress, stages, plot, max_drift_ppm, raise_errors,
                              allow_truncated, high_precision)
 

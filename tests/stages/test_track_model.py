@@ -200,3 +200,24 @@ def test_tracking_settings_in_the_ceiling_stage_digest(example_session: Path) ->
     off = ceiling_stage(ref.session, ref.take, ref.paths, TrackConfig(model_tracking=False)).settings["tracking"]
     assert on["model_tracking"] is True and off["model_tracking"] is False and on != off
     assert on["exposure_ms"] == ref.session.cameras.ceiling.settings.exposure_ms is not None
+
+
+def test_the_same_poses_whatever_opencv_thread_count() -> None:
+    """`rig process` keeps OpenCV to one thread beside the decode (rig.media.video.compute_threads_beside_decode):
+    the poses must not depend on it, detected or fitted (the running, defocused scene has both)."""
+    import cv2
+
+    scene, ms = tracked("running_defocus")
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(1 if before != 1 else 4)
+        tracker = BoardTracker(scene.board, scene.cam, scene.room, TrackConfig(exposure_ms=scene.exposure_ms),
+                               1 / scene.fps)
+        again = [tracker.measure(frame) for frame in scene.frames]
+    finally:
+        cv2.setNumThreads(before)
+    assert {m.rule for m in ms} >= {"all", "model"}
+    for a, b in zip(ms, again, strict=True):
+        assert (a.valid, a.rule) == (b.valid, b.rule)
+        if a.position_room_m is not None and b.position_room_m is not None:
+            assert np.array_equal(a.position_room_m, b.position_room_m)

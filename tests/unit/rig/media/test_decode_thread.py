@@ -132,3 +132,32 @@ def test_sigterm_stops_rig_process_while_it_decodes(example_session: Path, tmp_p
     assert time.monotonic() - sent < 4, err
     assert proc.returncode == 130 and err.strip().splitlines()[-1] == "rig process: interrupted"
     assert "Traceback" not in err
+
+
+def test_compute_pools_keep_to_one_thread_while_takes_overlap_and_are_given_back() -> None:
+    import cv2
+    from threadpoolctl import threadpool_info
+
+    from rig.media.video import compute_threads_beside_decode
+
+    def blas() -> set[int]:
+        return {int(i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"}
+
+    cv2.setNumThreads(2)
+    before_blas = blas()
+    seen: list[tuple[str, int, set[int]]] = []
+
+    def take(name: str) -> None:
+        with compute_threads_beside_decode():
+            seen.append((name, cv2.getNumThreads(), blas()))
+
+    # Two takes in one process (a Dask worker's threads): the inner one ends while the outer still runs, which
+    # must still see one thread; the settings come back when both are done.
+    with compute_threads_beside_decode():
+        inner = threading.Thread(target=take, args=("inner",))
+        inner.start()
+        inner.join(10)
+        take("outer")
+    assert [(name, n) for name, n, _ in seen] == [("inner", 1), ("outer", 1)]
+    assert all(b <= {1} for _, _, b in seen)
+    assert cv2.getNumThreads() == 2 and blas() == before_blas
