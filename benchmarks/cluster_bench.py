@@ -1,6 +1,7 @@
 """`rig process` on a Dask LocalCluster against `--jobs`, and what one take costs a worker, stage by stage.
 
     python benchmarks/cluster_bench.py [--out /tmp/bench_cluster] [--sessions 4] [--walk-s 4] [--repeats 1]
+    python benchmarks/cluster_bench.py --full-size [--walk-s 12] --no-throughput    # the sizing from a 1080p take
 
 Simulates ``--sessions`` one-take sessions (default preset: 960x720 ceiling at 30 fps, 320x240 wall at 25 fps;
 a walk of ``--walk-s`` seconds), then, in one run and in turns (``--repeats`` rounds, medians), processes all of
@@ -11,8 +12,12 @@ Then, in a fresh process per take (its peak memory is one worker's), times each 
 ceiling pass (decode + tracking), the wall pass (decode + area average), sync, packaging (clean, cut and write the
 clips, checksums), and the bytes each stage reads and writes; and extrapolates to 1,000 two-minute takes of a
 1080p25 RAW wall and a 1080p30 ceiling on 1, 4 and 16 workers (cost taken as proportional to pixels x frames for
-the two passes and to wall frames for sync and packaging: a first estimate, to be replaced by a real take's
-measurement).
+the two passes and to wall frames for sync and packaging).
+
+``--full-size`` times a take of that size instead (a 1920x1080 FFV1 ceiling at 30 fps and a 1920x1080 RAW
+``.rawv`` wall at 25 fps, simulated once into ``OUT/full-size``: about 6 GB for a 12 s walk), so the sizing
+scales by duration alone, and also times `rig process` of it from scratch (both passes side by side, as a worker
+runs a take).
 """
 
 from __future__ import annotations
@@ -99,13 +104,29 @@ def _stages_of_one_take(session: Path) -> dict[str, Any]:
     return out
 
 
-def stage_costs(session: Path, out: Path, repeats: int) -> list[dict[str, Any]]:
+def _whole_take(session: Path) -> dict[str, Any]:
+    """In this (fresh) process: `rig process` of the session from scratch -> seconds, CPU seconds, peak RSS."""
+    dataset = session.parent / f"{session.name}-dataset"
+    shutil.rmtree(dataset, ignore_errors=True)
+    start, cpu = time.perf_counter(), time.process_time()
+    summary = process([session], dataset, config=PackageConfig(clip_frames=50), report=False)
+    out = {"whole_s": time.perf_counter() - start, "whole_cpu_s": time.process_time() - cpu,
+           "whole_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    assert not summary.failed, summary.format()
+    shutil.rmtree(dataset, ignore_errors=True)
+    return out
+
+
+def stage_costs(session: Path, out: Path, repeats: int, whole: bool = False) -> list[dict[str, Any]]:
     runs = []
     for _ in range(repeats):
-        copy = _fresh_copy(session, out / "stages" / session.name)
-        done = subprocess.run([sys.executable, __file__, "--stages-of", str(copy)], capture_output=True, text=True,
-                              check=True)
-        runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        run: dict[str, Any] = {}
+        for mode in ("--stages-of", "--whole-of") if whole else ("--stages-of",):
+            copy = _fresh_copy(session, out / "stages" / session.name)
+            done = subprocess.run([sys.executable, __file__, mode, str(copy)], capture_output=True, text=True,
+                                  check=True)
+            run.update(json.loads(done.stdout.strip().splitlines()[-1]))
+        runs.append(run)
     return runs
 
 
@@ -121,7 +142,8 @@ def sizing(costs: dict[str, float], sim: dict[str, Any]) -> list[str]:
              "sync_s": t, "package_s": t}
     real = {k: costs[k[:-2] + "_cpu_s"] * f for k, f in scale.items()}  # CPU seconds: one core's share
     total = sum(real.values())
-    rows = [f"| stage | simulated take ({frames} wall frames): wall-clock / CPU | 2-min 1080p take, CPU "
+    size = f"{sim['wall']['width_px']}x{sim['wall']['height_px']} {sim['wall']['codec']} wall"
+    rows = [f"| stage | simulated take ({frames} frames, {size}): wall-clock / CPU | 2-min 1080p take, CPU "
             "(extrapolated) |", "|---|---|---|"]
     rows += [f"| {k[:-2]} | {costs[k]:.2f} s / {costs[k[:-2] + '_cpu_s']:.2f} s | {real[k]:.0f} s |" for k in scale]
     sim_total = sum(costs[k] for k in scale), sum(costs[k[:-2] + "_cpu_s"] for k in scale)
@@ -144,12 +166,20 @@ def main() -> int:
     ap.add_argument("--walk-s", type=float, default=4.0)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--no-throughput", action="store_true", help="only the per-stage costs and the sizing table")
+    ap.add_argument("--full-size", action="store_true",
+                    help="time the stages of a 1080p30 FFV1 ceiling and 1080p25 RAW wall take (simulated once)")
     ap.add_argument("--stages-of", help=argparse.SUPPRESS)  # the per-stage timing, in its own process
+    ap.add_argument("--whole-of", help=argparse.SUPPRESS)  # `rig process` from scratch, in its own process
     args = ap.parse_args()
     if args.stages_of:
         print(json.dumps(_stages_of_one_take(Path(args.stages_of))))
         return 0
+    if args.whole_of:
+        print(json.dumps(_whole_take(Path(args.whole_of))))
+        return 0
     out = Path(args.out)
+    if args.full_size:
+        return full_size(out, args.walk_s, max(args.repeats, 1))
     sessions = []
     for k in range(args.sessions):
         session = out / "sessions" / f"s{k}"
@@ -169,6 +199,29 @@ def main() -> int:
     print(f"\nper stage (median of {len(runs)}): " + json.dumps({k: round(v, 3) for k, v in costs.items()}))
     sim = to_plain(build_config("default"))
     print("\n".join(sizing(costs, sim)))
+    return 0
+
+
+FULL_SIZE = {"ceiling": {"width_px": 1920, "height_px": 1080},
+             "wall": {"width_px": 1920, "height_px": 1080, "codec": "RAW"}}
+
+
+def full_size(out: Path, walk_s: float, repeats: int) -> int:
+    """The stages of one 1080p take (simulated once), `rig process` of it from scratch, and the sizing table."""
+    session = out / "full-size"
+    cfg = build_config("default", overrides={"seed": 0, "charuco_frames": 0, "name": "full-size",
+                                             "timing": {"walk_s": walk_s}, **FULL_SIZE})
+    if not (session / "session.yaml").is_file():
+        print(f"simulating {session} (1080p ceiling and RAW wall, a {walk_s:g} s walk) ...", flush=True)
+        simulate_session(session, cfg, overwrite=True, progress=True)
+    print(f"load average before: {os.getloadavg()}", flush=True)
+    runs = stage_costs(session, out, repeats, whole=True)
+    costs = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+    print(f"load average after: {os.getloadavg()}")
+    print(f"\nper stage (median of {len(runs)}): " + json.dumps({k: round(v, 3) for k, v in costs.items()}))
+    print(f"rig process of the take from scratch: {costs['whole_s']:.1f} s, {costs['whole_cpu_s']:.1f} CPU s, "
+          f"peak RSS {costs['whole_peak_rss_mb']:.0f} MB")
+    print("\n".join(sizing(costs, to_plain(cfg))))
     return 0
 
 

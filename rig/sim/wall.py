@@ -38,7 +38,7 @@ class WallConfig:
     width_px: int = field(default=320, metadata=positive())
     height_px: int = field(default=240, metadata=positive())
     fps: float = field(default=25.0, metadata=positive())
-    codec: Literal["FFV1", "MJPG", "mp4v"] = "FFV1"
+    codec: Literal["FFV1", "MJPG", "mp4v", "RAW"] = "FFV1"
     region_width_m: float = field(default=1.6, metadata=positive())
     region_bottom_m: float = field(default=0.2, metadata=non_negative())
     camera_distance_m: float = field(default=2.2, metadata=positive())

@@ -154,3 +154,40 @@ def test_an_address_with_no_scheduler_is_one_line(sim_session: Path, tmp_path: P
         cluster.CONNECT_S = before
     err = capsys.readouterr().err
     assert "no Dask scheduler answers there" in err and "Traceback" not in err
+
+
+def _wait_processing(client: Any, key_part: str, timeout_s: float = 60.0) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if any(key_part in str(k) for keys in client.processing().values() for k in keys):
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"no task {key_part!r} ran within {timeout_s} s")
+
+
+def test_ctrl_c_on_a_scheduler_of_ones_own_stops_the_client_and_an_immediate_rerun_completes(
+        cluster: Any, sim_session: Path, tmp_path: Path) -> None:
+    """Ctrl-C while a worker of an external scheduler runs the take: the client stops at once (a running task
+    cannot be stopped and runs on, but its staging folder is gone, so it writes nothing into the dataset); a
+    rerun straight after, while that task may still run, completes the dataset."""
+    c = _session(sim_session, tmp_path / "c", "c")
+    dataset = tmp_path / "interrupted"
+    args = ["process", str(c), "--out", str(dataset), "--scheduler", cluster.scheduler.address, *ARGS]
+    # As a terminal delivers it: a shell starts background jobs with SIGINT ignored, which the child would keep.
+    run = subprocess.Popen([sys.executable, "-m", "rig.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+                           preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    _wait_processing(cluster, "rig-take-c/take01")
+    time.sleep(0.5)  # mid-take
+    run.send_signal(signal.SIGINT)
+    out, err = run.communicate(timeout=30)
+    assert run.returncode == 130, err
+    assert err.strip().splitlines()[-1] == "rig process: interrupted" and "Traceback" not in out + err
+    assert not (dataset / "real-shot").exists() and not (dataset / ".staging").exists()
+    assert any("interrupted" in p for p in verify(dataset))  # the dataset says so, and how to finish it
+
+    rerun = _rig(*args, "-q")
+    out, err = rerun.communicate(timeout=120)
+    assert rerun.returncode == 0, err
+    assert verify(dataset) == [] and not (dataset / ".staging").exists()
+    assert len(json.loads((dataset / "manifest.json").read_text())["clips"]) == 2
