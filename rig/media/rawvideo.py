@@ -14,6 +14,7 @@ hundreds of fps. The price is disk: ``W * H * 3 * fps`` bytes/s, 155 MB/s at 108
 from __future__ import annotations
 
 import datetime as _dt
+import io
 import json
 import logging
 import math
@@ -214,8 +215,10 @@ class RawVideoReader:
     """Read a ``.rawv`` file: random access with :meth:`frame`, or like a ``cv2.VideoCapture``.
 
     The frame count comes from the file size at opening; a cut-off last frame (a killed recording) is
-    ignored, logged as a warning and counted in ``truncated_bytes``. Frames are memory-mapped, and
-    :meth:`frame` / :meth:`read` return copies, valid after :meth:`release`.
+    ignored, logged as a warning and counted in ``truncated_bytes``. :meth:`frame` / :meth:`read` read each frame
+    into an array of its own (valid after :meth:`release`): not through a memory map, whose pages a sequential
+    read leaves mapped into the process, so that its resident size grew to the file's (a 2-minute 1080p wall:
+    18.7 GB), which a cluster's memory accounting charges to the worker (benchmarks/README.md, issue 18).
     """
 
     def __init__(self, path: Path) -> None:
@@ -236,10 +239,7 @@ class RawVideoReader:
             log.warning("%s: last frame cut short (%d of %d bytes; a recording stopped mid-frame): "
                         "reading the %d complete frames", self.path, self.truncated_bytes, self.frame_bytes,
                         self.frames)
-        self._data: np.ndarray | None = None
-        if self.frames:
-            self._data = np.memmap(self.path, dtype=np.uint8, mode="r", offset=HEADER_BYTES,
-                                   shape=(self.frames, self.height, self.width, 3))
+        self._file: io.FileIO | None = io.FileIO(self.path, "r") if self.frames else None
         self._pos = 0
         self._open = True
 
@@ -255,15 +255,25 @@ class RawVideoReader:
         """-> (H, W, 3) uint8 BGR: a copy of frame ``i`` (negative counts from the end); IndexError outside."""
         if not self._open:
             raise MediaError(f"{self.path}: reader was released")
-        if not -self.frames <= i < self.frames or self._data is None:
+        if not -self.frames <= i < self.frames or self._file is None:
             raise IndexError(f"{self.path}: frame {i} out of range (the video holds {self.frames} frames)")
-        return np.array(self._data[i])
+        out = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        view, got = memoryview(out.data).cast("B"), 0
+        self._file.seek(HEADER_BYTES + (i % self.frames) * self.frame_bytes)
+        while got < self.frame_bytes:  # one read as a rule; a network file system may hand back less
+            n = self._file.readinto(view[got:])
+            if not n:  # the file shrank since it was opened
+                raise MediaError(f"{self.path}: frame {i % self.frames} cut short ({got} of {self.frame_bytes} "
+                                 "bytes): the file changed while it was read")
+            got += n
+        return out
 
     def frames_array(self) -> np.ndarray:
         """-> (N, H, W, 3) uint8: a read-only memory map of all complete frames (no copy)."""
-        if self._data is None:
+        if not self.frames:
             return np.empty((0, self.height, self.width, 3), dtype=np.uint8)
-        return self._data
+        return np.memmap(self.path, dtype=np.uint8, mode="r", offset=HEADER_BYTES,
+                         shape=(self.frames, self.height, self.width, 3))
 
     # --- the part of the cv2.VideoCapture interface the project uses -----------------------------
 
@@ -311,7 +321,9 @@ class RawVideoReader:
 
     def release(self) -> None:
         self._open = False
-        self._data = None
+        if self._file is not None:
+            self._file.close()
+            self._file = None
 
     def __enter__(self) -> RawVideoReader:
         return self

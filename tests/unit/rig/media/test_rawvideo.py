@@ -95,6 +95,29 @@ def test_cut_off_file_reads_every_complete_frame(tmp_path: Path, rng: np.random.
     assert probe_video(path, count_frames=True).frames == 3
 
 
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as fh:
+        return next(int(line.split()[1]) for line in fh if line.startswith("VmRSS:")) / 1024
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads the resident size from /proc")
+def test_reading_a_file_through_does_not_keep_it_resident(tmp_path: Path) -> None:
+    """A worker reads 18.7 GB of RAW wall per 2-minute take: its resident size must not grow with the file (a
+    memory map read through did: every page read stayed mapped, and a cluster charges them to the worker)."""
+    frame = np.full((480, 640, 3), 7, dtype=np.uint8)
+    path = tmp_path / "long.rawv"
+    with RawVideoWriter(path, 25.0, (640, 480)) as writer:
+        for _ in range(160):  # 147 MB
+            writer.write(frame)
+    before, n = _rss_mb(), 0
+    for got in decoded_frames(path, buffer=4):
+        n += 1
+        if n == 160:
+            grown = _rss_mb() - before  # the reader still open: a map would hold the file's pages now
+    assert n == 160 and int(got[0, 0, 0]) == 7
+    assert grown < 40, f"resident size grew by {grown:.0f} MB reading a 147 MB file"
+
 def test_header_only_file_has_no_frames(tmp_path: Path) -> None:
     path = tmp_path / "empty.rawv"
     RawVideoWriter(path, 30.0, (W, H)).close()
