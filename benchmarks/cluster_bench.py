@@ -143,7 +143,7 @@ def sizing(costs: dict[str, float], sim: dict[str, Any]) -> list[str]:
     real = {k: costs[k[:-2] + "_cpu_s"] * f for k, f in scale.items()}  # CPU seconds: one core's share
     total = sum(real.values())
     size = f"{sim['wall']['width_px']}x{sim['wall']['height_px']} {sim['wall']['codec']} wall"
-    rows = [f"| stage | simulated take ({frames} frames, {size}): wall-clock / CPU | 2-min 1080p take, CPU "
+    rows = [f"| stage | simulated take ({frames:.0f} wall frames, {size}): wall-clock / CPU | 2-min 1080p take, CPU "
             "(extrapolated) |", "|---|---|---|"]
     rows += [f"| {k[:-2]} | {costs[k]:.2f} s / {costs[k[:-2] + '_cpu_s']:.2f} s | {real[k]:.0f} s |" for k in scale]
     sim_total = sum(costs[k] for k in scale), sum(costs[k[:-2] + "_cpu_s"] for k in scale)
@@ -202,6 +202,27 @@ def main() -> int:
     return 0
 
 
+def worker_sizing(costs: dict[str, float], sim: dict[str, Any]) -> list[str]:
+    """Markdown rows from `rig process` of a full-size take: 1,000 two-minute takes on workers that each run one
+    take at a time (its two passes side by side: about two cores), scaled from the measured take by duration."""
+    take_s = costs["wall_frames"] / sim["wall"]["fps"]
+    t = REAL_TAKE_S / take_s
+    per_take_s, cores = costs["whole_s"] * t, costs["whole_cpu_s"] / costs["whole_s"]
+    read_mb = (costs["read_ceiling_bytes"] + costs["read_wall_bytes"]) * t / 1e6
+    mean_mb_s = read_mb / per_take_s
+    peak_mb_s = costs["read_wall_bytes"] / 1e6 / costs["wall_s"]  # the wall pass alone, reading as fast as it goes
+    rows = [f"`rig process` of the {take_s:.1f} s take from scratch: {costs['whole_s']:.1f} s, "
+            f"{costs['whole_cpu_s']:.1f} CPU s ({cores:.2f} cores busy), peak RSS {costs['whole_peak_rss_mb']:.0f} MB; "
+            f"a 2-minute take: {per_take_s / 60:.1f} min on one worker, {read_mb / 1000:.1f} GB read "
+            f"(mean {mean_mb_s:.0f} MB/s, up to {peak_mb_s:.0f} MB/s while its wall pass runs)", "",
+            f"| workers (one take at a time, ~{cores:.1f} cores each) | 1,000 two-minute takes | mean read, all "
+            "workers |", "|---|---|---|"]
+    for n in (1, 4, 16):
+        hours = 1000 * per_take_s / n / 3600
+        rows.append(f"| {n} | {hours:.0f} h ({hours / 24:.1f} days) | {mean_mb_s * n / 1000:.2f} GB/s |")
+    return rows
+
+
 FULL_SIZE = {"ceiling": {"width_px": 1920, "height_px": 1080},
              "wall": {"width_px": 1920, "height_px": 1080, "codec": "RAW"}}
 
@@ -219,9 +240,8 @@ def full_size(out: Path, walk_s: float, repeats: int) -> int:
     costs = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
     print(f"load average after: {os.getloadavg()}")
     print(f"\nper stage (median of {len(runs)}): " + json.dumps({k: round(v, 3) for k, v in costs.items()}))
-    print(f"rig process of the take from scratch: {costs['whole_s']:.1f} s, {costs['whole_cpu_s']:.1f} CPU s, "
-          f"peak RSS {costs['whole_peak_rss_mb']:.0f} MB")
     print("\n".join(sizing(costs, to_plain(cfg))))
+    print("\n".join(worker_sizing(costs, to_plain(cfg))))
     return 0
 
 
