@@ -8,23 +8,26 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from rig.groundtruth.track import TrackConfig, TrackSummary, run_track
 from rig.media.timestamps import load_timestamps
+from rig.media.video import open_video
 from rig.session.manifest import load_session
 from rig.sim.config import build_config
 from rig.sim.session import simulate_session
 
 
 def decode_all(path: Path) -> int:
-    """Decode every frame of a video with cv2.VideoCapture, as fast as it goes -> how many there were."""
-    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+    """Decode every frame of a video as fast as it goes (cv2.VideoCapture; a ``.rawv`` file through its reader,
+    as the pipeline reads it) -> how many there were."""
+    cap = open_video(path)
     n = 0
     while cap.read()[0]:
         n += 1
     cap.release()
+    if n == 0:
+        raise RuntimeError(f"{path}: no frame decoded")  # a baseline of nothing would make any ratio look good
     return n
 
 
