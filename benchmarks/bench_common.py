@@ -11,7 +11,6 @@ from typing import Any
 import numpy as np
 
 from rig.groundtruth.track import TrackConfig, TrackSummary, run_track
-from rig.media.timestamps import load_timestamps
 from rig.media.video import open_video
 from rig.session.manifest import load_session
 from rig.sim.config import build_config
@@ -49,9 +48,8 @@ def track_take(session: Path, take: str, config: TrackConfig, out_csv: Path) -> 
     if config.exposure_ms is None:
         config = replace(config, exposure_ms=load_session(session).cameras.ceiling.settings.exposure_ms)
     stamps = raw / "ceiling_timestamps.csv"
-    sensor = load_timestamps(stamps).sensor_frame if stamps.exists() else None
     return run_track(video, cal / "ceiling_camera_info.yaml", cal / "room.yaml", cal / "head_board.yaml", out_csv,
-                     config=config, plot=True, sensor_frames=sensor)
+                     config=config, plot=True, timestamps=stamps if stamps.exists() else None)
 
 
 def take_truth(session: Path, take: str) -> tuple[list[dict[str, Any]], np.ndarray, np.ndarray]:

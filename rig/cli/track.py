@@ -14,7 +14,6 @@ def cmd_track(args: argparse.Namespace) -> int:
     from nlos_core.config import load_dataclass
     from nlos_core.errors import ConfigError
     from rig.groundtruth.track import TrackConfig, run_track
-    from rig.media.timestamps import load_timestamps
 
     options = {"min_markers": args.min_markers, "max_reproj_px": args.max_reproj_px,
                "exposure_ms": args.exposure_ms, "model_refine_blur_px": args.model_refine_blur_px}
@@ -35,9 +34,8 @@ def cmd_track(args: argparse.Namespace) -> int:
     needed = [name for name in ("intrinsics", "room", "board", "out") if not getattr(args, name)]
     if needed:
         raise ConfigError("rig track", f"--{needed[0]}", f"required when tracking one video ({source})")
-    sensor = load_timestamps(Path(args.timestamps)).sensor_frame if args.timestamps else None
     summary = run_track(source, Path(args.intrinsics), Path(args.room), Path(args.board), Path(args.out),
-                        sensor_frames=sensor, **common)
+                        timestamps=Path(args.timestamps) if args.timestamps else None, **common)
     print(summary.format())
     return 0
 

@@ -41,6 +41,7 @@ from calibration.room import RigidTransform, RoomCalibration, load_room, rotatio
 from nlos_core.config import check, non_negative, positive, to_plain
 from nlos_core.errors import ConfigError, MediaError
 from rig.groundtruth.io import REASONS, RULES, SEARCHES, TrackResult, csv_text, partial_path, write_track_h5
+from rig.media.timestamps import camera_frame_numbers
 from rig.media.video import compute_threads_beside_decode, decoded_frames, probe_video
 
 log = logging.getLogger(__name__)
@@ -546,13 +547,14 @@ def check_inputs(video: Path, cam: CameraIntrinsics, intrinsics_path: Path) -> t
 def run_track(video: Path, intrinsics_path: Path, room_path: Path, board_path: Path, out_csv: Path, *,
               config: TrackConfig | None = None, progress: bool = False, plot: bool = True,
               allow_truncated: bool = False, also: Callable[[np.ndarray], None] | None = None,
-              sensor_frames: np.ndarray | None = None) -> TrackSummary:
+              timestamps: Path | None = None) -> TrackSummary:
     """Track the head board through ``video`` and write the track CSV, its HDF5 detail file and a plot.
 
     A video that ends before the frame count its header gives is truncated: an error (nothing is
     written) unless ``allow_truncated``, when the frames it holds are tracked and the shortfall is
-    recorded in the detail file. ``also(frame)`` sees every decoded frame and ``sensor_frames`` gives the
-    camera's frame numbers (see :func:`track_frames`).
+    recorded in the detail file. ``also(frame)`` sees every decoded frame; ``timestamps``, the video's timestamps
+    file, gives the camera's frame numbers (see :func:`track_frames`), refused when it holds another count of
+    frames than the video's header.
     """
     config = config or TrackConfig()
     video, out_csv = Path(video), Path(out_csv)
@@ -560,6 +562,7 @@ def run_track(video: Path, intrinsics_path: Path, room_path: Path, board_path: P
     room = load_room(room_path)
     board = load_board(board_path)
     expected, fps = check_inputs(video, cam, intrinsics_path)
+    sensor_frames = camera_frame_numbers(Path(timestamps), video, expected) if timestamps is not None else None
     tracker = BoardTracker(board, cam, room, config, frame_period_s=1.0 / fps)
     t0 = time.perf_counter()
     with compute_threads_beside_decode():  # as in rig.pipeline.takes

@@ -66,6 +66,19 @@ def save_timestamps(path: Path, ts: FrameTimestamps) -> None:
 MAX_MISSING_FRAMES = 100_000
 
 
+def camera_frame_numbers(timestamps: Path, video: Path, frames: int) -> np.ndarray:
+    """A video's timestamps file -> (frames,) int64: the camera's own number of each of the video's frames.
+
+    A file with another count of rows is another video's (or the wrong take's): a ConfigError naming both files.
+    The tracker and the sync both read frame numbers through this one check.
+    """
+    ts = load_timestamps(timestamps)
+    if len(ts) != frames:
+        raise ConfigError(timestamps, "", f"has {len(ts)} frames but {video} holds {frames}: not the timestamps "
+                                          "of this video")
+    return ts.sensor_frame
+
+
 def load_timestamps(path: Path) -> FrameTimestamps:
     """Read a timestamps CSV; a bad header, row or order is a ConfigError naming the file and the line.
 

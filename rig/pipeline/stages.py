@@ -37,7 +37,6 @@ from nlos_core.digest import remember_digest, source_digest
 from nlos_core.errors import ConfigError, MediaError
 from nlos_core.provenance import digests, record_path, why_stale, write_record
 from rig.groundtruth.track import TrackConfig, run_track
-from rig.media.timestamps import load_timestamps
 from rig.package.frames import quantize_frames, wall_transform
 from rig.session.layout import TakePaths
 from rig.session.manifest import FPS_TOLERANCE, Session, Take, fps_agrees
@@ -165,10 +164,9 @@ def ceiling_stage(sess: Session, take: Take, paths: TakePaths, config: TrackConf
         info = probe_video(video)
         check_roi(src, info.width, info.height)
         reducer = SignalReducer(src)
-        sensor = load_timestamps(inputs["ceiling_timestamps"]).sensor_frame if "ceiling_timestamps" in inputs else None
         run_track(video, inputs["intrinsics"], inputs["room"], inputs["head_board"], paths.track_csv, config=config,
                   progress=progress, plot=plot, allow_truncated=allow_truncated, also=reducer.add,
-                  sensor_frames=sensor)
+                  timestamps=inputs.get("ceiling_timestamps"))
         save_signal(paths.ceiling_signal, reducer.rows(), info.fps, (info.width, info.height))
 
     settings = {"tracking": to_plain(config), "allow_truncated": allow_truncated, "signal": _signal_settings(src)}

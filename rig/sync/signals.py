@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from nlos_core.atomic import atomic_path
 from nlos_core.errors import ConfigError, MediaError
-from rig.media.timestamps import load_timestamps
+from rig.media.timestamps import camera_frame_numbers
 from rig.media.video import VideoInfo, decoded_frames, probe_video
 from rig.sync.pulses import StreamSignal, detect_pulses, light_pulses
 
@@ -279,11 +279,8 @@ def _light_pixels(data: np.ndarray, inner: np.ndarray, background: np.ndarray, f
 def _sensor_frames(src: SignalSource, n: int) -> np.ndarray:
     if src.timestamps is None:
         return np.arange(n, dtype=np.int64)
-    ts = load_timestamps(src.timestamps)
-    if len(ts) != n:
-        raise ConfigError(src.timestamps, "", f"has {len(ts)} frames but {src.video} holds {n}: "
-                                              "not the timestamps of this video")
-    return ts.sensor_frame - ts.sensor_frame[0]
+    sensor = camera_frame_numbers(src.timestamps, src.video, n)
+    return sensor - sensor[0]
 
 
 #: A candidate light: signal, region, row centres, note, its flashes' onsets, how clearly it flashes.

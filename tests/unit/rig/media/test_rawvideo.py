@@ -110,12 +110,12 @@ def test_reading_a_file_through_does_not_keep_it_resident(tmp_path: Path) -> Non
     with RawVideoWriter(path, 25.0, (640, 480)) as writer:
         for _ in range(160):  # 147 MB
             writer.write(frame)
-    before, n = _rss_mb(), 0
-    for got in decoded_frames(path, buffer=4):
-        n += 1
+    before, values = _rss_mb(), set()
+    for n, got in enumerate(decoded_frames(path, buffer=4), start=1):
+        values.add(int(got[0, 0, 0]))
         if n == 160:
             grown = _rss_mb() - before  # the reader still open: a map would hold the file's pages now
-    assert n == 160 and int(got[0, 0, 0]) == 7
+    assert n == 160 and values == {7}
     assert grown < 40, f"resident size grew by {grown:.0f} MB reading a 147 MB file"
 
 def test_header_only_file_has_no_frames(tmp_path: Path) -> None:
