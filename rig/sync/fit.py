@@ -241,15 +241,34 @@ def _unmatched(more: StreamSync, fewer: StreamSync, tol_s: float = 0.1) -> list[
     return best
 
 
+def _dropped_frames_explain(wall: StreamSync, ceiling: StreamSync, diff_s: float, slack_s: float
+                            ) -> tuple[str, int] | None:
+    """The stream whose lost frames would explain a spacing mismatch of ``diff_s`` (ceiling minus wall), and how
+    many -> (stream, frames), or None. Only a stream without timestamps can hide its losses (it is taken as
+    constant-rate), each loss shortens that stream's spacing by one of its frame periods (the ceiling's loss makes
+    ``diff_s`` negative, the wall's positive), and the mismatch must be that whole number of frames within the
+    onsets' uncertainty: a fraction of a frame is a pulse's onset measured off, not a lost frame."""
+    stream = ceiling if diff_s < 0 else wall
+    if stream.source.timestamps is not None:
+        return None
+    frames = round(abs(diff_s) * stream.fps)
+    if frames < 1 or abs(abs(diff_s) - frames / stream.fps) > slack_s:
+        return None
+    return ("ceiling" if stream is ceiling else "wall"), frames
+
+
 def _spacing_message(wall: StreamSync, ceiling: StreamSync, i: int, du_s: float, dv_s: float,
                      max_drift_ppm: float, slack_s: float) -> str:
     diff_s = dv_s - du_s
     frames = diff_s * ceiling.fps
-    stamped = [n for n, s in (("wall", wall), ("ceiling", ceiling)) if s.source.timestamps is not None]
-    suspects = [n for n in STREAMS if n not in stamped] or list(STREAMS)
-    hint = (f"frames dropped in {' or '.join(suspects)} between the pulses? "
-            + ("a stream without timestamps is taken as constant-rate" if len(stamped) < 2 else
-               "both streams have timestamps: an extra or missed pulse?") + f" ({CAUSE_DROPPED})")
+    lost = _dropped_frames_explain(wall, ceiling, diff_s, slack_s)
+    if lost is not None:
+        name, n = lost
+        hint = (f"{n} frame(s) dropped in {name} between the pulses? (it has no timestamps, so it is taken as "
+                f"constant-rate; {CAUSE_DROPPED})")
+    else:
+        hint = ("not a whole number of frames lost by a stream without timestamps: a pulse's onset measured off (the "
+                f"light partly hidden while it was on), or an extra or missed pulse ({CAUSE_PERSON})")
     return (f"pulse {i + 1} is {diff_s:+.3f} s ({frames:+.2f} ceiling frames) {'later' if diff_s > 0 else 'earlier'} "
             f"after pulse 1 in the ceiling stream than in the wall stream ({dv_s:.3f} s vs {du_s:.3f} s); with "
             f"clocks within {max_drift_ppm:.0f} ppm and the onsets' uncertainty, at most {slack_s * 1000:.1f} ms "

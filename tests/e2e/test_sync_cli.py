@@ -165,7 +165,9 @@ def test_dropped_frames_without_timestamps(sim_session: Path, frames: dict[str, 
     raw = sim_session / "raw" / "take01"
     out = tmp_path / "sync.json"
     err = refused(capsys, sync_args(sim_session, raw / "wall.mkv", raw / "ceiling.mkv", out, stamps=False), out)
-    assert "pulse 2" in err and "ceiling frames" in err and "frames dropped in wall or ceiling" in err
+    # Three frames of the ceiling's 30 fps: the mismatch names the stream and the count.
+    assert "pulse 2" in err and "ceiling frames" in err and "3 frame(s) dropped in ceiling" in err
+    assert "likely cause: frames dropped" in err
 
 
 def test_no_pulse_at_all(sim_session: Path, frames: dict[str, np.ndarray], tmp_path: Path,
