@@ -10,14 +10,12 @@ and ``--local-workers 2``, and reports takes per minute (the cluster's start and
 
 Then, in a fresh process per take (its peak memory is one worker's), times each stage of one take alone: the
 ceiling pass (decode + tracking), the wall pass (decode + area average), sync, packaging (clean, cut and write the
-clips, checksums), and the bytes each stage reads and writes; and extrapolates to 1,000 two-minute takes of a
-1080p25 RAW wall and a 1080p30 ceiling on 1, 4 and 16 workers (cost taken as proportional to pixels x frames for
-the two passes and to wall frames for sync and packaging).
+clips, checksums), and the bytes each stage reads and writes.
 
-``--full-size`` times a take of that size instead (a 1920x1080 FFV1 ceiling at 30 fps and a 1920x1080 RAW
-``.rawv`` wall at 25 fps, simulated once into ``OUT/full-size``: about 6 GB for a 12 s walk), so the sizing
-scales by duration alone, and also times `rig process` of it from scratch (both passes side by side, as a worker
-runs a take).
+``--full-size`` times a take of the size a lab records instead (a 1920x1080 FFV1 ceiling at 30 fps and a
+1920x1080 RAW ``.rawv`` wall at 25 fps, simulated once into ``OUT/full-size``: about 2.8 GB for a 12 s walk), and
+`rig process` of it from scratch (both passes side by side, as a worker runs a take), and scales both by duration
+to 1,000 two-minute takes on 1, 4 and 16 workers: the sizing table.
 """
 
 from __future__ import annotations
@@ -43,7 +41,6 @@ from rig.sim.session import simulate_session
 CONFIGS = (("--jobs 1", {"jobs": 1}), ("--jobs 2", {"jobs": 2}), ("--local-workers 1", {"local_workers": 1}),
            ("--local-workers 2", {"local_workers": 2}))
 REAL_TAKE_S = 120.0
-RAW_1080P25_MB_S = 1920 * 1080 * 3 * 25 / 1e6  # 155.5 MB/s of 8-bit RGB
 
 
 def _fresh_copy(session: Path, dst: Path) -> Path:
@@ -131,31 +128,24 @@ def stage_costs(session: Path, out: Path, repeats: int, whole: bool = False) -> 
 
 
 def sizing(costs: dict[str, float], sim: dict[str, Any]) -> list[str]:
-    """Markdown rows: one real take's cost by stage and 1,000 takes on 1, 4 and 16 workers."""
+    """Markdown rows: the measured take's cost by stage, and a 2-minute take's (scaled by duration, and by pixels
+    and frame rate where the measured take's cameras are not 1080p30 / 1080p25)."""
     wall_fps, ceil_fps = sim["wall"]["fps"], sim["ceiling"]["fps"]
     wall_px = sim["wall"]["width_px"] * sim["wall"]["height_px"]
     ceil_px = sim["ceiling"]["width_px"] * sim["ceiling"]["height_px"]
     frames = costs["wall_frames"]
-    sim_s = frames / wall_fps
-    t = REAL_TAKE_S / sim_s  # frames scale
-    scale = {"ceiling_s": t * 1920 * 1080 / ceil_px * 30 / ceil_fps, "wall_s": t * 1920 * 1080 / wall_px,
-             "sync_s": t, "package_s": t}
-    real = {k: costs[k[:-2] + "_cpu_s"] * f for k, f in scale.items()}  # CPU seconds: one core's share
+    t = REAL_TAKE_S / (frames / wall_fps)  # duration
+    scale = {"ceiling_s": t * 1920 * 1080 / ceil_px * 30 / ceil_fps,
+             "wall_s": t * 1920 * 1080 / wall_px * 25 / wall_fps, "sync_s": t, "package_s": t}
+    real = {k: costs[k[:-2] + "_cpu_s"] * f for k, f in scale.items()}  # CPU seconds
     total = sum(real.values())
     size = f"{sim['wall']['width_px']}x{sim['wall']['height_px']} {sim['wall']['codec']} wall"
-    rows = [f"| stage | simulated take ({frames:.0f} wall frames, {size}): wall-clock / CPU | 2-min 1080p take, CPU "
-            "(extrapolated) |", "|---|---|---|"]
+    rows = [f"| stage | measured take ({frames:.0f} wall frames, {size}): wall-clock / CPU | a 2-minute 1080p take, "
+            "CPU |", "|---|---|---|"]
     rows += [f"| {k[:-2]} | {costs[k]:.2f} s / {costs[k[:-2] + '_cpu_s']:.2f} s | {real[k]:.0f} s |" for k in scale]
-    sim_total = sum(costs[k] for k in scale), sum(costs[k[:-2] + "_cpu_s"] for k in scale)
-    rows += [f"| **one take** | {sim_total[0]:.2f} s / {sim_total[1]:.2f} s | **{total:.0f} s "
-             f"({total / 60:.1f} min)** |"]
-    rows += ["", "| workers (1 core each) | 1,000 takes | wall video read at that pace | at real-time decoding "
-             "(155 MB/s each) |", "|---|---|---|---|"]
-    rate = RAW_1080P25_MB_S * REAL_TAKE_S / real["wall_s"]  # a worker reads the wall as fast as its pass runs
-    for n in (1, 4, 16):
-        hours = 1000 * total / n / 3600
-        rows.append(f"| {n} | {hours:.0f} h ({hours / 24:.1f} days) | {rate * n:.0f} MB/s | "
-                    f"{RAW_1080P25_MB_S * n / 1000:.2f} GB/s |")
+    measured = sum(costs[k] for k in scale), sum(costs[k[:-2] + "_cpu_s"] for k in scale)
+    rows += [f"| **stages one by one** | {measured[0]:.2f} s / {measured[1]:.2f} s | **{total:.0f} s "
+             f"({total / 60:.1f} min)** |", ""]
     return rows
 
 
@@ -197,8 +187,8 @@ def main() -> int:
     for name, values in rates.items():
         print(f"| `{name}` | {statistics.median(values):.2f} | {', '.join(f'{v:.2f}' for v in values)} |")
     print(f"\nper stage (median of {len(runs)}): " + json.dumps({k: round(v, 3) for k, v in costs.items()}))
-    sim = to_plain(build_config("default"))
-    print("\n".join(sizing(costs, sim)))
+    print("\nThe sizing table comes from a take of the real size: python benchmarks/cluster_bench.py --full-size "
+          "--no-throughput (scaling this small take by pixels overestimates a RAW wall; benchmarks/README.md)")
     return 0
 
 
