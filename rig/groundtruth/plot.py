@@ -64,7 +64,10 @@ def plot_track(track: TrackResult, room_size_m: tuple[float, float], path: Path,
             a3.plot(frames[track.reason == code], np.full(int(np.sum(track.reason == code)), code), "|", ms=10,
                     label=name)
     a3.plot(frames[ok], np.zeros(int(ok.sum())), "|", ms=10, color="tab:green", label="measured")
-    a3.set(xlabel="frame", yticks=[], ylabel="status")
+    shown = [code for code, name in enumerate(REASONS) if name and np.any(track.reason == code)]
+    # Headroom above the highest row for the legend's rows, which would otherwise hide the frames of that reason.
+    legend_rows = (len(shown) + 1 + 2) // 3  # the reasons and "measured", three to a row
+    a3.set(xlabel="frame", yticks=[], ylabel="status", ylim=(-1.0, max(shown, default=0) + 1.0 + 1.2 * legend_rows))
     a3.legend(fontsize=7, loc="upper right", ncol=3)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png", pil_kwargs=_FAST_PNG)
