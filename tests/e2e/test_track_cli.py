@@ -99,7 +99,6 @@ def test_truncated_video(example_session: Path, tmp_path: Path, capsys: pytest.C
     assert 100 < len(track) < n and attrs["frames_expected"] == n
 
 
-
 def test_timestamps_of_another_video(example_session: Path, tmp_path: Path,
                                      capsys: pytest.CaptureFixture[str]) -> None:
     """The camera's frame numbers come from the video's own timestamps file: one with another count of frames (a
@@ -111,6 +110,7 @@ def test_timestamps_of_another_video(example_session: Path, tmp_path: Path,
     n = len(load_truth(example_session).xy_m)
     assert str(short) in err and f"has {n - 40} frames" in err and f"holds {n}" in err
     assert err.count("\n") == 1
+
 
 def test_board_with_duplicate_ids(example_session: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     data = yaml.safe_load((example_session / "calibration" / "head_board.yaml").read_text())

@@ -95,7 +95,6 @@ def test_cut_off_file_reads_every_complete_frame(tmp_path: Path, rng: np.random.
     assert probe_video(path, count_frames=True).frames == 3
 
 
-
 def _rss_mb() -> float:
     with open("/proc/self/status") as fh:
         return next(int(line.split()[1]) for line in fh if line.startswith("VmRSS:")) / 1024
@@ -117,6 +116,7 @@ def test_reading_a_file_through_does_not_keep_it_resident(tmp_path: Path) -> Non
             grown = _rss_mb() - before  # the reader still open: a map would hold the file's pages now
     assert n == 160 and values == {7}
     assert grown < 40, f"resident size grew by {grown:.0f} MB reading a 147 MB file"
+
 
 def test_header_only_file_has_no_frames(tmp_path: Path) -> None:
     path = tmp_path / "empty.rawv"
