@@ -270,3 +270,22 @@ def test_rig_process_refuses_the_take_whose_mark_was_hidden(blocked_session: Pat
     failed = [line for line in text.splitlines() if "failed" in line and "take01" in line]
     assert failed and "ceiling" in failed[0], text
     assert sorted(p.name for p in tmp_path.iterdir()) == ["blocked-stop", "ds"]  # nothing written elsewhere
+
+
+def test_a_raw_wall_holds_the_frames_the_lossless_video_does(tmp_path: Path) -> None:
+    """`wall.codec: RAW` writes the recorder's .rawv (what a lab's 1080p wall camera records): the same frames as
+    the FFV1 default, which is lossless too, and a session `rig check` accepts."""
+    small = {"charuco_frames": 0, "ceiling": {"width_px": 320, "height_px": 240},
+             "wall": {"width_px": 96, "height_px": 72}, "timing": {"walk_s": 0.5}}
+    walls = {}
+    for codec in ("FFV1", "RAW"):
+        out = tmp_path / codec
+        simulate_session(out, build_config("tiny", overrides={"seed": 5, **small,
+                                                              "wall": {**small["wall"], "codec": codec}}))
+        sess = load_session(out)
+        walls[codec] = sess.path(sess.takes[0].wall)
+        assert sess.cameras.wall.codec == codec
+    assert walls["RAW"].suffix == ".rawv" and walls["FFV1"].suffix == ".mkv"
+    assert np.array_equal(read_all_frames(walls["RAW"]), read_all_frames(walls["FFV1"]))
+    report = check_session(tmp_path / "RAW")
+    assert report.ok, report.format()
