@@ -1,9 +1,10 @@
 """`rig process` end to end on a simulated session, and its throughput against decoding the videos alone.
 
     python benchmarks/process_bench.py [--out /tmp/bench_process] [--seeds 0 1] [--repeats 5] [--speed-only]
+    python benchmarks/process_bench.py --seeds 1 --speed-only --walk-s 48     # a longer take (folder seed1-walk48)
 
 Per seed: simulates a session (default preset: 4 x 3 m room, 960x720 ceiling at 30 fps with a 0.35
-shutter, 320x240 wall at 25 fps, a 12 s walk, hands over the board now and then), runs `rig process`
+shutter, 320x240 wall at 25 fps, a 12 s walk or ``--walk-s``, hands over the board now and then), runs `rig process`
 (tracking, sync, cleaning, packaging with the default policy) and compares every clip's route with
 the simulator's true position at each wall frame's mid-exposure (`--speed-only` skips this).
 
@@ -52,13 +53,15 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--clip-frames", type=int, default=100)
     ap.add_argument("--speed-only", action="store_true", help="skip the route accuracy (sessions still simulated)")
+    ap.add_argument("--walk-s", type=float, default=12.0, help="the walk's length (default 12 s)")
     args = ap.parse_args()
     out = Path(args.out)
     config = PackageConfig(clip_frames=args.clip_frames, stride=args.clip_frames)
     for seed in args.seeds:
-        session = out / f"seed{seed}"
+        session = out / (f"seed{seed}" if args.walk_s == 12.0 else f"seed{seed}-walk{args.walk_s:g}")
         if not (session / "session.yaml").is_file():
-            cfg = build_config("default", overrides={"seed": seed, "charuco_frames": 0, "timing": {"walk_s": 12.0}})
+            cfg = build_config("default", overrides={"seed": seed, "charuco_frames": 0,
+                                                     "timing": {"walk_s": args.walk_s}})
             simulate_session(session, cfg, overwrite=True, progress=True)
         if args.speed_only:
             continue

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from nlos_core.errors import ConfigError, MediaError, UserError, os_error_text
+from nlos_core.waiting import result_of
 from rig.groundtruth.track import TrackConfig
 from rig.media.video import compute_threads_beside_decode, decodes_stopped_on_error
 from rig.package.take import PackageConfig
@@ -162,7 +163,7 @@ def _prepare_take(ref: TakeRef, track_config: TrackConfig, size_px: int, progres
 
     with ThreadPoolExecutor(max_workers=max(len(passes), 1)) as pool, decodes_stopped_on_error() as ctx:
         running.update((name, pool.submit(ctx.copy().run, attempt_pass, name)) for name in passes)
-        results = {name: running[name].result() for name in passes}
+        results = {name: result_of(running[name]) for name in passes}
     if "sync" in stages and not any(isinstance(r, UserError) for r in results.values()):
         results["sync"] = attempt("sync")
     for name in stages:

@@ -9,6 +9,7 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
 from nlos_core.errors import UserError, error_text
+from nlos_core.waiting import result_of
 from rig.groundtruth.track import TrackConfig
 from rig.pipeline.takes import TakeOutcome, TakeRef, prepare_session
 
@@ -54,7 +55,7 @@ def _prepare_in_workers(todo: list[list[TakeRef]], track_config: TrackConfig, si
                    for i in indices}
         for i, future in futures.items():
             try:
-                results[i] = future.result()
+                results[i] = result_of(future)
             except BrokenProcessPool:
                 broken.append(i)
             except (UserError, OSError) as exc:

@@ -25,6 +25,7 @@ import numpy as np
 
 from nlos_core.config import to_plain
 from nlos_core.errors import UserError
+from nlos_core.waiting import result_of
 from rig.sync.io import FrameIndex
 from rig.sync.pulses import CLEAR_MISFIT, PulseConfig, PulseDetection, PulseLength, detect_pulses, measure_length
 from rig.sync.signals import SignalSource, StreamData, read_signal
@@ -282,7 +283,7 @@ def sync_streams(wall_src: SignalSource, ceiling_src: SignalSource, *, pulse_s: 
     with ThreadPoolExecutor(max_workers=2) as pool:
         futures = [pool.submit(read_signal, src, progress=progress, desc=name)
                    for name, src in (("wall", wall_src), ("ceiling", ceiling_src))]
-        wall_data, ceil_data = (f.result() for f in futures)
+        wall_data, ceil_data = (result_of(f) for f in futures)
     return sync_signals(wall_src, wall_data, ceiling_src, ceil_data, pulse_s=pulse_s, config=config,
                         max_drift_ppm=max_drift_ppm, pulse_s_source=pulse_s_source)
 
