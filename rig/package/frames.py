@@ -37,7 +37,7 @@ def wall_transform(spec: CameraSpec, size_px: int, frame_size: tuple[int, int]) 
         def quad(frame: np.ndarray) -> np.ndarray:
             warped = cv2.warpPerspective(frame, H, (big, big), flags=cv2.INTER_LINEAR)
             small = cv2.resize(warped.astype(np.float32), (size_px, size_px), interpolation=cv2.INTER_AREA)
-            return small[..., ::-1]
+            return cv2.cvtColor(small, cv2.COLOR_BGR2RGB)
 
         return quad
     if crop is not None and crop.square_px is not None:
@@ -51,6 +51,8 @@ def wall_transform(spec: CameraSpec, size_px: int, frame_size: tuple[int, int]) 
 
     def square(frame: np.ndarray) -> np.ndarray:
         part = frame[y:y + s, x:x + s].astype(np.float32)
-        return cv2.resize(part, (size_px, size_px), interpolation=cv2.INTER_AREA)[..., ::-1]
+        # The channels swapped into a contiguous array (the same values), not a reversed view, whose rounding
+        # gathers its elements one by one (4x the time of rounding a contiguous frame).
+        return cv2.cvtColor(cv2.resize(part, (size_px, size_px), interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
 
     return square
