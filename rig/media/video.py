@@ -359,8 +359,8 @@ def _short_gil_switch() -> Iterator[None]:
 
 #: Threads per compute pool (OpenBLAS's, OpenCV's) while a take's passes decode. FFmpeg's decoder threads already
 #: keep ~1.9 of two cores busy; both pools spin waiting for work between their short jobs (an ArUco detection, a
-#: 960x720 remap, the model fit's tall products) and take that time from the decode: OpenCV's own pool doubled the
-#: tracker's CPU for the same wall time (2.6 -> 4.4 CPU s on the benchmark take), `rig process` from scratch 20.5
+#: 960x720 remap, the model fit's tall products) and take that time from the decode: OpenCV's own pool took the
+#: tracker from 2.6 to 4.4 CPU s for the same wall time on the benchmark take, `rig process` from scratch 20.5
 #: -> 23.5 CPU s (benchmarks/README.md, issue 18). Results do not depend on it (OpenCV's and OpenBLAS's kernels
 #: split the work the same way whatever the count; tested: the same poses either way).
 COMPUTE_THREADS_BESIDE_DECODE = 1
