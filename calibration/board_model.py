@@ -433,6 +433,14 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
                 out[j] = float(np.sqrt(np.mean(r[on] ** 2))) / contrast
         return out
 
+    def contrast_of(coef: np.ndarray) -> float:
+        """The fitted contrast (paper minus ink) over the region, kept off zero to divide by."""
+        return max(abs(float(np.mean(A_gain @ coef[:3]))), 1e-6)
+
+    def one_marker_off(res: np.ndarray, floor: float, times: float) -> bool:
+        """Whether the worst marker's residual is above ``floor`` and ``times`` the other markers' median."""
+        return bool(res.max() > floor and res.max() > times * float(np.median(np.sort(res)[:-1])))
+
     lower = np.full(_N_PARAMS, -np.inf)
     upper = np.full(_N_PARAMS, np.inf)
     lower[8], upper[8] = 0.0, max_defocus
@@ -446,9 +454,8 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
     r, coef, rendering = model(p)
     if screen:
         # One marker far worse than the rest at a pose the other markers were detected at: it is covered. No fit.
-        res0 = marker_residuals(T_pred, r, max(abs(float(np.mean(A_gain @ coef[:3]))), 1e-6))
-        rest = np.sort(res0)[:-1]
-        if res0.max() > st.covered_residual and res0.max() > 3.0 * float(np.median(rest)):
+        res0 = marker_residuals(T_pred, r, contrast_of(coef))
+        if one_marker_off(res0, st.covered_residual, 3.0):
             return ModelFit(None, blur0, float(p[8]), res0, float(np.sqrt(_sq(r) / len(r))), np.inf,
                             np.full((3, 3), np.inf), len(r), 1, True)
     cost = _sq(r)
@@ -482,14 +489,12 @@ def fit_board_pose(gray: np.ndarray, cam: CameraIntrinsics, board: MarkerBoard, 
             lam *= 4.0
         if (not improved or taken < st.step_tol) and not pose_only:
             break
-        if it == st.pose_first_iterations:
-            res = marker_residuals(unpack(p)[0], r, max(abs(float(np.mean(A_gain @ coef[:3]))), 1e-6))
-            rest = np.sort(res)[:-1]
-            if res.max() > st.give_up_residual and res.max() > 2.0 * float(np.median(rest)):
-                break
+        if it == st.pose_first_iterations and one_marker_off(
+                marker_residuals(unpack(p)[0], r, contrast_of(coef)), st.give_up_residual, 2.0):
+            break
     T, blur, defocus = unpack(p)
     gain = float(np.mean(A_gain @ coef[:3]))
-    contrast = max(abs(gain), 1e-6)
+    contrast = contrast_of(coef)
     n, k = len(r), _N_PARAMS
     s2 = cost / max(n - k, 1)
     JtJ = J[:, :6].T @ J[:, :6]
