@@ -548,8 +548,10 @@ def _grid(y: np.ndarray, t: np.ndarray, win: np.ndarray, shutter: float, ons: np
     m = y.shape[0]
     # Normal equations of the 3-parameter linear fit per band, for all (on, length) at once: (O, L, B, 3, 3).
     st, stt = t.sum(0), (t * t).sum(0)
-    sy, sty = y.sum(0), (t * y).sum(0)
-    so, sto, soo, soy = ov.sum(2), (ov * t).sum(2), (ov * ov).sum(2), (ov * y).sum(2)
+    sy, sty, syy = y.sum(0), (t * y).sum(0), (y * y).sum(0)
+    so = ov.sum(2)
+    sto, soy = np.einsum("olmb,mb->olb", ov, t), np.einsum("olmb,mb->olb", ov, y)
+    soo = np.einsum("olmb,olmb->olb", ov, ov)
     A = np.empty((*so.shape, 3, 3))
     A[..., 0, 0], A[..., 0, 1], A[..., 0, 2] = m, st, so
     A[..., 1, 0], A[..., 1, 1], A[..., 1, 2] = st, stt, sto
@@ -558,8 +560,12 @@ def _grid(y: np.ndarray, t: np.ndarray, win: np.ndarray, shutter: float, ons: np
     singular = np.abs(np.linalg.det(A)) < 1e-9
     A[singular] = np.eye(3)
     coef = np.linalg.solve(A, rhs[..., None])[..., 0]  # (O, L, B, 3)
-    pred = coef[..., None, :, 0] + coef[..., None, :, 1] * t + coef[..., None, :, 2] * ov  # (O, L, M, B)
-    sse_band = ((pred - y) ** 2).sum(2)
+    # Each fit's squared residual from the sums alone, |y|^2 - 2 c.rhs + c'Ac (exact for the coefficients found,
+    # to rounding of |y|^2's size: ~1e-10 grey levels^2), rather than from an (O, L, M, B) prediction: a third of
+    # the sync's time, all of it in the serial tail of `rig process` (benchmarks/README.md, issue 18).
+    Ac = np.einsum("...ij,...j->...i", A, coef)
+    sse_band = np.maximum(syy - 2.0 * np.einsum("...i,...i->...", coef, rhs) + np.einsum("...i,...i->...", coef, Ac),
+                          0.0)
     sse_band[singular] = np.inf
     sse = sse_band.sum(-1)
     return sse, coef[..., 2].mean(-1), np.sqrt(sse / y.size)
