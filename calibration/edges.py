@@ -66,15 +66,21 @@ def _distort(points_px: np.ndarray, K: np.ndarray | None, dist: np.ndarray | Non
     return proj.reshape(-1, 2)
 
 
+_NEXT = np.array([1, 2, 3, 0])  # the corner after corner k (side k runs from corner k to corner k + 1)
+_PREV = np.array([3, 0, 1, 2])
+
+
 def _fit_lines(points: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(L, S, 2) points with (L, S) validity -> (L, 2) unit normals n, (L,) offsets c with n . p = c."""
     w = ok.astype(np.float64)
     count = np.maximum(w.sum(axis=1), 1.0)
-    mean = (points * w[..., None]).sum(axis=1) / count[:, None]
+    mean = np.einsum("lsi,ls->li", points, w) / count[:, None]
     d = (points - mean[:, None, :]) * w[..., None]
     cov = np.einsum("lsi,lsj->lij", d, d)
-    _, vecs = np.linalg.eigh(cov)
-    normal = vecs[:, :, 0]  # smallest eigenvalue: across the line
+    # Across the line: the eigenvector of each 2x2 scatter's smallest eigenvalue, in closed form (the line runs at
+    # half the angle of (sxx - syy, 2 sxy)); np.linalg.eigh cost more than the rest of the fit on 16 sides.
+    theta = 0.5 * np.arctan2(2.0 * cov[:, 0, 1], cov[:, 0, 0] - cov[:, 1, 1])
+    normal = np.stack([-np.sin(theta), np.cos(theta)], axis=-1)
     return normal, np.einsum("li,li->l", normal, mean)
 
 
@@ -98,20 +104,21 @@ def refine_corners_by_edges(gray: np.ndarray, corners_px: np.ndarray, bits: int,
     # Only the pixels round the markers are ever sampled: convert that window, not the whole frame (this
     # runs on every frame of a take). The margin covers a profile's reach from a corner that a pass may
     # have moved by up to max_shift_px.
-    module_px = np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=2).max() / (bits + 2)
+    module_px = np.linalg.norm(corners - corners[:, _NEXT], axis=2).max() / (bits + 2)
     margin = int(np.ceil(max(cfg.reach_modules * module_px, 1.5) + cfg.max_shift_px + 2.0))
     h, w = gray.shape
-    x0 = int(np.clip(np.floor(corners[..., 0].min()) - margin, 0, w))
-    y0 = int(np.clip(np.floor(corners[..., 1].min()) - margin, 0, h))
-    x1 = int(np.clip(np.ceil(corners[..., 0].max()) + margin + 1, x0, w))
-    y1 = int(np.clip(np.ceil(corners[..., 1].max()) + margin + 1, y0, h))
+    lo = np.floor(corners.reshape(-1, 2).min(axis=0)) - margin
+    hi = np.ceil(corners.reshape(-1, 2).max(axis=0)) + margin + 1
+    x0, y0 = int(min(max(lo[0], 0), w)), int(min(max(lo[1], 0), h))
+    x1, y1 = int(min(max(hi[0], x0), w)), int(min(max(hi[1], y0), h))
     window = gray[y0:y1, x0:x1].astype(np.float32)
     origin = np.array([x0, y0], dtype=np.float64)
+    frac = np.linspace(cfg.side_trim, 1.0 - cfg.side_trim, cfg.samples_per_side)  # where along a side it is sampled
     current, ok = corners, np.zeros(len(corners), dtype=bool)
     # A second pass starts from the first pass's corners: the detector's corners can sit several px
     # inside a strongly blurred edge, and the profile is best centred on the edge.
     for _ in range(max(1, passes)):
-        current, ok_pass = _refine_once(window, origin, current, bits, K, dist, cfg)
+        current, ok_pass = _refine_once(window, origin, current, bits, K, dist, cfg, frac)
         ok |= ok_pass
     moved = np.linalg.norm(current - corners, axis=2)
     ok &= (moved < cfg.max_shift_px).all(axis=1)
@@ -119,29 +126,30 @@ def refine_corners_by_edges(gray: np.ndarray, corners_px: np.ndarray, bits: int,
 
 
 def _refine_once(window: np.ndarray, origin: np.ndarray, corners: np.ndarray, bits: int, K: np.ndarray | None,
-                 dist: np.ndarray | None, cfg: EdgeRefineConfig) -> tuple[np.ndarray, np.ndarray]:
+                 dist: np.ndarray | None, cfg: EdgeRefineConfig, frac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One pass of :func:`refine_corners_by_edges` on a float32 image window whose top-left pixel is at
-    ``origin`` (full-image px); unrefined markers keep their corners."""
+    ``origin`` (full-image px), sampling each side at ``frac`` (S,) of its length; unrefined markers keep their
+    corners. Written for numpy's per-call overhead: it runs twice on every frame of a take, on arrays of a few
+    thousand numbers."""
     M = len(corners)
     S = cfg.samples_per_side
-    start, end = corners, np.roll(corners, -1, axis=1)  # side k runs from corner k to corner k+1
-    side_len = np.linalg.norm(end - start, axis=2)  # (M, 4)
+    start = corners
+    side = corners[:, _NEXT] - start  # (M, 4, 2)
+    side_len = np.sqrt(np.einsum("mki,mki->mk", side, side))  # (M, 4)
     module_px = side_len.mean(axis=1) / (bits + 2)  # (M,)
     reach = np.maximum(cfg.reach_modules * module_px, 1.5)
     n_steps = int(np.ceil(reach.max() / cfg.step_px))
     offsets = np.arange(-n_steps, n_steps + 1) * cfg.step_px  # (P,) signed distance along the outward normal
-
-    frac = np.linspace(cfg.side_trim, 1.0 - cfg.side_trim, S)
-    base = start[:, :, None, :] + (end - start)[:, :, None, :] * frac[None, None, :, None]  # (M, 4, S, 2)
-    tangent = (end - start) / np.maximum(side_len[..., None], 1e-9)
+    P = len(offsets)
+    base = start[:, :, None, :] + side[:, :, None, :] * frac[None, None, :, None]  # (M, 4, S, 2)
+    tangent = side / np.maximum(side_len[..., None], 1e-9)
     # OpenCV's corner order runs clockwise in the image (y down), so the outward normal is the tangent
     # turned by -90 degrees: (t_y, -t_x).
-    outward = np.stack([tangent[..., 1], -tangent[..., 0]], axis=-1)  # (M, 4, 2)
-    samples = base[..., None, :] + outward[:, :, None, None, :] * offsets[None, None, None, :, None]
-    flat = (samples.reshape(-1, len(offsets), 2) - origin).astype(np.float32)
+    outward = tangent[..., ::-1] * np.array([1.0, -1.0])  # (M, 4, 2)
+    samples = (base - origin)[..., None, :] + outward[:, :, None, None, :] * offsets[:, None]
+    flat = samples.reshape(-1, P, 2).astype(np.float32)
     prof = cv2.remap(window, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE).reshape(M, 4, S, len(offsets))
-
+                     borderMode=cv2.BORDER_REPLICATE).reshape(M, 4, S, P)
     # Levels: the darkest sample inside (the black border is one module wide, so it is within reach
     # even when the initial edge is off by a few px) and the brightest outside (the white quiet zone).
     within = np.abs(offsets)[None, :] <= reach[:, None]  # (M, P)
@@ -156,28 +164,29 @@ def _refine_once(window: np.ndarray, origin: np.ndarray, corners: np.ndarray, bi
     a, b = rel[..., :-1], rel[..., 1:]
     cross = (a < 0) & (b >= 0)
     centre = (offsets[:-1] + offsets[1:]) / 2.0
-    dist_to_zero = np.where(cross, np.abs(centre)[None, None, None, :], np.inf)
+    dist_to_zero = np.where(cross, np.abs(centre), np.inf)
     j = np.argmin(dist_to_zero, axis=-1)  # (M, 4, S)
-    found = np.isfinite(np.take_along_axis(dist_to_zero, j[..., None], -1)[..., 0])
-    aj = np.take_along_axis(a, j[..., None], -1)[..., 0]
-    bj = np.take_along_axis(b, j[..., None], -1)[..., 0]
+    flat_j = j.reshape(-1)
+    rows = np.arange(flat_j.size)
+    found = np.isfinite(dist_to_zero.reshape(-1, P - 1)[rows, flat_j]).reshape(j.shape)
+    aj = a.reshape(-1, P - 1)[rows, flat_j].reshape(j.shape)
+    bj = b.reshape(-1, P - 1)[rows, flat_j].reshape(j.shape)
     t = np.where(found, aj / np.where(found, aj - bj, 1.0), 0.0)
     shift = offsets[j] + t * cfg.step_px
     # Real edges have contrast; a crossing in a flat patch (occluder, glare) is noise.
     good = found & (contrast > 20.0) & (np.abs(shift) < reach[:, None, None])
     edge_pts = base + outward[:, :, None, :] * shift[..., None]
-
     ideal = _undistort(edge_pts.reshape(-1, 2), K, dist).reshape(M * 4, S, 2)
     normal, c = _fit_lines(ideal, good.reshape(M * 4, S))
     normal, c = normal.reshape(M, 4, 2), c.reshape(M, 4)
-    # Corner k is where side k-1 (ending at it) meets side k (starting at it).
-    n_prev, c_prev = np.roll(normal, 1, axis=1), np.roll(c, 1, axis=1)
-    A = np.stack([n_prev, normal], axis=-2)  # (M, 4, 2, 2)
-    rhs = np.stack([c_prev, c], axis=-1)
-    det = np.linalg.det(A)
+    n_prev, c_prev = normal[:, _PREV], c[:, _PREV]
+    # Corner k is where side k-1 (ending at it) meets side k (starting at it): n_prev . p = c_prev and
+    # normal . p = c, solved by Cramer's rule.
+    det = n_prev[..., 0] * normal[..., 1] - n_prev[..., 1] * normal[..., 0]
     safe = np.abs(det) > 1e-6
-    A_safe = np.where(safe[..., None, None], A, np.eye(2))
-    inter = np.linalg.solve(A_safe, rhs[..., None])[..., 0]
+    d = np.where(safe, det, 1.0)
+    inter = np.stack([(c_prev * normal[..., 1] - n_prev[..., 1] * c) / d,
+                      (n_prev[..., 0] * c - c_prev * normal[..., 0]) / d], axis=-1)
     refined = _distort(inter.reshape(-1, 2), K, dist).reshape(M, 4, 2)
     enough = good.sum(axis=2) >= max(3, S // 2)  # (M, 4) per side
     ok = enough.all(axis=1) & safe.all(axis=1) & np.isfinite(refined).all(axis=(1, 2))

@@ -59,6 +59,8 @@ def plot_track(track: TrackResult, room_size_m: tuple[float, float], path: Path,
     a2.yaxis.set_major_formatter(_PlainLogFormatter(labelOnlyBase=False))
     a2.yaxis.set_minor_formatter(_PlainLogFormatter(labelOnlyBase=False))
     a3 = fig.add_subplot(grid[2, 1], sharex=a1)
+    for upper in (a1, a2):  # the shared frame axis labelled once, under the lowest panel (fewer labels to lay out)
+        upper.tick_params(labelbottom=False)
     for code, name in enumerate(REASONS):
         if name and np.any(track.reason == code):
             a3.plot(frames[track.reason == code], np.full(int(np.sum(track.reason == code)), code), "|", ms=10,
