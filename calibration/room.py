@@ -58,15 +58,16 @@ class RigidTransform:
 
 def is_rotation(R: np.ndarray, tol: float = 1e-6) -> bool:
     """Whether (3, 3) ``R`` is orthonormal with determinant +1 (within ``tol``)."""
-    # np.allclose(R @ R.T, I, atol=tol) written out (its Python overhead was a tenth of the tracker's time per frame):
-    # |R R^T - I| <= tol + 1e-5 |I| elementwise, False for NaN.
-    R = np.asarray(R, dtype=np.float64)
-    eye = np.eye(3)
-    if not bool(np.all(np.abs(R @ R.T - eye) <= tol + 1e-5 * eye)):
+    # np.allclose(R @ R.T, I, atol=tol) written out on Python floats (numpy's per-call overhead on a 3x3 was a tenth
+    # of the tracker's time per frame, and 12 us a call after that): |R R^T - I| <= tol + 1e-5 |I| elementwise,
+    # False for NaN (every comparison with NaN is).
+    (a, b, c), (d, e, f), (g, h, i) = np.asarray(R, dtype=np.float64).tolist()
+    diag = tol + 1e-5
+    if not (abs(a * a + b * b + c * c - 1.0) <= diag and abs(d * d + e * e + f * f - 1.0) <= diag
+            and abs(g * g + h * h + i * i - 1.0) <= diag and abs(a * d + b * e + c * f) <= tol
+            and abs(a * g + b * h + c * i) <= tol and abs(d * g + e * h + f * i) <= tol):
         return False
-    det = (R[0, 0] * (R[1, 1] * R[2, 2] - R[1, 2] * R[2, 1]) - R[0, 1] * (R[1, 0] * R[2, 2] - R[1, 2] * R[2, 0])
-           + R[0, 2] * (R[1, 0] * R[2, 1] - R[1, 1] * R[2, 0]))
-    return bool(abs(det - 1.0) < tol)
+    return abs(a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) - 1.0) < tol
 
 
 def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
