@@ -13,6 +13,7 @@ import contextlib
 import contextvars
 import io
 import logging
+import os
 import queue
 import sys
 import threading
@@ -66,14 +67,31 @@ class VideoInfo:
     the number that decoded, which is fewer in a file cut short."""
 
 
-def open_video(path: Path) -> VideoCapture:
-    """A cv2.VideoCapture (FFmpeg backend) of ``path``, a RawVideoReader for ``.rawv``; MediaError when unreadable."""
+def pass_decoder_threads() -> int:
+    """FFmpeg decoder threads for a video decoded by a pass (:func:`decoded_frames`): twice the cores this process
+    may run on (its CPU affinity: a cluster job's cores), 2 to 16.
+
+    OpenCV's default is one per core. With as many frame threads as cores, a core waits whenever its thread's next
+    frame depends on one still being decoded, and while the pass's own Python work holds the GIL: decoding the
+    benchmark's 960x720 FFV1 ceiling alone kept 1.87-1.91 of 2 cores busy with 2 threads, 1.96-1.99 with 4 or 6
+    (7.5-7.6 s -> 7.2 s), and `rig process` from scratch ran 0.777 -> 0.824 of decoding both videos with OpenCV's
+    default (medians of 4; benchmarks/README.md, issue 18). A decoder's output does not depend on its threads.
+    """
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(2, min(16, 2 * cores))
+
+
+def open_video(path: Path, *, decoder_threads: int | None = None) -> VideoCapture:
+    """A cv2.VideoCapture (FFmpeg backend) of ``path``, a RawVideoReader for ``.rawv``; MediaError when unreadable.
+
+    ``decoder_threads``: FFmpeg's decoder threads (None: OpenCV's default, one per core)."""
     path = Path(path)
     if not path.is_file():
         raise MediaError(f"{path}: video file does not exist")
     if is_raw_video(path):
         return RawVideoReader(path)
-    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+    params = [] if decoder_threads is None else [cv2.CAP_PROP_N_THREADS, int(decoder_threads)]
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG, params)
     if not cap.isOpened():
         raise MediaError(f"{path}: cannot be opened as a video (unknown container or codec, or a damaged file)")
     return cap
@@ -443,8 +461,9 @@ def decoded_frames(path: Path, buffer: int = 8) -> Generator[np.ndarray, None, N
     decoded before it; when the caller stops early (an error, Ctrl-C, SIGTERM as KeyboardInterrupt, or simply
     not reading on), the thread is stopped and joined before the generator closes: no thread is left behind.
     Inside :func:`decodes_stopped_on_error` the decode also stops when that block is left by an exception.
+    FFmpeg decodes with :func:`pass_decoder_threads` threads.
     """
-    cap = open_video(path)
+    cap = open_video(path, decoder_threads=pass_decoder_threads())
     q: queue.Queue[np.ndarray | None] = queue.Queue(maxsize=buffer)
     stop = threading.Event()
     ending = _stop_decodes.get()  # set when the run that started this decode is being stopped

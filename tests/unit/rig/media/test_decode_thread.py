@@ -161,3 +161,24 @@ def test_compute_pools_keep_to_one_thread_while_takes_overlap_and_are_given_back
     assert [(name, n) for name, n, _ in seen] == [("inner", 1), ("outer", 1)]
     assert all(b <= {1} for _, _, b in seen)
     assert cv2.getNumThreads() == 2 and blas() == before_blas
+
+
+def test_a_pass_decodes_with_more_decoder_threads_and_the_same_frames(tmp_path: Path,
+                                                                       rng: np.random.Generator) -> None:
+    import cv2
+
+    from rig.media.video import VideoWriter, open_video, pass_decoder_threads
+
+    video = tmp_path / "v.mkv"
+    frames = [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(12)]
+    with VideoWriter(video, "FFV1", 25.0, (64, 48)) as writer:
+        for frame in frames:
+            writer.write(frame)
+    threads = pass_decoder_threads()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    assert threads == max(2, min(16, 2 * cores))
+    cap = open_video(video, decoder_threads=threads)
+    assert int(cap.get(cv2.CAP_PROP_N_THREADS)) == threads  # asked of FFmpeg, not OpenCV's one per core
+    cap.release()
+    got = list(decoded_frames(video))
+    assert len(got) == len(frames) and all(np.array_equal(a, b) for a, b in zip(got, frames, strict=True))
