@@ -92,7 +92,8 @@ def main() -> int:
     for i in range(args.repeats):
         t_wall = _timed(lambda: decode_all(wall))
         os.environ["NLOS_RIG_CACHE"] = str(cache)
-        t_pack = _timed(lambda: _package_again(session, take.name, speed_dataset, config))
+        _forget_wall_pass(session, take.name, speed_dataset)  # not timed: removing files is not packaging
+        t_pack = _timed(lambda: _package_again(session, speed_dataset, config))
         pack_ratios.append(t_wall / t_pack)
         t_dec = _timed(lambda: decode_all(wall) + decode_all(ceiling))
         t_hash = _timed(lambda: [hash_bytes_of(v) for v in (wall, ceiling)])
@@ -132,12 +133,16 @@ def _timed(work: Callable[[], object]) -> float:
     return time.perf_counter() - t0
 
 
-def _package_again(session: Path, take: str, dataset: Path, config: PackageConfig) -> None:
-    """`rig process` of a take whose tracking and sync are cached but not its wall pass, into a new dataset."""
+def _forget_wall_pass(session: Path, take: str, dataset: Path) -> None:
+    """Remove a take's wall pass results and the dataset, so that the next run packages from the wall pass on."""
     folder = session / "processed" / take
     for name in ("wall_frames.npy", "wall_signal.npy", "wall.provenance.json"):
         (folder / name).unlink(missing_ok=True)
     shutil.rmtree(dataset, ignore_errors=True)
+
+
+def _package_again(session: Path, dataset: Path, config: PackageConfig) -> None:
+    """`rig process` of a take whose tracking and sync are cached but not its wall pass, into a new dataset."""
     summary = process([session], dataset, config=config, report=False)
     notes = "; ".join(n for o in summary.outcomes for n in o.notes)
     if "ceiling" in notes or "sync" in notes:  # the packaging time must not include tracking or sync
