@@ -67,16 +67,26 @@ class VideoInfo:
     the number that decoded, which is fewer in a file cut short."""
 
 
-def pass_decoder_threads() -> int:
-    """FFmpeg decoder threads for a video decoded by a pass (:func:`decoded_frames`): twice the cores this process
-    may run on (its CPU affinity: a cluster job's cores), 2 to 16.
+#: Frames of at least this many pixels are decoded by a pass with :func:`pass_decoder_threads` threads; smaller
+#: ones with OpenCV's default (one per core), which decodes them faster (below).
+MANY_DECODER_THREADS_MIN_PX = 640 * 480
 
-    OpenCV's default is one per core. With as many frame threads as cores, a core waits whenever its thread's next
-    frame depends on one still being decoded, and while the pass's own Python work holds the GIL: decoding the
-    benchmark's 960x720 FFV1 ceiling alone kept 1.87-1.91 of 2 cores busy with 2 threads, 1.96-1.99 with 4 or 6
-    (7.5-7.6 s -> 7.2 s), and `rig process` from scratch ran 0.777 -> 0.824 of decoding both videos with OpenCV's
-    default (medians of 4; benchmarks/README.md, issue 18). A decoder's output does not depend on its threads.
+
+def pass_decoder_threads(width: int, height: int) -> int | None:
+    """FFmpeg decoder threads for a ``width`` x ``height`` video decoded by a pass (:func:`decoded_frames`): twice
+    the cores this process may run on (its CPU affinity: a cluster job's cores), 2 to 16, for frames of at least
+    :data:`MANY_DECODER_THREADS_MIN_PX`; None (OpenCV's default, one per core) for smaller ones.
+
+    With as many frame threads as cores, a core waits whenever its thread's next frame depends on one still being
+    decoded, and while the pass's own Python work holds the GIL: decoding the benchmark's 960x720 FFV1 ceiling
+    alone through a pass's decode thread took 7.48 s with 2 threads and 7.15 s with 4 (1.87-1.91 against 1.96-1.99
+    of 2 cores busy), and `rig process` from scratch ran 0.759 -> 0.787 (4) / 0.816 (8) of decoding both videos
+    (interleaved, medians of 6). The 320x240 FFV1 wall went the other way, 0.942 -> 0.996 s (the threads'
+    hand-offs cost more than a small frame's decode), its packaging 0.897 -> 0.85 of decoding it (benchmarks/
+    README.md, issue 18). A decoder's output does not depend on its threads.
     """
+    if width * height < MANY_DECODER_THREADS_MIN_PX:
+        return None
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return max(2, min(16, 2 * cores))
 
@@ -463,7 +473,11 @@ def decoded_frames(path: Path, buffer: int = 8) -> Generator[np.ndarray, None, N
     Inside :func:`decodes_stopped_on_error` the decode also stops when that block is left by an exception.
     FFmpeg decodes with :func:`pass_decoder_threads` threads.
     """
-    cap = open_video(path, decoder_threads=pass_decoder_threads())
+    cap = open_video(path)
+    threads = pass_decoder_threads(int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+    if threads is not None and not isinstance(cap, RawVideoReader):  # the thread count is set when FFmpeg opens
+        cap.release()
+        cap = open_video(path, decoder_threads=threads)
     q: queue.Queue[np.ndarray | None] = queue.Queue(maxsize=buffer)
     stop = threading.Event()
     ending = _stop_decodes.get()  # set when the run that started this decode is being stopped

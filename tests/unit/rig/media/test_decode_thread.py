@@ -163,20 +163,21 @@ def test_compute_pools_keep_to_one_thread_while_takes_overlap_and_are_given_back
     assert cv2.getNumThreads() == 2 and blas() == before_blas
 
 
-def test_a_pass_decodes_with_more_decoder_threads_and_the_same_frames(tmp_path: Path,
-                                                                       rng: np.random.Generator) -> None:
+def test_a_pass_decodes_large_frames_with_more_decoder_threads_and_the_same_frames(
+        tmp_path: Path, rng: np.random.Generator) -> None:
     import cv2
 
-    from rig.media.video import VideoWriter, open_video, pass_decoder_threads
+    from rig.media.video import MANY_DECODER_THREADS_MIN_PX, VideoWriter, open_video, pass_decoder_threads
 
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    assert pass_decoder_threads(640, 480) == max(2, min(16, 2 * cores)) and 640 * 480 >= MANY_DECODER_THREADS_MIN_PX
+    assert pass_decoder_threads(320, 240) is None  # small frames: OpenCV's default decodes them faster
     video = tmp_path / "v.mkv"
-    frames = [rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(12)]
-    with VideoWriter(video, "FFV1", 25.0, (64, 48)) as writer:
+    frames = [rng.integers(0, 256, (480, 640, 3), dtype=np.uint8) for _ in range(6)]
+    with VideoWriter(video, "FFV1", 25.0, (640, 480)) as writer:
         for frame in frames:
             writer.write(frame)
-    threads = pass_decoder_threads()
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    assert threads == max(2, min(16, 2 * cores))
+    threads = pass_decoder_threads(640, 480)
     cap = open_video(video, decoder_threads=threads)
     assert int(cap.get(cv2.CAP_PROP_N_THREADS)) == threads  # asked of FFmpeg, not OpenCV's one per core
     cap.release()
