@@ -27,7 +27,8 @@ def test_fewer_markers_accepted_on_request_and_labelled(example_session: Path, t
         return {int(i["num_threads"]) for i in threadpool_info() if i["user_api"] == "blas"}
 
     before, during = blas_threads(), set[int]()
-    cv2.setNumThreads(2)
+    cv_before = cv2.getNumThreads()
+    cv2.setNumThreads(2)  # a known count to see given back (restored below for the tests after this one)
     cv_during: list[int] = []
 
     def look(frame: np.ndarray) -> None:
@@ -35,12 +36,16 @@ def test_fewer_markers_accepted_on_request_and_labelled(example_session: Path, t
             during.update(blas_threads())
             cv_during.append(cv2.getNumThreads())
 
-    summary = run_track(example_session / "raw" / "take01" / "ceiling.avi", cal / "ceiling_camera_info.yaml",
-                        cal / "room.yaml", cal / "head_board.yaml", out, config=TrackConfig(min_markers=3), plot=False,
-                        also=look)
+    try:
+        summary = run_track(example_session / "raw" / "take01" / "ceiling.avi", cal / "ceiling_camera_info.yaml",
+                            cal / "room.yaml", cal / "head_board.yaml", out, config=TrackConfig(min_markers=3),
+                            plot=False, also=look)
+        cv_after = cv2.getNumThreads()
+    finally:
+        cv2.setNumThreads(cv_before)
     # BLAS and OpenCV keep to one thread beside the decode's while tracking (benchmarks/README.md), given back after.
     assert during == {1} and blas_threads() == before
-    assert cv_during == [1] and cv2.getNumThreads() == 2
+    assert cv_during == [1] and cv_after == 2
     truth, track = load_truth(example_session), load_track_csv(out)
     partial = track.rule == "partial"
     assert summary.by_rule["partial"] == partial.sum() > 0
