@@ -97,8 +97,19 @@ def _stages_of_one_take(session: Path) -> dict[str, Any]:
     out["clips_bytes"] = sum(sum(e["bytes"].values()) for e in staged.entries)
     out["wall_frames"] = int(staged.summary["wall_frames"])
     shutil.rmtree(staging, ignore_errors=True)
-    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["peak_rss_mb"] = _peak_rss_mb()
     return out
+
+
+def _peak_rss_mb() -> float:
+    """This process's peak resident size, MB: Linux's VmHWM of its own memory (``ru_maxrss`` carries over the peak
+    of the process it was started from: Python starts children with vfork, and exec keeps that peak, so a child
+    of a run that had just simulated the 1080p take read 888 MB where it used 672-710), else ``ru_maxrss``."""
+    try:
+        with open("/proc/self/status") as fh:
+            return next(int(line.split()[1]) for line in fh if line.startswith("VmHWM:")) / 1024
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _whole_take(session: Path) -> dict[str, Any]:
@@ -108,7 +119,7 @@ def _whole_take(session: Path) -> dict[str, Any]:
     start, cpu = time.perf_counter(), time.process_time()
     summary = process([session], dataset, config=PackageConfig(clip_frames=50), report=False)
     out = {"whole_s": time.perf_counter() - start, "whole_cpu_s": time.process_time() - cpu,
-           "whole_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+           "whole_peak_rss_mb": _peak_rss_mb()}
     assert not summary.failed, summary.format()
     shutil.rmtree(dataset, ignore_errors=True)
     return out
