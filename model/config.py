@@ -28,6 +28,7 @@ from typing import Any
 from model.errors import ModelConfigError, ModelFileNotFoundError
 from nlos_core import config as core
 from nlos_core.config import check, non_negative, positive
+from nlos_core.cpus import usable_cpus
 from nlos_core.errors import FormatError
 
 
@@ -37,10 +38,7 @@ def default_workers(processes_on_node: int | None = None) -> int:
     CPUs are those this process may run on (its affinity, e.g. a cluster job's allocation); processes on the node
     come from torchrun's LOCAL_WORLD_SIZE unless given.
     """
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cpus = os.cpu_count() or 1
+    cpus = usable_cpus()
     if processes_on_node is None:
         processes_on_node = int(os.environ.get("LOCAL_WORLD_SIZE", "1") or 1)
     return max(0, min(4, cpus // max(1, processes_on_node) - 1))

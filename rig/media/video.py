@@ -13,7 +13,6 @@ import contextlib
 import contextvars
 import io
 import logging
-import os
 import queue
 import sys
 import threading
@@ -27,6 +26,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from nlos_core.atomic import commit_partial, discard_partial, partial_path
+from nlos_core.cpus import usable_cpus
 from nlos_core.errors import MediaError, UserError
 from rig.media.rawvideo import RawVideoReader, RawVideoWriter, is_raw_video
 
@@ -87,8 +87,7 @@ def pass_decoder_threads(width: int, height: int) -> int | None:
     """
     if width * height < MANY_DECODER_THREADS_MIN_PX:
         return None
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(2, min(16, 2 * cores))
+    return max(2, min(16, 2 * usable_cpus()))
 
 
 def open_video(path: Path, *, decoder_threads: int | None = None) -> VideoCapture:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from nlos_core.cpus import usable_cpus
 from nlos_core.errors import MediaError
 from rig.cli import main
 from rig.media.rawvideo import RawVideoReader, RawVideoWriter
@@ -169,8 +170,8 @@ def test_a_pass_decodes_large_frames_with_more_decoder_threads_and_the_same_fram
 
     from rig.media.video import MANY_DECODER_THREADS_MIN_PX, VideoWriter, open_video, pass_decoder_threads
 
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    assert pass_decoder_threads(640, 480) == max(2, min(16, 2 * cores)) and MANY_DECODER_THREADS_MIN_PX <= 640 * 480
+    assert MANY_DECODER_THREADS_MIN_PX <= 640 * 480
+    assert pass_decoder_threads(640, 480) == max(2, min(16, 2 * usable_cpus()))
     assert pass_decoder_threads(320, 240) is None  # small frames: OpenCV's default decodes them faster
     video = tmp_path / "v.mkv"
     frames = [rng.integers(0, 256, (480, 640, 3), dtype=np.uint8) for _ in range(6)]
