@@ -200,15 +200,14 @@ def tracker_covariance_xy(cam: CameraIntrinsics, T_room_from_cam: RigidTransform
     rotated into the room."""
     board_m = _board_points(head_board).reshape(-1, 1, 3)
     R2 = T_room_from_cam.rotation[:2]
-    out = np.zeros((len(points_room_m), 2, 2))
-    for g, p in enumerate(points_room_m):
-        T = _cam_from_level_board(T_room_from_cam, p)
-        rvec, _ = cv2.Rodrigues(T.rotation)
-        _, jac = cv2.projectPoints(board_m, rvec, T.translation_m, cam.K, cam.dist)
-        Jp = jac[:, :6]
-        cov = float(sigma_px) ** 2 * np.linalg.inv(Jp.T @ Jp)
-        out[g] = R2 @ cov[3:6, 3:6] @ R2.T
-    return out
+    # Every level board has the room's orientation in the camera (_cam_from_level_board): one rotation vector, a
+    # translation per point.
+    T_cam_from_room = T_room_from_cam.inverse()
+    rvec, _ = cv2.Rodrigues(T_cam_from_room.rotation)
+    t_cam_m = points_room_m @ T_cam_from_room.rotation.T + T_cam_from_room.translation_m
+    Jp = np.stack([cv2.projectPoints(board_m, rvec, t, cam.K, cam.dist)[1][:, :6] for t in t_cam_m])
+    cov = float(sigma_px) ** 2 * np.linalg.inv(np.transpose(Jp, (0, 2, 1)) @ Jp)
+    return R2 @ cov[:, 3:6, 3:6] @ R2.T
 
 
 def radial_std_m(cov_xy: np.ndarray) -> np.ndarray:

@@ -10,8 +10,10 @@ mapping before it is loaded, so an override is checked exactly like the file.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import re
+import threading
 import types
 import typing
 from collections.abc import Callable, Iterable, Mapping
@@ -231,12 +233,49 @@ class StrictLoader(yaml.SafeLoader):
         return super().construct_mapping(node, deep=deep)
 
 
+#: Documents parsed in this process, by their text (at most :data:`PARSED_KEEP` of up to :data:`PARSED_MAX_CHARS`
+#: characters each, the least recently used dropped first). PyYAML parses ~1 ms per 300 bytes in Python, and a
+#: take's packaging reads each of its session's files two or three times (session.yaml, camera_info, room.yaml,
+#: the boards: 13 ms of a 12 s take's 1.1 s, benchmarks/README.md, issue 18); a worker packaging a session's
+#: takes reads the same files for every take. The text is the key, so a parse is reused only for the same text.
+PARSED_KEEP = 64
+PARSED_MAX_CHARS = 64 * 1024
+_parsed: collections.OrderedDict[str, Any] = collections.OrderedDict()
+_parsed_lock = threading.Lock()
+
+
+def _copied(value: Any) -> Any:
+    """A parsed document's containers copied (its scalars, all immutable, shared): callers may change theirs."""
+    if isinstance(value, dict):
+        return {k: _copied(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_copied(v) for v in value]
+    if isinstance(value, set):  # !!set
+        return set(value)
+    return value
+
+
 def parse_yaml(text: str, source: str | Path) -> Any:
     """One YAML document (text) with :class:`StrictLoader` -> plain data; errors name ``source`` and the line.
 
     THE one YAML parser of the project (a unit test keeps other ``yaml.*load`` calls out): documents over
     :data:`MAX_YAML_BYTES`, anchors and aliases, and duplicate keys are refused with a :class:`FormatError`.
+    A text parsed before in this process is not parsed again (:data:`PARSED_KEEP`): each call gets its own copy.
     """
+    with _parsed_lock:
+        if text in _parsed:
+            _parsed.move_to_end(text)
+            return _copied(_parsed[text])
+    value = _parse(text, source)
+    if len(text) <= PARSED_MAX_CHARS:
+        with _parsed_lock:
+            _parsed[text] = _copied(value)
+            while len(_parsed) > PARSED_KEEP:
+                _parsed.popitem(last=False)
+    return value
+
+
+def _parse(text: str, source: str | Path) -> Any:
     size = len(text.encode("utf-8", "surrogateescape"))
     if size > MAX_YAML_BYTES:
         raise FormatError(source, "", f"is {size} bytes of YAML, more than the {MAX_YAML_BYTES} bytes (1 MiB) "

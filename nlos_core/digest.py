@@ -16,6 +16,8 @@ import json
 import logging
 import os
 import sqlite3
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -41,16 +43,33 @@ def _stat_key(st: os.stat_result) -> tuple[int, int, int, int, int]:
     return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
 
 
-def _connect() -> sqlite3.Connection | None:
+_con_lock = threading.Lock()
+_con: tuple[int, Path, sqlite3.Connection] | None = None  # this process's connection, with its pid and file
+
+
+@contextlib.contextmanager
+def _cache() -> Iterator[sqlite3.Connection | None]:
+    """The digest cache, one connection per process and cache file, used by one thread at a time (None when it
+    cannot be opened: hashing without it).
+
+    Kept open: opening it (and checking its table) cost ~0.3 ms, and a take's stages look up a dozen files. A
+    forked child (a ``--jobs`` worker) opens its own: a SQLite connection must not cross a fork.
+    """
+    global _con
     path = cache_file()
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        con = sqlite3.connect(path, timeout=30)
-        con.execute(_SCHEMA)
-        return con
-    except (OSError, sqlite3.Error) as exc:
-        log.debug("digest cache %s unusable (%s): hashing without it", path, exc)
-        return None
+    with _con_lock:
+        if _con is None or _con[0] != os.getpid() or _con[1] != path:
+            if _con is not None and _con[0] == os.getpid():
+                _con[2].close()
+            _con = None
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                con = sqlite3.connect(path, timeout=30, check_same_thread=False)
+                con.execute(_SCHEMA)
+                _con = (os.getpid(), path, con)
+            except (OSError, sqlite3.Error) as exc:
+                log.debug("digest cache %s unusable (%s): hashing without it", path, exc)
+        yield None if _con is None else _con[2]
 
 
 def hash_bytes_of(path: Path) -> str:
@@ -74,32 +93,36 @@ def file_digest(path: Path) -> str:
         raise MediaError(f"{path}: cannot be read ({exc.strerror or exc})") from exc
     key = _stat_key(st)
     name = str(path.resolve())
-    con = _connect()
-    if con is not None:
-        with contextlib.closing(con):
-            row = con.execute("SELECT dev, ino, size, mtime_ns, ctime_ns, sha256 FROM digests WHERE path = ?",
-                              (name,)).fetchone()
-            if row is not None and tuple(row[:5]) == key:
-                return f"sha256:{row[5]}"
-            digest = hash_bytes_of(path)
-            if _stat_key(path.stat()) == key:  # not rewritten while it was read
-                with contextlib.suppress(sqlite3.Error), con:
-                    con.execute("INSERT OR REPLACE INTO digests VALUES (?, ?, ?, ?, ?, ?, ?)", (name, *key, digest))
-            return f"sha256:{digest}"
-    return f"sha256:{hash_bytes_of(path)}"
+    with _cache() as con:
+        row = None
+        if con is not None:
+            with contextlib.suppress(sqlite3.Error):
+                row = con.execute("SELECT dev, ino, size, mtime_ns, ctime_ns, sha256 FROM digests WHERE path = ?",
+                                  (name,)).fetchone()
+    if row is not None and tuple(row[:5]) == key:
+        return f"sha256:{row[5]}"
+    digest = hash_bytes_of(path)  # not holding the cache: other threads look theirs up meanwhile
+    if _stat_key(path.stat()) == key:  # not rewritten while it was read
+        _remember(name, key, digest)
+    return f"sha256:{digest}"
+
+
+def _remember(name: str, key: tuple[int, int, int, int, int], sha256_hex: str) -> None:
+    with _cache() as con:
+        if con is not None:
+            with contextlib.suppress(sqlite3.Error), con:
+                con.execute("INSERT OR REPLACE INTO digests VALUES (?, ?, ?, ?, ?, ?, ?)", (name, *key, sha256_hex))
 
 
 def remember_digest(path: Path, sha256_hex: str) -> None:
     """Remember ``sha256_hex`` as the digest of ``path`` as it is now (its writer hashed the bytes as it wrote them),
     so that :func:`file_digest` need not read it back. The caller vouches that the file is unchanged since."""
     path = Path(path)
-    con = _connect()
-    if con is None:
+    try:
+        key, name = _stat_key(path.stat()), str(path.resolve())
+    except OSError:
         return
-    with contextlib.closing(con), contextlib.suppress(OSError, sqlite3.Error), con:
-        key = _stat_key(path.stat())
-        con.execute("INSERT OR REPLACE INTO digests VALUES (?, ?, ?, ?, ?, ?, ?)", (str(path.resolve()), *key,
-                                                                                    sha256_hex))
+    _remember(name, key, sha256_hex)
 
 
 def data_digest(data: Any) -> str:

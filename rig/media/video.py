@@ -13,17 +13,19 @@ import contextlib
 import contextvars
 import io
 import logging
+import os
 import queue
 import sys
 import threading
 from collections.abc import Generator, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 import cv2
 import numpy as np
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from nlos_core.atomic import commit_partial, discard_partial, partial_path
 from nlos_core.cpus import usable_cpus
@@ -111,8 +113,37 @@ def probe_video(path: Path, *, count_frames: bool = False, progress: bool = Fals
     """Open a video and read its header; with ``count_frames`` decode it all to count frames exactly.
 
     ``progress`` shows a bar on stderr while counting (decoding a real take takes minutes).
-    Raises MediaError for a missing, unreadable or empty file.
+    Raises MediaError for a missing, unreadable or empty file. A header read before in this process is not read
+    again while the file is provably unchanged (:data:`HEADERS_KEEP`; a take's run read each video's two or three
+    times, ~0.6 ms each).
     """
+    if count_frames:
+        return _probe(path, True, progress, desc)
+    try:
+        st = os.stat(path)
+        key = (os.path.realpath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+    except OSError:
+        return _probe(path, False, progress, desc)  # which says what is wrong with it
+    with _headers_lock:
+        known = _headers.get(key)
+    if known is not None:
+        return replace(known, path=Path(path))
+    info = _probe(path, False, progress, desc)
+    with _headers_lock:
+        _headers[key] = info
+        while len(_headers) > HEADERS_KEEP:
+            _headers.pop(next(iter(_headers)))
+    return info
+
+
+#: Video headers read in this process (:func:`probe_video`), by the file's path and what any rewrite of it changes
+#: (device, inode, size, mtime and ctime: the digest cache's key, nlos_core.digest), oldest dropped first.
+HEADERS_KEEP = 256
+_headers: dict[tuple[object, ...], VideoInfo] = {}
+_headers_lock = threading.Lock()
+
+
+def _probe(path: Path, count_frames: bool, progress: bool, desc: str | None) -> VideoInfo:
     cap = open_video(path)
     try:
         code = int(cap.get(cv2.CAP_PROP_FOURCC))
@@ -394,7 +425,23 @@ COMPUTE_THREADS_BESIDE_DECODE = 1
 
 _pools_lock = threading.Lock()
 _pools_users = 0
-_pools_saved: tuple[int, threadpool_limits | None] = (-1, None)
+_pools_saved: tuple[int, Any] = (-1, None)  # OpenCV's count, threadpoolctl's limiter (None: none held)
+
+
+_blas_seen: tuple[int, ThreadpoolController] | None = None
+
+
+def _blas_controller() -> ThreadpoolController:
+    """threadpoolctl's controller of the BLAS libraries loaded, found again only after a module was imported.
+
+    Finding them reads /proc/self/maps (2.5 ms, a take's packaging paid it twice); a BLAS comes with an extension
+    module's import. One loaded otherwise (ctypes) keeps its own thread count: a matter of speed, not results.
+    """
+    global _blas_seen
+    modules = len(sys.modules)
+    if _blas_seen is None or _blas_seen[0] != modules:
+        _blas_seen = (modules, ThreadpoolController())
+    return _blas_seen[1]
 
 
 @contextlib.contextmanager
@@ -406,7 +453,7 @@ def compute_threads_beside_decode() -> Iterator[None]:
     global _pools_users, _pools_saved
     with _pools_lock:
         if _pools_users == 0:
-            blas = threadpool_limits(limits=COMPUTE_THREADS_BESIDE_DECODE, user_api="blas")
+            blas = _blas_controller().limit(limits=COMPUTE_THREADS_BESIDE_DECODE, user_api="blas")
             _pools_saved = (cv2.getNumThreads(), blas)
             cv2.setNumThreads(COMPUTE_THREADS_BESIDE_DECODE)
         _pools_users += 1
@@ -472,11 +519,8 @@ def decoded_frames(path: Path, buffer: int = 8) -> Generator[np.ndarray, None, N
     Inside :func:`decodes_stopped_on_error` the decode also stops when that block is left by an exception.
     FFmpeg decodes with :func:`pass_decoder_threads` threads.
     """
-    cap = open_video(path)
-    threads = pass_decoder_threads(int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
-    if threads is not None and not isinstance(cap, RawVideoReader):  # the thread count is set when FFmpeg opens
-        cap.release()
-        cap = open_video(path, decoder_threads=threads)
+    info = probe_video(path)  # the caller's probe, remembered: FFmpeg takes the thread count only when it opens
+    cap = open_video(path, decoder_threads=pass_decoder_threads(info.width, info.height))
     q: queue.Queue[np.ndarray | None] = queue.Queue(maxsize=buffer)
     stop = threading.Event()
     ending = _stop_decodes.get()  # set when the run that started this decode is being stopped

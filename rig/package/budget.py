@@ -18,8 +18,12 @@ calibration files).
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
+import pickle
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -172,10 +176,38 @@ def session_calibration_map(sess: Any, head_height_m: float | None = None, n: in
         floor = floor_observation(cam, room.T_room_from_cam, floor_board, T_board)
     sigma = _floor_sigma_px(room.extra or {}, floor)
     height = head_height_m if head_height_m is not None else sess.head_height_m(sess.subject or None)
-    return calibration_map(cam, room, head_board, sess.walking_area(), height,
-                           cov_intrinsics=parse_intrinsics_covariance(cam.extra, cam_path),
-                           cov_room=parse_room_covariance(room.extra, room_path), floor=floor, floor_sigma_px=sigma,
-                           n=n, sensitivity=parse_room_sensitivity(room.extra, room_path))
+    args = (cam, room, head_board, sess.walking_area(), height)
+    kwargs = {"cov_intrinsics": parse_intrinsics_covariance(cam.extra, cam_path),
+              "cov_room": parse_room_covariance(room.extra, room_path), "floor": floor, "floor_sigma_px": sigma,
+              "n": n, "sensitivity": parse_room_sensitivity(room.extra, room_path)}
+    return _remembered_map(args, kwargs)
+
+
+#: Calibration maps made in this process, by their inputs' values (at most this many, the oldest dropped first):
+#: a session's takes share one, and with a lab's intrinsics covariance it re-solves the head board ~1,000 times
+#: (~150 ms a take, benchmarks/README.md, issue 18).
+MAPS_KEEP = 16
+_maps: OrderedDict[bytes, CalibrationMap] = OrderedDict()
+_maps_lock = threading.Lock()
+
+
+def _remembered_map(args: tuple[Any, ...], kwargs: dict[str, Any]) -> CalibrationMap:
+    """:func:`calibration_map` of these inputs, made once per process: the key is their pickled values (equal
+    bytes, equal values: the map is a pure function of them), the map shared read-only."""
+    key = hashlib.sha256(pickle.dumps((args, sorted(kwargs.items())), protocol=5)).digest()
+    with _maps_lock:
+        known = _maps.get(key)
+        if known is not None:
+            _maps.move_to_end(key)
+            return known
+    cmap = calibration_map(*args, **kwargs)
+    for arr in (cmap.xs_m, cmap.ys_m, *cmap.var_m2.values()):
+        arr.flags.writeable = False  # shared by the takes that use it: a change would be a bug, raised
+    with _maps_lock:
+        _maps[key] = cmap
+        while len(_maps) > MAPS_KEEP:
+            _maps.popitem(last=False)
+    return cmap
 
 
 def _floor_sigma_px(extra: dict[str, Any], floor: FloorObservation | None) -> float | None:

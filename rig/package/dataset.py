@@ -84,13 +84,13 @@ def write_clip(folder: Path, clip: Clip) -> dict[str, str]:
     W, D = clip.map_size_m
     route = np.column_stack([clip.route_m[:, 0] / W, clip.route_m[:, 1] / D])
     f16 = clip.video_f16
-    files: dict[str, Callable[[], bytes]] = {"video_128.npy": lambda: npy_bytes(clip.video)}
+    files: dict[str, Callable[[], list[bytes | memoryview]]] = {"video_128.npy": lambda: npy_parts(clip.video)}
     if f16 is not None:
-        files["video_128_f16.npy"] = lambda: npy_bytes(f16)
-    files["route.mat"] = lambda: mat_bytes({
+        files["video_128_f16.npy"] = lambda: npy_parts(f16)
+    files["route.mat"] = lambda: [mat_bytes({
         "route": route, "map_size": np.array([[W, D]], dtype=np.float64), "route_m": clip.route_m,
         "z_m": clip.z_m, "t_s": clip.t_s, "interpolated": clip.interpolated.astype(np.uint8),
-        "source": json.dumps(clip.source)})
+        "source": json.dumps(clip.source)})]
     tmp = folder.with_name(folder.name + ".partial")
     current = tmp
     try:
@@ -99,9 +99,12 @@ def write_clip(folder: Path, clip: Clip) -> dict[str, str]:
         sums: dict[str, str] = {}
         for name, content in files.items():
             current = tmp / name
-            data = content()
-            current.write_bytes(data)
-            sums[name] = hashlib.sha256(data).hexdigest()  # of the bytes just written: no second read of the file
+            digest = hashlib.sha256()
+            with current.open("wb") as fh:
+                for part in content():
+                    fh.write(part)
+                    digest.update(part)  # the bytes just written: no second read of the file
+            sums[name] = digest.hexdigest()
         current = tmp
         sums = dict(sorted(sums.items()))
         current = folder
@@ -122,6 +125,18 @@ def npy_bytes(array: np.ndarray) -> bytes:
     buf = io.BytesIO()
     np.save(buf, array)
     return buf.getvalue()
+
+
+def npy_parts(array: np.ndarray) -> list[bytes | memoryview]:
+    """An array as ``np.save`` writes it, as its header and the array's own memory (no copy of a clip's 5 MB: the
+    copies into and out of a BytesIO were a third of writing a clip), each written with ``write`` (a failure
+    carries its errno)."""
+    data = np.ascontiguousarray(array)
+    if data.dtype.hasobject:
+        raise ValueError("an array of Python objects has no .npy bytes without pickle")
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, np.lib.format.header_data_from_array_1_0(data))
+    return [header.getvalue(), data.reshape(-1).view(np.uint8).data]
 
 
 MAT_HEADER = b"MATLAB 5.0 MAT-file, written by nlos-rig (NLOS-Track real-shot clip)"

@@ -75,3 +75,35 @@ def test_settings_digest_ignores_key_order_and_code_digest_follows_the_source() 
     assert data_digest({"a": 1}) != data_digest({"a": 2})
     assert source_digest(("nlos_core.digest",)) == source_digest(("nlos_core.digest",))
     assert source_digest(("nlos_core.digest",)) != source_digest(("nlos_core.errors",))
+
+
+def _remembered(cache: Path) -> set[str]:
+    import sqlite3
+    from contextlib import closing
+
+    with closing(sqlite3.connect(cache)) as con:
+        return {row[0] for row in con.execute("SELECT path FROM digests")}
+
+
+def test_the_memory_follows_its_folder_and_a_forked_child_opens_its_own(tmp_path: Path,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The connection is kept for the process: a new $NLOS_RIG_CACHE is used at once, and a forked worker (--jobs)
+    remembers through a connection of its own, which the parent reads and goes on using its own."""
+    a, b = tmp_path / "a.bin", tmp_path / "b.bin"
+    a.write_bytes(b"abc")
+    b.write_bytes(b"def")
+    for name in ("one", "two"):
+        monkeypatch.setenv("NLOS_RIG_CACHE", str(tmp_path / name))
+        assert file_digest(a) == "sha256:" + hashlib.sha256(b"abc").hexdigest()
+        assert _remembered(cache_file()) == {str(a.resolve())}
+    pid = os.fork()
+    if pid == 0:  # the child: any failure is its exit status
+        code = 1
+        try:
+            code = 0 if file_digest(b) == "sha256:" + hashlib.sha256(b"def").hexdigest() else 2
+        finally:
+            os._exit(code)
+    assert os.waitpid(pid, 0)[1] == 0
+    assert _remembered(cache_file()) == {str(a.resolve()), str(b.resolve())}
+    a.write_bytes(b"abcd")
+    assert file_digest(a) == "sha256:" + hashlib.sha256(b"abcd").hexdigest()

@@ -100,3 +100,35 @@ def test_no_other_yaml_parser_in_the_source_tree() -> None:
     source = (REPO / "nlos_core" / "config.py").read_text(encoding="utf-8")
     loader_lines = [line.strip() for line in source.splitlines() if _YAML_PARSE.search(line)]
     assert loader_lines == ["return yaml.load(text, Loader=StrictLoader)  # StrictLoader is a SafeLoader"]
+
+
+def test_a_text_is_parsed_once_and_each_caller_gets_its_own_copy(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A session's files are read for every take: a text parsed before is not parsed again, and a caller changing
+    what it got changes nothing for the next (lists, mappings and sets are its own)."""
+    import uuid
+
+    import nlos_core.config as config
+
+    parsed: list[str] = []
+    real = config._parse
+    monkeypatch.setattr(config, "_parse", lambda text, source: parsed.append(str(source)) or real(text, source))
+    text = f"# {uuid.uuid4()}\ncameras:\n  wall: {{fps: 25, crop: [1, 2, 3]}}\nnames: !!set {{a, b}}\n"
+    first = parse_yaml(text, "a.yaml")
+    first["cameras"]["wall"]["crop"].append(4)
+    first["names"].add("c")
+    first["cameras"]["ceiling"] = {}
+    assert parse_yaml(text, "b.yaml") == {"cameras": {"wall": {"fps": 25, "crop": [1, 2, 3]}}, "names": {"a", "b"}}
+    assert parsed == ["a.yaml"]
+    # A refused text is parsed (and refused, naming its own file) every time.
+    bad = f"# {uuid.uuid4()}\nfps: 25\nfps: 12.5\n"
+    for name in ("x.yaml", "y.yaml"):
+        with pytest.raises(FormatError, match=rf"{name}: line 3: duplicate key 'fps'"):
+            parse_yaml(bad, name)
+    # At most PARSED_KEEP texts are kept, the least recently used dropped first.
+    others = [f"# {uuid.uuid4()}\nk: {i}\n" for i in range(config.PARSED_KEEP)]
+    for other in others:
+        parse_yaml(other, "other.yaml")
+    parsed.clear()
+    parse_yaml(text, "c.yaml")
+    parse_yaml(others[-1], "d.yaml")
+    assert parsed == ["c.yaml"]

@@ -184,3 +184,42 @@ def test_a_pass_decodes_large_frames_with_more_decoder_threads_and_the_same_fram
     cap.release()
     got = list(decoded_frames(video))
     assert len(got) == len(frames) and all(np.array_equal(a, b) for a, b in zip(got, frames, strict=True))
+
+
+def test_a_header_is_read_once_while_the_file_is_unchanged_and_a_pass_opens_its_video_once(
+        tmp_path: Path, rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch) -> None:
+    from rig.media import video as media
+
+    def write(path: Path, frames: int) -> None:
+        with media.VideoWriter(path, "FFV1", 25.0, (640, 480)) as writer:
+            for _ in range(frames):
+                writer.write(rng.integers(0, 256, (480, 640, 3), dtype=np.uint8))
+
+    path = tmp_path / "v.mkv"
+    write(path, 4)
+    opened: list[Path] = []
+    real = media.open_video
+    monkeypatch.setattr(media, "open_video", lambda p, **kw: opened.append(Path(p)) or real(p, **kw))
+    assert media.probe_video(path).frames == 4
+    assert media.probe_video(tmp_path / "." / "v.mkv").path == tmp_path / "." / "v.mkv"  # the caller's path
+    assert len(list(decoded_frames(path))) == 4
+    assert len(opened) == 2  # one header read, one decode (with its decoder threads: 640x480 takes them)
+    write(path, 6)  # rewritten in place: a new size and ctime
+    assert media.probe_video(path).frames == 6 and len(opened) == 3
+
+
+def test_the_blas_libraries_are_looked_for_again_after_an_import(tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    import importlib
+
+    from rig.media import video as media
+
+    first = media._blas_controller()
+    assert media._blas_controller() is first  # not /proc/self/maps again for every take
+    (tmp_path / "nlos_probe_module_x.py").write_text("")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    try:
+        importlib.import_module("nlos_probe_module_x")
+        assert media._blas_controller() is not first
+    finally:
+        sys.modules.pop("nlos_probe_module_x", None)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import io
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +56,12 @@ def test_clips_hold_the_frames_and_route_between_the_marks(rng: np.random.Genera
     np.testing.assert_allclose(mat["route"][:, 0], clip.route_m[:, 0] / 4.0)
     assert set(entries[0]["sha256"]) == {"video_128.npy", "route.mat"}
     assert entries[0]["session"] == "lab" and entries[0]["wall_frames"] == [a, b]
+    # The video file is np.save's bytes (written from the array's memory, not a copy), its checksum theirs.
+    saved = io.BytesIO()
+    np.save(saved, clip.video)
+    written = (tmp_path / "stage" / "0" / "video_128.npy").read_bytes()
+    assert written == saved.getvalue()
+    assert entries[0]["sha256"]["video_128.npy"] == hashlib.sha256(written).hexdigest()
 
 
 def test_a_long_gap_splits_the_take_and_a_sync_of_another_video_is_refused(rng: np.random.Generator) -> None:
