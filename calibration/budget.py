@@ -145,26 +145,37 @@ def intrinsics_covariance_xy(cam: CameraIntrinsics, cov_intrinsics: np.ndarray, 
     ``floor``, re-solved from the floor's pixels for each perturbed intrinsics (one image's solve); else held.
     """
     board_m = _board_points(head_board)
-    cams = [_cam_from_level_board(T_room_from_cam, p) for p in points_room_m]
-    px = [_project(cam, T, board_m) for T in cams]
     theta0 = intrinsic_vector(cam)
     steps = _STEPS * np.where(np.arange(9) < 2, theta0, 1.0)
     T_cam_from_room = T_room_from_cam.inverse()
     v0 = pose_vector(T_room_from_cam)
-    J = np.zeros((len(points_room_m), 2, 9))
-    for i in range(9):
-        xy = []
-        for sign in (1.0, -1.0):
-            theta = theta0.copy()
-            theta[i] += sign * steps[i]
-            c = with_intrinsics(cam, theta)
-            T_room = T_room_from_cam
-            if sensitivity is not None:
-                T_room = pose_from_vector(v0 + np.asarray(sensitivity, float)[:, i] * sign * steps[i])
-            elif floor is not None:
-                T_room = _solve(c, floor.points_room_m, floor.pixels_px, T_cam_from_room).inverse()
-            xy.append(_tracked_xy(c, T_room, board_m, px, cams))
-        J[:, :, i] = (xy[0] - xy[1]) / (2.0 * steps[i])
+    # The head board's pose re-solved with perturbed intrinsics from the pixels it gave, to first order: the solve
+    # starts at zero residual, so d pose / d intrinsics = -(Jp' Jp)^-1 Jp' Jk, both from cv2.projectPoints (the
+    # ~1,000 re-solves this replaces took ~150 ms a session; the same derivative, tested against them).
+    c0 = with_intrinsics(cam, theta0)
+    rvec, _ = cv2.Rodrigues(T_cam_from_room.rotation)  # a level board has the room's orientation in the camera
+    t_cam_m = points_room_m @ T_cam_from_room.rotation.T + T_cam_from_room.translation_m
+    dt_dk = np.empty((len(points_room_m), 3, 9))
+    for g, t in enumerate(t_cam_m):
+        _, jac = cv2.projectPoints(board_m.reshape(-1, 1, 3), rvec, t, c0.K, c0.dist)
+        Jp, Jk = jac[:, :6], jac[:, 6:15]  # d px / d (rvec, tvec); d px / d (fx fy cx cy k1 k2 p1 p2 k3)
+        dt_dk[g] = -np.linalg.solve(Jp.T @ Jp, Jp.T @ Jk)[3:6]
+    R2 = T_room_from_cam.rotation[:2]
+    J = np.einsum("ab,gbi->gai", R2, dt_dk)
+    if sensitivity is not None or floor is not None:  # the room pose moves with the intrinsics too
+        for i in range(9):
+            xy = []
+            for sign in (1.0, -1.0):
+                if sensitivity is not None:
+                    T_room = pose_from_vector(v0 + np.asarray(sensitivity, float)[:, i] * sign * steps[i])
+                else:
+                    assert floor is not None
+                    theta = theta0.copy()
+                    theta[i] += sign * steps[i]
+                    T_room = _solve(with_intrinsics(cam, theta), floor.points_room_m, floor.pixels_px,
+                                    T_cam_from_room).inverse()
+                xy.append(T_room.apply(t_cam_m)[:, :2])
+            J[:, :, i] += (xy[0] - xy[1]) / (2.0 * steps[i])
     return np.einsum("gai,ij,gbj->gab", J, np.asarray(cov_intrinsics, float), J)
 
 

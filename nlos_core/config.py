@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import re
 import threading
 import types
@@ -126,10 +127,17 @@ def _convert_tuple(args: tuple[Any, ...], value: Any, source: str | Path, key: s
     return tuple(_convert(a, v, source, _join(key, i)) for i, (a, v) in enumerate(zip(args, value, strict=True)))
 
 
+@functools.cache
+def _type_hints(cls: type) -> dict[str, Any]:
+    """A dataclass's field types, once per class: typing.get_type_hints evaluates the (string) annotations anew at
+    each call, two thirds of loading a session.yaml."""
+    return typing.get_type_hints(cls)
+
+
 def _convert_dataclass(cls: type, value: Any, source: str | Path, key: str) -> Any:
     if not isinstance(value, dict):
         raise ConfigError(source, key, f"expected a mapping, got {describe(value)}")
-    hints = typing.get_type_hints(cls)
+    hints = _type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(map(str, value)) - set(fields))
     if unknown:

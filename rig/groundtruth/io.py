@@ -185,13 +185,13 @@ def load_track_csv(path: Path) -> TrackTable:
     path = Path(path)
     try:
         with path.open(newline="", encoding="utf-8") as fh:
-            reader = csv.DictReader(fh)
-            header = reader.fieldnames or []
+            reader = csv.reader(fh)
+            header = next(reader, [])
             missing = [c for c in CONTRACT_COLUMNS if c not in header]
             if missing:
                 raise ConfigError(path, "header", f"missing column(s) {', '.join(missing)} "
                                                   f"(expected {','.join(CONTRACT_COLUMNS)} first)")
-            rows = list(reader)
+            rows = [cells for cells in reader if cells]  # blank lines skipped, as csv.DictReader does
     except OSError as exc:
         raise ConfigError(path, "", f"cannot read the track CSV ({exc.strerror or exc})") from None
     except UnicodeDecodeError as exc:
@@ -199,25 +199,31 @@ def load_track_csv(path: Path) -> TrackTable:
                                     f"the header {','.join(CONTRACT_COLUMNS)} and one row per frame") from None
     except csv.Error as exc:
         raise ConfigError(path, "", f"is not a track CSV ({exc})") from None
+    # By column index into lists (csv.DictReader and numpy item assignment per row took 2.9 ms for a 12 s take's
+    # track, read by every packaging run).
+    c_frame, c_valid, c_markers, c_reproj, c_x, c_y, c_z = (header.index(c) for c in (
+        "frame", "valid", "markers", "reproj_px", "x_m", "y_m", "z_m"))
+    c_rule = header.index("rule") if "rule" in header else None
     n = len(rows)
-    frame = np.zeros(n, np.int64)
-    pos = np.full((n, 3), np.nan)
-    valid = np.zeros(n, bool)
-    markers = np.zeros(n, np.int64)
-    reproj = np.full(n, np.nan)
-    rule = np.array([""] * n, dtype=object)
-    for i, row in enumerate(rows):
-        key = f"row {i + 2}"
+    frame, valid, markers, reproj = [0] * n, [False] * n, [0] * n, [math.nan] * n
+    pos = [(math.nan, math.nan, math.nan)] * n
+    rule = [""] * n
+    for i, cells in enumerate(rows):
         try:
-            frame[i] = int(row["frame"])
-            valid[i] = int(row["valid"]) == 1
-            markers[i] = int(row["markers"] or 0)
-            reproj[i] = _cell(row["reproj_px"])
+            frame[i] = int(cells[c_frame])
+            valid[i] = int(cells[c_valid]) == 1
+            markers[i] = int(cells[c_markers] or 0)
+            reproj[i] = _cell(cells[c_reproj])
             if valid[i]:
-                pos[i] = [float(row["x_m"]), float(row["y_m"]), _cell(row["z_m"])]
-        except (TypeError, ValueError):
-            raise ConfigError(path, key, f"expected numbers in {','.join(CONTRACT_COLUMNS)}, got {row}") from None
-        rule[i] = row.get("rule") or ""
+                pos[i] = (float(cells[c_x]), float(cells[c_y]), _cell(cells[c_z]))
+        except (IndexError, ValueError):
+            row = dict(zip(header, cells, strict=False))  # as csv.DictReader gives it: what the person sees
+            raise ConfigError(path, f"row {i + 2}", f"expected numbers in {','.join(CONTRACT_COLUMNS)}, got "
+                                                    f"{row}") from None
+        if c_rule is not None and c_rule < len(cells):
+            rule[i] = cells[c_rule]
         if frame[i] != i:
-            raise ConfigError(path, f"{key}.frame", f"expected frame {i} (every frame, in order), got {frame[i]}")
-    return TrackTable(frame, pos, valid, markers, reproj, rule.astype(str))
+            raise ConfigError(path, f"row {i + 2}.frame", f"expected frame {i} (every frame, in order), got "
+                                                          f"{frame[i]}")
+    return TrackTable(np.array(frame, np.int64), np.array(pos, float).reshape(n, 3), np.array(valid, bool),
+                      np.array(markers, np.int64), np.array(reproj, float), np.array(rule, dtype=str))

@@ -121,3 +121,31 @@ def test_room_solve_sensitivity_agrees_with_the_single_image_re_solve() -> None:
     held = cb.radial_std_m(cb.intrinsics_covariance_xy(CAM, cov, T, HEAD, POINTS))
     np.testing.assert_allclose(by_sensitivity, by_resolve, rtol=0.01)
     assert np.all(np.abs(held - by_resolve) > 0.3 * by_resolve)  # the pose's response matters
+
+
+def test_the_intrinsics_term_equals_re_solving_the_head_board_with_perturbed_intrinsics() -> None:
+    """The head board's response to the intrinsics is taken to first order from the solve's Jacobians: it agrees
+    with central differences of the board re-solved (Levenberg-Marquardt) with each intrinsic moved, as the budget
+    computed it before, for a room pose held and one re-solved from the floor board."""
+    floor = cb.floor_observation(CAM, T_ROOM, FLOOR, T_FLOOR)
+    board_m = HEAD.corners_board_m().reshape(-1, 3)
+    poses = [cb._cam_from_level_board(T_ROOM, p) for p in POINTS]
+    px = [cb._project(CAM, T, board_m) for T in poses]
+    theta0 = cb.intrinsic_vector(CAM)
+    steps = np.array([1e-4 * theta0[0], 1e-4 * theta0[1], 0.05, 0.05, 1e-4, 1e-4, 1e-5, 1e-5, 1e-4])
+    cov = np.diag(np.array([0.5, 0.5, 0.3, 0.3, 1e-3, 1e-4, 1e-5, 1e-5, 1e-4]) ** 2)
+    for with_floor in (None, floor):
+        J = np.zeros((len(POINTS), 2, 9))
+        for i in range(9):
+            xy = []
+            for sign in (1.0, -1.0):
+                theta = theta0.copy()
+                theta[i] += sign * steps[i]
+                c = cb.with_intrinsics(CAM, theta)
+                T = T_ROOM if with_floor is None else cb._solve(c, floor.points_room_m, floor.pixels_px,
+                                                                 T_ROOM.inverse()).inverse()
+                xy.append(cb._tracked_xy(c, T, board_m, px, poses))
+            J[:, :, i] = (xy[0] - xy[1]) / (2 * steps[i])
+        re_solved = np.einsum("gai,ij,gbj->gab", J, cov, J)
+        np.testing.assert_allclose(cb.intrinsics_covariance_xy(CAM, cov, T_ROOM, HEAD, POINTS, with_floor),
+                                   re_solved, rtol=2e-3, atol=1e-3 * np.abs(re_solved).max())
