@@ -30,6 +30,30 @@ def decode_all(path: Path) -> int:
     return n
 
 
+def forget_process_memory() -> None:
+    """Drop what a process remembers from one take to the next, as a new process has it after its imports: parsed
+    YAML texts, calibration maps, video headers, dataclass field types, the BLAS libraries found and the digest
+    cache's connection (so that a run measures a session's first take in a process; the digests themselves are
+    on disk, in $NLOS_RIG_CACHE)."""
+    import nlos_core.config
+    import nlos_core.digest
+    import rig.media.video
+    import rig.package.budget
+
+    with nlos_core.config._parsed_lock:
+        nlos_core.config._parsed.clear()
+    nlos_core.config._type_hints.cache_clear()
+    with rig.package.budget._maps_lock:
+        rig.package.budget._maps.clear()
+    with rig.media.video._headers_lock:
+        rig.media.video._headers.clear()
+    rig.media.video._blas_seen = None
+    with nlos_core.digest._con_lock:
+        if nlos_core.digest._con is not None:
+            nlos_core.digest._con[2].close()
+        nlos_core.digest._con = None
+
+
 def ensure_1080p_session(session: Path) -> Path:
     """The session the speed benchmarks time (1920x1080 FFV1 ceiling, 12 s walk, seed 0); simulated if missing."""
     if not (session / "session.yaml").is_file():

@@ -13,7 +13,9 @@ Then, on the last session, `--repeats` times, each pair measured side by side:
 - **packaging**: decoding the wall video alone (cv2.VideoCapture, every frame) against `rig process` of
   the take with its tracking and sync cached and the wall pass not (the wall decoded once for its pulse
   signal and the clip frames, the sync found current, the clips cut, written and checksummed, the
-  manifest written): the ratio of the two times (target 0.9);
+  manifest written): the ratio of the two times (target 0.9). As in a run of many takes (or a Dask worker's),
+  the process has packaged a take of the session before; the same is also timed with what the process remembers
+  from one take to the next forgotten (parsed YAML, the calibration map, video headers: a session's first take);
 - **whole run**: decoding both videos one after the other against `rig process` from scratch (nothing
   cached, no digest remembered): the ratio (target 0.8), and hashing both videos against decoding them.
 
@@ -36,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.io
-from bench_common import decode_all
+from bench_common import decode_all, forget_process_memory
 
 from nlos_core.digest import hash_bytes_of
 from rig.package.take import PackageConfig
@@ -88,13 +90,18 @@ def main() -> int:
     os.environ["NLOS_RIG_CACHE"] = str(cache)
     shutil.rmtree(speed_dataset, ignore_errors=True)
     process([session], speed_dataset, config=config, report=False)  # every stage cached, the videos' digests known
-    pack_ratios, ratios, hash_shares = [], [], []
+    pack_ratios, cold_ratios, ratios, hash_shares = [], [], [], []
     for i in range(args.repeats):
         t_wall = _timed(lambda: decode_all(wall))
         os.environ["NLOS_RIG_CACHE"] = str(cache)
         _forget_wall_pass(session, take.name, speed_dataset)  # not timed: removing files is not packaging
         t_pack = _timed(lambda: _package_again(session, speed_dataset, config))
         pack_ratios.append(t_wall / t_pack)
+        t_wall_cold = _timed(lambda: decode_all(wall))
+        _forget_wall_pass(session, take.name, speed_dataset)
+        forget_process_memory()  # not timed: a session's first take in a process, all parsed and found afresh
+        t_cold = _timed(lambda: _package_again(session, speed_dataset, config))
+        cold_ratios.append(t_wall_cold / t_cold)
         t_dec = _timed(lambda: decode_all(wall) + decode_all(ceiling))
         t_hash = _timed(lambda: [hash_bytes_of(v) for v in (wall, ceiling)])
         shutil.rmtree(session / "processed", ignore_errors=True)
@@ -104,8 +111,10 @@ def main() -> int:
             t_proc = _timed(lambda: process([session], speed_dataset, config=config, report=False))
         ratios.append(t_dec / t_proc)
         hash_shares.append(t_hash / t_dec)
-        cpu_wall, cpu_pack, cpu_dec, _, cpu_proc = _CPU_S[-5:]
-        print(f"run {i}: decode the wall {t_wall:.2f} s, packaging {t_pack:.2f} s (ratio {pack_ratios[-1]:.3f}); "
+        cpu_wall, cpu_pack, _, _, cpu_dec, _, cpu_proc = _CPU_S[-7:]
+        print(f"run {i}: decode the wall {t_wall:.2f} s, packaging {t_pack:.2f} s (ratio {pack_ratios[-1]:.3f}; a "
+              f"session's first take in the process {t_cold:.2f} s against {t_wall_cold:.2f} s, "
+              f"{cold_ratios[-1]:.3f}); "
               f"decode both videos {t_dec:.2f} s, rig process from scratch {t_proc:.2f} s (ratio {ratios[-1]:.3f}); "
               f"hashing both videos {t_hash:.3f} s = {100 * hash_shares[-1]:.1f} % of decoding them; CPU s: "
               f"decode wall {cpu_wall:.2f}, packaging {cpu_pack:.2f}, decode both {cpu_dec:.2f}, process "
@@ -114,6 +123,9 @@ def main() -> int:
     runs = ", ".join(f"{r:.3f}" for r in pack_ratios)
     print(f"packaging (wall pass and packaging, tracking and sync cached) against decoding the wall alone: median "
           f"ratio {statistics.median(pack_ratios):.3f} (runs {runs}; target 0.9)")
+    runs = ", ".join(f"{r:.3f}" for r in cold_ratios)
+    print(f"the same for a session's first take in a process (what it parsed and found before forgotten): median "
+          f"ratio {statistics.median(cold_ratios):.3f} (runs {runs})")
     runs = ", ".join(f"{r:.3f}" for r in ratios)
     print(f"rig process from scratch against decoding both videos one after the other: median ratio "
           f"{statistics.median(ratios):.3f} (runs {runs}; target 0.8)")

@@ -6,12 +6,10 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure  # a bare Figure renders to files without pyplot or a GUI backend
-from matplotlib.ticker import LogFormatter
+from matplotlib.ticker import LogFormatter, LogLocator
 
-from nlos_core.atomic import atomic_path
+from rig.figures import save_png, set_title
 from rig.groundtruth.io import REASONS, TrackResult
-
-_FAST_PNG = {"compress_level": 1}  # zlib level 1, not 6: the same picture, ~10 % larger, encoded ~4x faster
 
 
 class _PlainLogFormatter(LogFormatter):
@@ -41,8 +39,8 @@ def plot_track(track: TrackResult, room_size_m: tuple[float, float], path: Path,
                label="pose not accepted")
     fig.colorbar(points, ax=ax, label="frame", shrink=0.7)
     ax.set(xlabel="x (m, along the relay wall)", ylabel="y (m, into the room)", aspect="equal",
-           xlim=(-0.1, W + 0.1), ylim=(-0.1, D + 0.1),
-           title=f"{title}: {int(ok.sum())}/{len(track)} frames measured")
+           xlim=(-0.1, W + 0.1), ylim=(-0.1, D + 0.1))
+    set_title(ax, f"{title}: {int(ok.sum())}/{len(track)} frames measured")
     if has_pose.any():
         ax.legend(loc="upper right", fontsize=8)
 
@@ -58,6 +56,9 @@ def plot_track(track: TrackResult, room_size_m: tuple[float, float], path: Path,
     # plot build a mathtext parser, a fifth of its CPU.
     a2.yaxis.set_major_formatter(_PlainLogFormatter(labelOnlyBase=False))
     a2.yaxis.set_minor_formatter(_PlainLogFormatter(labelOnlyBase=False))
+    # Minor ticks at 2 and 5 of each decade, not at all eight: each tick is a few artists to build and lay out,
+    # and the plot is drawn in the serial tail of `rig process` (23 of the plot's ~100 ticks were these).
+    a2.yaxis.set_minor_locator(LogLocator(subs=(2.0, 5.0)))
     a3 = fig.add_subplot(grid[2, 1], sharex=a1)
     for upper in (a1, a2):  # the shared frame axis labelled once, under the lowest panel (fewer labels to lay out)
         upper.tick_params(labelbottom=False)
@@ -71,5 +72,4 @@ def plot_track(track: TrackResult, room_size_m: tuple[float, float], path: Path,
     legend_rows = (len(shown) + 1 + 2) // 3  # the reasons and "measured", three to a row
     a3.set(xlabel="frame", yticks=[], ylabel="status", ylim=(-1.0, max(shown, default=0) + 1.0 + 1.2 * legend_rows))
     a3.legend(fontsize=7, loc="upper right", ncol=3)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png", pil_kwargs=_FAST_PNG)
+    save_png(fig, path, dpi=110)

@@ -7,11 +7,9 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure  # a bare Figure renders to files without pyplot or a GUI backend
 
-from nlos_core.atomic import atomic_path
+from rig.figures import save_png, set_title
 from rig.sync.fit import StreamSync, SyncResult
 from rig.sync.pulses import overlap_fraction
-
-_FAST_PNG = {"compress_level": 1}  # zlib level 1, not 6: the same picture, ~10 % larger, encoded ~4x faster
 
 
 def _normalized(s: StreamSync) -> np.ndarray:
@@ -45,16 +43,15 @@ def plot_sync(result: SyncResult, path: Path) -> None:
         ax.axvline(u, color="tab:blue", lw=0.6, ls="--")
     for v in ceil.onsets_sensor:
         ax.axvline((v - result.offset) / result.scale, color="tab:orange", lw=0.6, ls=":")
-    ax.set(xlabel="wall frame", ylabel="brightness (pulse height = 1)",
-           title=f"ceiling = {result.scale:.6f} x wall + {result.offset:.3f}   "
-                 f"(drift {result.relative_drift_ppm:+.0f} ppm, residuals "
-                 + ", ".join(f"{r:+.3f}" for r in result.residuals) + " frames)")
+    ax.set(xlabel="wall frame", ylabel="brightness (pulse height = 1)")
+    set_title(ax, f"ceiling = {result.scale:.6f} x wall + {result.offset:.3f}   "
+                  f"(drift {result.relative_drift_ppm:+.0f} ppm, residuals "
+                  + ", ".join(f"{r:+.3f}" for r in result.residuals) + " frames)")
     ax.legend(loc="upper right", fontsize=8)
     for i in range(n):
         zoom = fig.add_subplot(grid[1 + i // 2, i % 2])
         _zoom(zoom, result, i)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png", pil_kwargs=_FAST_PNG)
+    save_png(fig, path, dpi=100)
 
 
 def _zoom(ax: object, result: SyncResult, i: int) -> None:
@@ -77,9 +74,10 @@ def _zoom(ax: object, result: SyncResult, i: int) -> None:
         ax.plot(to_wall(fine), model, color=colour, lw=0.8, alpha=0.6)
         ax.axvspan(to_wall(p.onset - p.onset_uncertainty), to_wall(p.onset + p.onset_uncertainty), color=colour,
                    alpha=0.15)
-    ax.set(title=f"pulse {i + 1}: wall onset {u:.3f}, ceiling "
-                 f"{result.ceiling.onsets_sensor[i]:.3f} (±{result.ceiling.detection.pulses[i].onset_uncertainty:.3f})",
-           xlabel="wall frame (bars: each frame's exposure and level)", xlim=(u - 4, u + 12))
+    ceiling_pulse = result.ceiling.detection.pulses[i]
+    set_title(ax, f"pulse {i + 1}: wall onset {u:.3f}, ceiling {result.ceiling.onsets_sensor[i]:.3f} "
+                  f"(±{ceiling_pulse.onset_uncertainty:.3f})")
+    ax.set(xlabel="wall frame (bars: each frame's exposure and level)", xlim=(u - 4, u + 12))
 
 
 def plot_signals(streams: tuple[StreamSync, StreamSync], path: Path, title: str) -> None:
@@ -97,10 +95,9 @@ def plot_signals(streams: tuple[StreamSync, StreamSync], path: Path, title: str)
             ax.axvspan(p.onset / s.fps, p.end / s.fps, color="tab:green", alpha=0.25)
         for a, b, _ in det.rejected:
             ax.axvspan(a / s.fps, (b + 1) / s.fps, color="tab:red", alpha=0.25)
-        ax.set(xlabel=f"{name} time (s, {s.fps:g} fps sensor frames / fps)", ylabel="grey levels over baseline",
-               title=f"{name}: {len(det.pulses)} pulses (green), {len(det.rejected)} bumps rejected (red); "
-                     f"region {list(s.data.roi_px)}" + (" found automatically" if s.data.roi_found else ""))
+        ax.set(xlabel=f"{name} time (s, {s.fps:g} fps sensor frames / fps)", ylabel="grey levels over baseline")
+        set_title(ax, f"{name}: {len(det.pulses)} pulses (green), {len(det.rejected)} bumps rejected (red); "
+                      f"region {list(s.data.roi_px)}" + (" found automatically" if s.data.roi_found else ""))
         ax.legend(loc="upper right", fontsize=8)
     fig.suptitle(title[:160] + ("..." if len(title) > 160 else ""), fontsize=9)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png", pil_kwargs=_FAST_PNG)
+    save_png(fig, path, dpi=100)
