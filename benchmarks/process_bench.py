@@ -10,7 +10,8 @@ the simulator's true position at each wall frame's mid-exposure (`--speed-only` 
 
 Then, on the last session, `--repeats` times, each pair measured side by side:
 
-- **packaging**: decoding the wall video alone (cv2.VideoCapture, every frame) against `rig process` of
+- **packaging**: decoding the wall video alone (cv2.VideoCapture, every frame; the mean of a decode just before
+  and one just after, as the machine's speed drifts) against `rig process` of
   the take with its tracking and sync cached and the wall pass not (the wall decoded once for its pulse
   signal and the clip frames, the sync found current, the clips cut, written and checksummed, the
   manifest written): the ratio of the two times (target 0.9). As in a run of many takes (or a Dask worker's),
@@ -96,12 +97,15 @@ def main() -> int:
         os.environ["NLOS_RIG_CACHE"] = str(cache)
         _forget_wall_pass(session, take.name, speed_dataset)  # not timed: removing files is not packaging
         t_pack = _timed(lambda: _package_again(session, speed_dataset, config))
-        pack_ratios.append(t_wall / t_pack)
-        t_wall_cold = _timed(lambda: decode_all(wall))
+        t_wall_between = _timed(lambda: decode_all(wall))
+        # Each packaging run against the decodes just before and after it: this machine's speed drifts by up to
+        # 20 % from minute to minute, and the mean of the two brackets the run in time.
+        pack_ratios.append((t_wall + t_wall_between) / 2 / t_pack)
         _forget_wall_pass(session, take.name, speed_dataset)
         forget_process_memory()  # not timed: a session's first take in a process, all parsed and found afresh
         t_cold = _timed(lambda: _package_again(session, speed_dataset, config))
-        cold_ratios.append(t_wall_cold / t_cold)
+        t_wall_after = _timed(lambda: decode_all(wall))
+        cold_ratios.append((t_wall_between + t_wall_after) / 2 / t_cold)
         t_dec = _timed(lambda: decode_all(wall) + decode_all(ceiling))
         t_hash = _timed(lambda: [hash_bytes_of(v) for v in (wall, ceiling)])
         shutil.rmtree(session / "processed", ignore_errors=True)
@@ -111,10 +115,10 @@ def main() -> int:
             t_proc = _timed(lambda: process([session], speed_dataset, config=config, report=False))
         ratios.append(t_dec / t_proc)
         hash_shares.append(t_hash / t_dec)
-        cpu_wall, cpu_pack, _, _, cpu_dec, _, cpu_proc = _CPU_S[-7:]
-        print(f"run {i}: decode the wall {t_wall:.2f} s, packaging {t_pack:.2f} s (ratio {pack_ratios[-1]:.3f}; a "
-              f"session's first take in the process {t_cold:.2f} s against {t_wall_cold:.2f} s, "
-              f"{cold_ratios[-1]:.3f}); "
+        cpu_wall, cpu_pack, _, _, _, cpu_dec, _, cpu_proc = _CPU_S[-8:]
+        print(f"run {i}: decode the wall {t_wall:.2f} / {t_wall_between:.2f} / {t_wall_after:.2f} s, packaging "
+              f"{t_pack:.2f} s between the first two (ratio {pack_ratios[-1]:.3f}), a session's first take in the "
+              f"process {t_cold:.2f} s between the last two ({cold_ratios[-1]:.3f}); "
               f"decode both videos {t_dec:.2f} s, rig process from scratch {t_proc:.2f} s (ratio {ratios[-1]:.3f}); "
               f"hashing both videos {t_hash:.3f} s = {100 * hash_shares[-1]:.1f} % of decoding them; CPU s: "
               f"decode wall {cpu_wall:.2f}, packaging {cpu_pack:.2f}, decode both {cpu_dec:.2f}, process "
