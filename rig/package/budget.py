@@ -194,7 +194,10 @@ _maps_lock = threading.Lock()
 def _remembered_map(args: tuple[Any, ...], kwargs: dict[str, Any]) -> CalibrationMap:
     """:func:`calibration_map` of these inputs, made once per process: the key is their pickled values (equal
     bytes, equal values: the map is a pure function of them), the map shared read-only."""
-    key = hashlib.sha256(pickle.dumps((args, sorted(kwargs.items())), protocol=5)).digest()
+    try:
+        key = hashlib.sha256(pickle.dumps((args, sorted(kwargs.items())), protocol=5)).digest()
+    except (pickle.PicklingError, TypeError, AttributeError):  # a value that cannot be pickled: made, not kept
+        return calibration_map(*args, **kwargs)
     with _maps_lock:
         known = _maps.get(key)
         if known is not None:
