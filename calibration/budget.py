@@ -10,7 +10,8 @@ Sources:
   refined them). The room pose was solved with the same intrinsics, so an intrinsics error moves the room pose
   too: by room.yaml's ``camera_to_room_intrinsics_sensitivity`` (the room solve's d pose / d intrinsics) where
   it is written, else (one floor-board image) by re-solving the room pose from the floor board's (nominal)
-  pixels for each perturbed intrinsics; then the head board is re-tracked.
+  pixels for each perturbed intrinsics; then the head board is re-tracked (to first order: its pose solve's
+  response to the intrinsics from the solve's Jacobians).
 - ``room_pose``: the covariance of ``camera_to_room`` (rotation vector [3] rad, translation [3] m) given the
   intrinsics (their own error is the term above, so neither is counted twice), from
   room.yaml ``camera_to_room_covariance`` or estimated for one floor-board image by :func:`single_image_pose_
