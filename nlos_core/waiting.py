@@ -10,6 +10,7 @@ as `rig process` running its ceiling pass to the end after SIGTERM, now and then
 from __future__ import annotations
 
 import concurrent.futures
+import threading
 from typing import TypeVar
 
 T = TypeVar("T")
@@ -23,3 +24,9 @@ def result_of(future: concurrent.futures.Future[T], poll_s: float = POLL_S) -> T
     while not future.done():
         concurrent.futures.wait([future], timeout=poll_s)
     return future.result()
+
+
+def joined(thread: threading.Thread, poll_s: float = POLL_S) -> None:
+    """``thread.join()``, woken every ``poll_s`` so that a signal's handler runs within that time."""
+    while thread.is_alive():
+        thread.join(poll_s)

@@ -30,6 +30,7 @@ from threadpoolctl import ThreadpoolController
 from nlos_core.atomic import commit_partial, discard_partial, partial_path
 from nlos_core.cpus import usable_cpus
 from nlos_core.errors import MediaError, UserError
+from nlos_core.waiting import joined
 from rig.media.rawvideo import RawVideoReader, RawVideoWriter, is_raw_video
 
 log = logging.getLogger(__name__)
@@ -349,7 +350,7 @@ class VideoWriter:
     def _stop_thread(self) -> None:
         if self._thread is not None and self._queue is not None:
             self._queue.put(None)
-            self._thread.join()
+            joined(self._thread)  # the encoder drains its queue first: Ctrl-C meanwhile is not put off till then
             self._thread = None
 
     def close(self) -> None:
@@ -558,7 +559,7 @@ def decoded_frames(path: Path, buffer: int = 8) -> Generator[np.ndarray, None, N
                 if ending is not None and ending.is_set():
                     raise DecodeStoppedError(f"{path}: decoding stopped (the run is ending)")
                 yield frame
-            thread.join()
+            joined(thread)
             if failure:
                 raise _reader_error(Path(path), failure[0]) from failure[0]
         finally:

@@ -1,5 +1,5 @@
-"""A main thread waiting on a future still runs a signal's handler promptly, whichever thread the kernel gave the
-signal to (nlos_core.waiting)."""
+"""A main thread waiting on a future or a thread still runs a signal's handler promptly, whichever thread the kernel
+gave the signal to (nlos_core.waiting)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
-from nlos_core.waiting import result_of
+from nlos_core.waiting import joined, result_of
 
 
 class _SignalledError(Exception):
@@ -50,3 +50,32 @@ def test_the_result_and_the_error_of_the_work_come_back() -> None:
         assert result_of(pool.submit(lambda: 42), poll_s=0.01) == 42
         with pytest.raises(TimeoutError):  # the work's own TimeoutError is not taken for the wait's
             result_of(pool.submit(lambda: (_ for _ in ()).throw(TimeoutError("the work's own"))))
+
+
+@pytest.mark.skipif(not hasattr(signal, "pthread_kill"), reason="needs pthread_kill to aim a signal at a thread")
+def test_a_signal_taken_by_another_thread_interrupts_joining_a_thread() -> None:
+    """As when a VideoWriter's encoder drains its queue while the main thread closes the file."""
+    before = signal.signal(signal.SIGUSR1, _raise)
+    gate = threading.Event()
+    worker = threading.Thread(target=gate.wait, args=(10.0,))
+
+    def aim_at_self() -> None:
+        time.sleep(0.2)
+        signal.pthread_kill(threading.get_ident(), signal.SIGUSR1)
+
+    try:
+        worker.start()
+        threading.Thread(target=aim_at_self).start()
+        started = time.monotonic()
+        with pytest.raises(_SignalledError):
+            joined(worker)
+        waited = time.monotonic() - started
+    finally:
+        gate.set()
+        worker.join(5.0)
+        signal.signal(signal.SIGUSR1, before)
+    assert waited < 2.0, waited
+    done = threading.Thread(target=lambda: None)
+    done.start()
+    joined(done, poll_s=0.01)
+    assert not done.is_alive()
