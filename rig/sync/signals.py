@@ -8,6 +8,8 @@ above their own noise are taken as the region: the light finds itself.
 
 from __future__ import annotations
 
+import hashlib
+import io
 import itertools
 import logging
 from collections.abc import Callable
@@ -21,6 +23,7 @@ from scipy.stats import trim_mean
 from tqdm import tqdm
 
 from nlos_core.atomic import atomic_path
+from nlos_core.digest import remember_digest
 from nlos_core.errors import ConfigError, MediaError
 from rig.media.timestamps import camera_frame_numbers
 from rig.media.video import VideoInfo, decoded_frames, probe_video
@@ -381,9 +384,14 @@ def _cells_signal(grid: np.ndarray, cells: np.ndarray, width: int, height: int
 
 def save_signal(path: Path, rows: np.ndarray, fps: float, size_px: tuple[int, int]) -> None:
     """Write a pass's per-frame reductions ``(N, ...)`` with the video's rate and size (read by :func:`load_signal`)."""
-    with atomic_path(path) as tmp, tmp.open("wb") as fh:
-        np.save(fh, rows)
-        np.save(fh, np.array([fps, size_px[0], size_px[1]], dtype=np.float64))
+    buf = io.BytesIO()
+    np.save(buf, rows)
+    np.save(buf, np.array([fps, size_px[0], size_px[1]], dtype=np.float64))
+    data = buf.getbuffer()
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    # Hashed as written, so that the stage's record and the sync's check need not read it back (1-4 MB a take).
+    remember_digest(path, hashlib.sha256(data).hexdigest())
 
 
 def load_signal(path: Path) -> tuple[np.ndarray, float, tuple[int, int]]:
