@@ -1,5 +1,5 @@
-"""The diagnostic PNGs `rig process` draws in its serial tail (track, sync): one way to write them and to title
-their panels, each chosen for its cost (these plots are most of the tail's CPU after the sync itself)."""
+"""The project's figures (PNG): one way to write them and to title their panels, each chosen for its cost (the track
+and sync plots are most of the serial tail's CPU of `rig process` after the sync itself)."""
 
 from __future__ import annotations
 

@@ -33,8 +33,8 @@ from calibration.intrinsics import (
     intrinsics_covariance,
     select_views,
 )
-from nlos_core.atomic import atomic_path
 from nlos_core.errors import MediaError, UserError
+from rig.figures import save_png
 from rig.media.video import iter_frames, probe_video
 
 log = logging.getLogger(__name__)
@@ -261,8 +261,7 @@ def write_coverage_plot(path: Path, result: IntrinsicsResult, views: tuple[Charu
     ax_err.set_title("per-view error")
     if title:
         fig.suptitle(title)
-    with atomic_path(Path(path)) as tmp:
-        fig.savefig(tmp, format="png")
+    save_png(fig, Path(path), dpi=100)
 
 
 def format_report(run: IntrinsicsRun) -> str:

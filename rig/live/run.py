@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from nlos_core.atomic import atomic_path, commit_partial, discard_partial, partial_path
+from nlos_core.atomic import commit_partial, discard_partial, partial_path
 from nlos_core.errors import MediaError
+from rig.figures import save_png
 from rig.live.frames import LiveFrame
 
 log = logging.getLogger(__name__)
@@ -182,7 +183,6 @@ def plot_track(track: np.ndarray, path: Path, room_size_m: tuple[float, float] |
     ax.set_title(title or f"live track: {len(track)} positions", fontsize=10)
     fig.tight_layout()
     try:
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=110, format="png")
+        save_png(fig, path, dpi=110)
     finally:
         plt.close(fig)

@@ -401,7 +401,7 @@ def write_budget_map(path: Path, cmap: CalibrationMap, sigma_px: float, title: s
     and the tracker's per-frame noise (``sigma_px``) together, with each take's route drawn over it."""
     from matplotlib.figure import Figure
 
-    from nlos_core.atomic import atomic_path
+    from rig.figures import save_png
 
     total = sum(cmap.var_m2.get(s, 0.0) * (sigma_px ** 2 if s == "tracker" else 1.0) for s in cmap.var_m2)
     mm = 1000 * np.sqrt(np.asarray(total, float))
@@ -422,8 +422,7 @@ def write_budget_map(path: Path, cmap: CalibrationMap, sigma_px: float, title: s
                  fontsize=9)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
+    save_png(fig, path, dpi=100)
     return path
 
 

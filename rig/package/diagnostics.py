@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure  # a bare Figure renders to files without pyplot or a GUI backend
 
-from nlos_core.atomic import atomic_path
+from rig.figures import save_png
 from rig.sync.signals import load_signal
 
 
@@ -33,8 +33,7 @@ def signal_plot(signals: dict[str, Path], path: Path, title: str = "") -> Path:
         ax.set_ylabel("grey level")
     if title:
         fig.suptitle(f"{title}: failed (pulse signals)")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=90)
+    save_png(fig, path, dpi=90)
     return path
 
 
@@ -50,6 +49,5 @@ def track_coverage_plot(track_csv: Path, path: Path) -> Path:
     ax.set_xlabel("ceiling frame")
     ax.set_title(f"{track_csv}: {int(t.valid.sum())} of {len(t.frame)} frames measured")
     ax.legend(loc="upper right")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=90)
+    save_png(fig, path, dpi=90)
     return path

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure  # a bare Figure renders to files without pyplot or a GUI backend
 
-from nlos_core.atomic import atomic_path
+from rig.figures import save_png
 from rig.package.take import TakeResult
 from rig.session.manifest import Session
 
@@ -59,5 +59,4 @@ def take_report(sess: Session, take: str, result: TakeResult, path: Path, clip_f
             img_ax.imshow(diff, cmap="RdBu_r", vmin=-lim, vmax=lim)
             img_ax.set(xticks=[], yticks=[])
             img_ax.set_title(f"clip frame {p + 2} - {p}\n(±{lim:.2f} grey levels)", fontsize=9)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
+    save_png(fig, path, dpi=90)
