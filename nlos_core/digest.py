@@ -39,7 +39,9 @@ def cache_file() -> Path:
     return base / "nlos-rig" / "digests.sqlite"
 
 
-def _stat_key(st: os.stat_result) -> tuple[int, int, int, int, int]:
+def stat_key(st: os.stat_result) -> tuple[int, int, int, int, int]:
+    """What any rewrite of a file changes (device, inode, size, mtime_ns, ctime_ns): equal keys, the same file
+    content, as far as this project trusts (a result remembered for a file is reused under it)."""
     return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
 
 
@@ -91,7 +93,7 @@ def file_digest(path: Path) -> str:
         st = path.stat()
     except OSError as exc:
         raise MediaError(f"{path}: cannot be read ({exc.strerror or exc})") from exc
-    key = _stat_key(st)
+    key = stat_key(st)
     name = str(path.resolve())
     with _cache() as con:
         row = None
@@ -102,7 +104,7 @@ def file_digest(path: Path) -> str:
     if row is not None and tuple(row[:5]) == key:
         return f"sha256:{row[5]}"
     digest = hash_bytes_of(path)  # not holding the cache: other threads look theirs up meanwhile
-    if _stat_key(path.stat()) == key:  # not rewritten while it was read
+    if stat_key(path.stat()) == key:  # not rewritten while it was read
         _remember(name, key, digest)
     return f"sha256:{digest}"
 
@@ -119,7 +121,7 @@ def remember_digest(path: Path, sha256_hex: str) -> None:
     so that :func:`file_digest` need not read it back. The caller vouches that the file is unchanged since."""
     path = Path(path)
     try:
-        key, name = _stat_key(path.stat()), str(path.resolve())
+        key, name = stat_key(path.stat()), str(path.resolve())
     except OSError:
         return
     _remember(name, key, sha256_hex)

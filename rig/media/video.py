@@ -29,6 +29,7 @@ from threadpoolctl import ThreadpoolController
 
 from nlos_core.atomic import commit_partial, discard_partial, partial_path
 from nlos_core.cpus import usable_cpus
+from nlos_core.digest import stat_key
 from nlos_core.errors import MediaError, UserError
 from nlos_core.waiting import joined
 from rig.media.rawvideo import RawVideoReader, RawVideoWriter, is_raw_video
@@ -122,7 +123,7 @@ def probe_video(path: Path, *, count_frames: bool = False, progress: bool = Fals
         return _probe(path, True, progress, desc)
     try:
         st = os.stat(path)
-        key = (os.path.realpath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+        key = (os.path.realpath(path), *stat_key(st))
     except OSError:
         return _probe(path, False, progress, desc)  # which says what is wrong with it
     with _headers_lock:
@@ -138,7 +139,7 @@ def probe_video(path: Path, *, count_frames: bool = False, progress: bool = Fals
 
 
 #: Video headers read in this process (:func:`probe_video`), by the file's path and what any rewrite of it changes
-#: (device, inode, size, mtime and ctime: the digest cache's key, nlos_core.digest), oldest dropped first.
+#: (:func:`nlos_core.digest.stat_key`, the digest cache's key), oldest dropped first.
 HEADERS_KEEP = 256
 _headers: dict[tuple[object, ...], VideoInfo] = {}
 _headers_lock = threading.Lock()
