@@ -153,14 +153,10 @@ def intrinsics_covariance_xy(cam: CameraIntrinsics, cov_intrinsics: np.ndarray, 
     # The head board's pose re-solved with perturbed intrinsics from the pixels it gave, to first order: the solve
     # starts at zero residual, so d pose / d intrinsics = -(Jp' Jp)^-1 Jp' Jk, both from cv2.projectPoints (the
     # ~1,000 re-solves this replaces took ~150 ms a session; the same derivative, tested against them).
-    c0 = with_intrinsics(cam, theta0)
-    rvec, _ = cv2.Rodrigues(T_cam_from_room.rotation)  # a level board has the room's orientation in the camera
-    t_cam_m = points_room_m @ T_cam_from_room.rotation.T + T_cam_from_room.translation_m
-    dt_dk = np.empty((len(points_room_m), 3, 9))
-    for g, t in enumerate(t_cam_m):
-        _, jac = cv2.projectPoints(board_m.reshape(-1, 1, 3), rvec, t, c0.K, c0.dist)
-        Jp, Jk = jac[:, :6], jac[:, 6:15]  # d px / d (rvec, tvec); d px / d (fx fy cx cy k1 k2 p1 p2 k3)
-        dt_dk[g] = -np.linalg.solve(Jp.T @ Jp, Jp.T @ Jk)[3:6]
+    t_cam_m, jac = _level_board_jacobians(with_intrinsics(cam, theta0), T_room_from_cam, board_m, points_room_m)
+    Jp, Jk = jac[..., :6], jac[..., 6:15]  # d px / d (rvec, tvec); d px / d (fx fy cx cy k1 k2 p1 p2 k3)
+    JpT = np.transpose(Jp, (0, 2, 1))
+    dt_dk = -np.linalg.solve(JpT @ Jp, JpT @ Jk)[:, 3:6]  # (G, 3, 9)
     R2 = T_room_from_cam.rotation[:2]
     J = np.einsum("ab,gbi->gai", R2, dt_dk)
     if sensitivity is not None or floor is not None:  # the room pose moves with the intrinsics too
@@ -210,16 +206,24 @@ def tracker_covariance_xy(cam: CameraIntrinsics, T_room_from_cam: RigidTransform
     """Per-frame corner noise ``sigma_px`` -> (G, 2, 2) covariance of one frame's x-y at ``points_room_m`` (G, 3):
     the board pose's least-squares covariance ``sigma^2 (J^T J)^-1`` (J from cv2.projectPoints), its origin's part
     rotated into the room."""
-    board_m = _board_points(head_board).reshape(-1, 1, 3)
+    _, jac = _level_board_jacobians(cam, T_room_from_cam, _board_points(head_board), points_room_m)
+    Jp = jac[..., :6]
+    cov = float(sigma_px) ** 2 * np.linalg.inv(np.transpose(Jp, (0, 2, 1)) @ Jp)
     R2 = T_room_from_cam.rotation[:2]
-    # Every level board has the room's orientation in the camera (_cam_from_level_board): one rotation vector, a
-    # translation per point.
+    return R2 @ cov[:, 3:6, 3:6] @ R2.T
+
+
+def _level_board_jacobians(cam: CameraIntrinsics, T_room_from_cam: RigidTransform, board_m: np.ndarray,
+                           points_room_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) board points, (G, 3) room points -> the board's origin in the camera (G, 3) m when it lies level at
+    each point (:func:`_cam_from_level_board`), and there the (G, 2N, 10 + len(dist)) Jacobian of its pixels
+    (cv2.projectPoints: d px / d (rvec, tvec, fx, fy, cx, cy, dist...))."""
+    # Every level board has the room's orientation in the camera: one rotation vector, a translation per point.
     T_cam_from_room = T_room_from_cam.inverse()
     rvec, _ = cv2.Rodrigues(T_cam_from_room.rotation)
-    t_cam_m = points_room_m @ T_cam_from_room.rotation.T + T_cam_from_room.translation_m
-    Jp = np.stack([cv2.projectPoints(board_m, rvec, t, cam.K, cam.dist)[1][:, :6] for t in t_cam_m])
-    cov = float(sigma_px) ** 2 * np.linalg.inv(np.transpose(Jp, (0, 2, 1)) @ Jp)
-    return R2 @ cov[:, 3:6, 3:6] @ R2.T
+    t_cam_m = T_cam_from_room.apply(points_room_m)
+    obj = np.asarray(board_m, float).reshape(-1, 1, 3)
+    return t_cam_m, np.stack([cv2.projectPoints(obj, rvec, t, cam.K, cam.dist)[1] for t in t_cam_m])
 
 
 def radial_std_m(cov_xy: np.ndarray) -> np.ndarray:
