@@ -120,17 +120,15 @@ def write_clip(folder: Path, clip: Clip) -> dict[str, str]:
 
 
 def npy_bytes(array: np.ndarray) -> bytes:
-    """An array as ``np.save`` writes it (written with one ``write``, so a failure carries its errno: ``np.save``
-    to a file name reports a full disk as "problem writing element N" without saying why)."""
-    buf = io.BytesIO()
-    np.save(buf, array)
-    return buf.getvalue()
+    """An array as ``np.save`` writes a C-ordered one, as one ``bytes`` (:func:`npy_parts` joined)."""
+    return b"".join(npy_parts(array))
 
 
 def npy_parts(array: np.ndarray) -> list[bytes | memoryview]:
-    """An array as ``np.save`` writes it, as its header and the array's own memory (no copy of a clip's 5 MB: the
-    copies into and out of a BytesIO were a third of writing a clip), each written with ``write`` (a failure
-    carries its errno)."""
+    """An array as ``np.save`` writes a C-ordered one (another order is written C-ordered: the same array loads), as
+    its header and the array's own memory (no copy of a clip's 5 MB: the copies into and out of a BytesIO were a
+    third of writing a clip), each written with ``write``, so a failure carries its errno (``np.save`` to a file
+    name reports a full disk as "problem writing element N" without saying why)."""
     data = np.ascontiguousarray(array)
     if data.dtype.hasobject:
         raise ValueError("an array of Python objects has no .npy bytes without pickle")
