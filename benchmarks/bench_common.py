@@ -40,13 +40,10 @@ def forget_process_memory() -> None:
     import rig.media.video
     import rig.package.budget
 
-    with nlos_core.config._parsed_lock:
-        nlos_core.config._parsed.clear()
+    nlos_core.config.PARSED.clear()
     nlos_core.config._type_hints.cache_clear()
-    with rig.package.budget._maps_lock:
-        rig.package.budget._maps.clear()
-    with rig.media.video._headers_lock:
-        rig.media.video._headers.clear()
+    rig.package.budget.MAPS.clear()
+    rig.media.video.HEADERS.clear()
     rig.media.video._blas_seen = None
     with nlos_core.digest._con_lock:
         if nlos_core.digest._con is not None:

@@ -10,11 +10,9 @@ mapping before it is loaded, so an override is checked exactly like the file.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import functools
 import re
-import threading
 import types
 import typing
 from collections.abc import Callable, Iterable, Mapping
@@ -25,6 +23,7 @@ import yaml
 
 from nlos_core.atomic import atomic_write
 from nlos_core.errors import ConfigError, FormatError
+from nlos_core.memo import Memo
 
 T = TypeVar("T")
 
@@ -248,8 +247,7 @@ class StrictLoader(yaml.SafeLoader):
 #: takes reads the same files for every take. The text is the key, so a parse is reused only for the same text.
 PARSED_KEEP = 64
 PARSED_MAX_CHARS = 64 * 1024
-_parsed: collections.OrderedDict[str, Any] = collections.OrderedDict()
-_parsed_lock = threading.Lock()
+PARSED: Memo[str, Any] = Memo(PARSED_KEEP)
 
 
 def _copied(value: Any) -> Any:
@@ -270,16 +268,12 @@ def parse_yaml(text: str, source: str | Path) -> Any:
     :data:`MAX_YAML_BYTES`, anchors and aliases, and duplicate keys are refused with a :class:`FormatError`.
     A text parsed before in this process is not parsed again (:data:`PARSED_KEEP`): each call gets its own copy.
     """
-    with _parsed_lock:
-        if text in _parsed:
-            _parsed.move_to_end(text)
-            return _copied(_parsed[text])
+    known = PARSED.get(text)
+    if known is not None:
+        return _copied(known)
     value = _parse(text, source)
-    if len(text) <= PARSED_MAX_CHARS:
-        with _parsed_lock:
-            _parsed[text] = _copied(value)
-            while len(_parsed) > PARSED_KEEP:
-                _parsed.popitem(last=False)
+    if value is not None and len(text) <= PARSED_MAX_CHARS:  # an empty document (None) is cheap to parse again
+        PARSED.put(text, _copied(value))
     return value
 
 

@@ -31,6 +31,7 @@ from nlos_core.atomic import commit_partial, discard_partial, partial_path
 from nlos_core.cpus import usable_cpus
 from nlos_core.digest import stat_key
 from nlos_core.errors import MediaError, UserError
+from nlos_core.memo import Memo
 from nlos_core.waiting import joined
 from rig.media.rawvideo import RawVideoReader, RawVideoWriter, is_raw_video
 
@@ -116,7 +117,7 @@ def probe_video(path: Path, *, count_frames: bool = False, progress: bool = Fals
 
     ``progress`` shows a bar on stderr while counting (decoding a real take takes minutes).
     Raises MediaError for a missing, unreadable or empty file. A header read before in this process is not read
-    again while the file is provably unchanged (:data:`HEADERS_KEEP`; a take's run read each video's two or three
+    again while the file is provably unchanged (:data:`HEADERS`; a take's run read each video's two or three
     times, ~0.6 ms each).
     """
     if count_frames:
@@ -126,23 +127,17 @@ def probe_video(path: Path, *, count_frames: bool = False, progress: bool = Fals
         key = (os.path.realpath(path), *stat_key(st))
     except OSError:
         return _probe(path, False, progress, desc)  # which says what is wrong with it
-    with _headers_lock:
-        known = _headers.get(key)
+    known = HEADERS.get(key)
     if known is not None:
         return replace(known, path=Path(path))
     info = _probe(path, False, progress, desc)
-    with _headers_lock:
-        _headers[key] = info
-        while len(_headers) > HEADERS_KEEP:
-            _headers.pop(next(iter(_headers)))
+    HEADERS.put(key, info)
     return info
 
 
 #: Video headers read in this process (:func:`probe_video`), by the file's path and what any rewrite of it changes
-#: (:func:`nlos_core.digest.stat_key`, the digest cache's key), oldest dropped first.
-HEADERS_KEEP = 256
-_headers: dict[tuple[object, ...], VideoInfo] = {}
-_headers_lock = threading.Lock()
+#: (:func:`nlos_core.digest.stat_key`, the digest cache's key).
+HEADERS: Memo[tuple[object, ...], VideoInfo] = Memo(256)
 
 
 def _probe(path: Path, count_frames: bool, progress: bool, desc: str | None) -> VideoInfo:

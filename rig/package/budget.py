@@ -22,8 +22,6 @@ import hashlib
 import logging
 import math
 import pickle
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,6 +42,7 @@ from calibration.budget import (
 from calibration.camera import CameraIntrinsics, load_camera_info
 from calibration.room import RoomCalibration, load_room, load_transform
 from nlos_core.errors import FormatError
+from nlos_core.memo import Memo
 
 log = logging.getLogger(__name__)
 
@@ -183,12 +182,9 @@ def session_calibration_map(sess: Any, head_height_m: float | None = None, n: in
     return _remembered_map(args, kwargs)
 
 
-#: Calibration maps made in this process, by their inputs' values (at most this many, the oldest dropped first):
-#: a session's takes share one, and with a lab's intrinsics covariance it re-solves the head board ~1,000 times
-#: (~150 ms a take, benchmarks/README.md, issue 18).
-MAPS_KEEP = 16
-_maps: OrderedDict[bytes, CalibrationMap] = OrderedDict()
-_maps_lock = threading.Lock()
+#: Calibration maps made in this process, by their inputs' values (16, the least recently used dropped first): a
+#: session's takes share one, made once (2-7 ms with a lab's calibration; benchmarks/README.md, issue 18).
+MAPS: Memo[bytes, CalibrationMap] = Memo(16)
 
 
 def _remembered_map(args: tuple[Any, ...], kwargs: dict[str, Any]) -> CalibrationMap:
@@ -198,18 +194,13 @@ def _remembered_map(args: tuple[Any, ...], kwargs: dict[str, Any]) -> Calibratio
         key = hashlib.sha256(pickle.dumps((args, sorted(kwargs.items())), protocol=5)).digest()
     except (pickle.PicklingError, TypeError, AttributeError):  # a value that cannot be pickled: made, not kept
         return calibration_map(*args, **kwargs)
-    with _maps_lock:
-        known = _maps.get(key)
-        if known is not None:
-            _maps.move_to_end(key)
-            return known
+    known = MAPS.get(key)
+    if known is not None:
+        return known
     cmap = calibration_map(*args, **kwargs)
     for arr in (cmap.xs_m, cmap.ys_m, *cmap.var_m2.values()):
         arr.flags.writeable = False  # shared by the takes that use it: a change would be a bug, raised
-    with _maps_lock:
-        _maps[key] = cmap
-        while len(_maps) > MAPS_KEEP:
-            _maps.popitem(last=False)
+    MAPS.put(key, cmap)
     return cmap
 
 
